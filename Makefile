@@ -1,0 +1,33 @@
+# Set-up and entry points. `make demo` and `make test` do all set-up on a fresh clone.
+# Override the torch requirement elsewhere, e.g. `make test TORCH_SPEC='torch>=2.3'` (CUDA builds).
+PYTHON ?= python3
+VENV ?= .venv
+TORCH_SPEC ?= torch==2.13.0
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.deepmvs-installed
+
+.PHONY: setup demo test lint clean-venv
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml Makefile
+	@sh scripts/ensure_system_deps.sh
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip setuptools wheel
+	$(BIN)/python -m pip install -q "$(TORCH_SPEC)"
+	$(BIN)/python -m pip install -q "$(TORCH_SPEC)" cython numpy
+	$(BIN)/python -m pip install -q --no-build-isolation "$(TORCH_SPEC)" pydensecrf2
+	$(BIN)/python -m pip install -q "$(TORCH_SPEC)" -e ".[dev]"
+	@touch $@
+
+demo: $(STAMP)
+	$(BIN)/deepmvs demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q tests
+
+lint: $(STAMP)
+	$(BIN)/ruff check src tests benchmarks
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,46 @@
+"""Logging and progress, always on stderr (stdout carries data only)."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+console = Console(stderr=True, highlight=False)
+_verbosity = 1  # 0 quiet, 1 normal, 2 verbose
+
+
+def set_verbosity(level: int) -> None:
+    global _verbosity
+    _verbosity = level
+
+
+def info(msg: str) -> None:
+    if _verbosity >= 1:
+        console.print(msg)
+
+
+def debug(msg: str) -> None:
+    if _verbosity >= 2:
+        console.print(f"[dim]{msg}[/dim]")
+
+
+def warn(msg: str) -> None:
+    console.print(f"[yellow]warning:[/yellow] {msg}")
+
+
+@contextlib.contextmanager
+def progress() -> Iterator[Progress]:
+    """A rich progress display on stderr (disabled when quiet)."""
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        disable=_verbosity < 1,
+        transient=False,
+    ) as p:
+        yield p

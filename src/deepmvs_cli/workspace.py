@@ -1,0 +1,214 @@
+"""The workspace: the one module that knows where every file lives, and how files are written.
+
+Layout (COLMAP-compatible, so COLMAP, pycolmap and OpenMVS tools can read it)::
+
+    WS/database.db                    pycolmap feature database
+    WS/sparse/                        undistorted PINHOLE model (cameras/images/points3D .bin)
+    WS/images/                        undistorted images, same names as in the model
+    WS/views.json                     neighbours + disparity range per image (select)
+    WS/sweep/<image name>.npz         optional stored plane-sweep volumes (sweep)
+    WS/probs/<image name>.npz         per-plane log-probabilities (infer)
+    WS/depth/<image name>.npz + .png  final disparity maps and a colour preview (refine / depth)
+    WS/fused.ply                      default fusion output
+    WS/logs/<step>.json               resolved options, versions, timings of each run
+
+Every file is written under a temporary name in the same folder and renamed into place
+(:func:`atomic_path`), so a killed run never leaves a half-written file that a later step would read.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import WorkspaceError
+
+DEFAULT_WORKSPACE = "deepmvs-ws"
+TMP_MARK = ".tmp-"
+
+
+@contextlib.contextmanager
+def atomic_path(path: Path, suffix: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds.
+
+    ``suffix`` keeps a file extension on the temporary name for writers that look at it
+    (open3d picks the format from the extension).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    suffix = path.suffix if suffix is None else suffix
+    fd, tmp = tempfile.mkstemp(prefix=TMP_MARK + path.name + ".", suffix=suffix, dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    finally:
+        if tmp_path.exists():
+            tmp_path.unlink()
+
+
+def write_json(path: Path, obj: Any) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
+
+
+def write_npz(path: Path, compress: bool = True, **arrays: np.ndarray) -> None:
+    """Write an .npz atomically (``np.savez`` would append '.npz' to a name without it)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        (np.savez_compressed if compress else np.savez)(f, **arrays)
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def versions() -> dict[str, str]:
+    """Versions of the libraries a result depends on (for the step logs)."""
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for mod in ("deepmvs_cli", "numpy", "torch", "pycolmap", "open3d", "cv2"):
+        m = sys.modules.get(mod)
+        if m is not None:
+            out[mod] = str(getattr(m, "__version__", "?"))
+    return out
+
+
+class Workspace:
+    """Paths of one workspace folder. Nothing else in the package joins workspace paths."""
+
+    def __init__(self, root: str | os.PathLike[str]) -> None:
+        self.root = Path(root)
+
+    def __repr__(self) -> str:
+        return f"Workspace({str(self.root)!r})"
+
+    # --- fixed paths -------------------------------------------------------------------------
+    @property
+    def database_path(self) -> Path:
+        return self.root / "database.db"
+
+    @property
+    def sparse_dir(self) -> Path:
+        return self.root / "sparse"
+
+    @property
+    def images_dir(self) -> Path:
+        return self.root / "images"
+
+    @property
+    def views_path(self) -> Path:
+        return self.root / "views.json"
+
+    @property
+    def sweep_dir(self) -> Path:
+        return self.root / "sweep"
+
+    @property
+    def probs_dir(self) -> Path:
+        return self.root / "probs"
+
+    @property
+    def depth_dir(self) -> Path:
+        return self.root / "depth"
+
+    @property
+    def fused_path(self) -> Path:
+        return self.root / "fused.ply"
+
+    @property
+    def logs_dir(self) -> Path:
+        return self.root / "logs"
+
+    @property
+    def scratch_dir(self) -> Path:
+        """Intermediate SfM outputs (raw model before undistortion)."""
+        return self.root / "scratch"
+
+    # --- per-image paths (the full image name, so extensions and subfolders never collide) ---
+    def image_path(self, name: str) -> Path:
+        return self.images_dir / name
+
+    def sweep_path(self, name: str) -> Path:
+        return self.sweep_dir / f"{name}.npz"
+
+    def probs_path(self, name: str) -> Path:
+        return self.probs_dir / f"{name}.npz"
+
+    def depth_path(self, name: str) -> Path:
+        return self.depth_dir / f"{name}.npz"
+
+    def depth_preview_path(self, name: str) -> Path:
+        return self.depth_dir / f"{name}.png"
+
+    def log_path(self, step: str) -> Path:
+        return self.logs_dir / f"{step}.json"
+
+    def colmap_log_path(self, step: str) -> Path:
+        return self.logs_dir / f"{step}.colmap.log"
+
+    def depth_names(self) -> list[str]:
+        """Image names that have a finished depth map, sorted."""
+        if not self.depth_dir.is_dir():
+            return []
+        out = []
+        for p in self.depth_dir.rglob("*.npz"):
+            if p.name.startswith(TMP_MARK):
+                continue
+            out.append(p.relative_to(self.depth_dir).as_posix()[: -len(".npz")])
+        return sorted(out)
+
+    # --- checks ------------------------------------------------------------------------------
+    def require_exists(self) -> None:
+        if not self.root.is_dir():
+            raise WorkspaceError(
+                f"workspace {self.root} does not exist: run `deepmvs sfm IMAGES -w {self.root}` first "
+                "(or pass -w to point at an existing workspace)"
+            )
+
+    def has_model(self) -> bool:
+        return (self.sparse_dir / "images.bin").is_file() or (self.sparse_dir / "images.txt").is_file()
+
+    def require_model(self) -> None:
+        self.require_exists()
+        if not self.has_model():
+            raise WorkspaceError(
+                f"no sparse model in {self.sparse_dir}: run `deepmvs sfm IMAGES -w {self.root}` first"
+            )
+
+    def require_views(self) -> None:
+        self.require_model()
+        if not self.views_path.is_file():
+            raise WorkspaceError(f"{self.views_path} is missing: run `deepmvs select -w {self.root}` first")
+
+    # --- logs --------------------------------------------------------------------------------
+    def write_log(self, step: str, options: dict[str, Any], timings: dict[str, float], **extra: Any) -> Path:
+        """Record the resolved options, library versions and timings of a step run."""
+        path = self.log_path(step)
+        write_json(
+            path,
+            {
+                "step": step,
+                "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                "options": options,
+                "timings_s": timings,
+                "versions": versions(),
+                **extra,
+            },
+        )
+        return path
