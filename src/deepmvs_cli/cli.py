@@ -1,0 +1,511 @@
+"""The ``deepmvs`` command line: a thin click layer over the stage functions.
+
+Data (paths, JSON) goes to stdout; logs and progress go to stderr. Exit codes: 0 ok, 1 a step
+failed, 2 usage or bad input. Library errors (:mod:`deepmvs_cli.errors`) become one red line here.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import click
+from rich.markup import escape
+
+from . import __version__, console
+from .errors import DeepMVSError
+from .workspace import DEFAULT_WORKSPACE, Workspace
+
+
+class DeepMVSGroup(click.Group):
+    """Maps :class:`DeepMVSError` to a one-line message and its exit code."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except DeepMVSError as exc:
+            console.console.print(f"[bold red]error:[/bold red] {escape(str(exc))}")
+            ctx.exit(exc.exit_code)
+        except KeyboardInterrupt:
+            console.console.print(
+                "[bold red]interrupted[/bold red] (finished files are complete; rerun to resume)"
+            )
+            ctx.exit(130)
+
+
+def workspace_option(f: Callable) -> Callable:
+    return click.option(
+        "-w",
+        "--workspace",
+        type=click.Path(file_okay=False, path_type=Path),
+        default=DEFAULT_WORKSPACE,
+        show_default=True,
+        envvar="DEEPMVS_WORKSPACE",
+        show_envvar=True,
+        help="Workspace folder (COLMAP-compatible layout).",
+    )(f)
+
+
+def overwrite_option(f: Callable) -> Callable:
+    return click.option("--overwrite", is_flag=True, help="Redo outputs that already exist.")(f)
+
+
+def json_option(f: Callable) -> Callable:
+    return click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")(f)
+
+
+def sfm_options(f: Callable) -> Callable:
+    for opt in reversed(
+        [
+            click.option(
+                "--matcher",
+                type=click.Choice(["exhaustive", "sequential"]),
+                default="exhaustive",
+                show_default=True,
+            ),
+            click.option(
+                "--camera-model",
+                default="SIMPLE_RADIAL",
+                show_default=True,
+                help="COLMAP camera model for SfM.",
+            ),
+            click.option("--single-camera", is_flag=True, help="All images share one camera."),
+            click.option("--max-image-size", type=click.IntRange(min=100), default=2000, show_default=True),
+            click.option(
+                "--known-poses",
+                type=click.Path(exists=True, file_okay=False, path_type=Path),
+                default=None,
+                help="COLMAP model folder with trusted poses: triangulate instead of mapping.",
+            ),
+        ]
+    ):
+        f = opt(f)
+    return f
+
+
+def select_options(f: Callable) -> Callable:
+    for opt in reversed(
+        [
+            click.option("--max-neighbors", type=click.IntRange(min=1), default=16, show_default=True),
+            click.option(
+                "--quantile", type=click.FloatRange(0, 1, min_open=True), default=0.99, show_default=True
+            ),
+            click.option(
+                "--stretch", type=click.FloatRange(min=0, min_open=True), default=1.333333, show_default=True
+            ),
+        ]
+    ):
+        f = opt(f)
+    return f
+
+
+def ref_options(f: Callable) -> Callable:
+    f = click.option("--all", "all_views", is_flag=True, help="Every registered image.")(f)
+    return click.option(
+        "--ref",
+        "refs",
+        multiple=True,
+        help="Reference image id or name; repeatable; '-' reads ids/names from stdin.",
+    )(f)
+
+
+def dense_options(f: Callable) -> Callable:
+    for opt in reversed(
+        [
+            click.option("--method", default="classical", show_default=True, help="Matcher: classical."),
+            click.option("--num-disparities", type=click.IntRange(min=2), default=100, show_default=True),
+            click.option(
+                "--image-height",
+                type=click.IntRange(min=0),
+                default=540,
+                show_default=True,
+                help="Resize so the height is this (0 keeps the size); intrinsics scaled.",
+            ),
+            click.option(
+                "--max-disparity",
+                type=float,
+                default=None,
+                help="Override the estimated maximum disparity (1/depth).",
+            ),
+            click.option(
+                "--neighbors",
+                "num_neighbors",
+                type=click.IntRange(1, 16),
+                default=4,
+                show_default=True,
+                help="Neighbours used per reference (best ranked first).",
+            ),
+            click.option(
+                "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
+            ),
+        ]
+    ):
+        f = opt(f)
+    return f
+
+
+def refine_options(f: Callable) -> Callable:
+    f = click.option("--no-crf", is_flag=True, help="Skip DenseCRF: take the argmax of the posterior.")(f)
+    return click.option("--no-subplane", is_flag=True, help="Keep plane-quantised disparities only.")(f)
+
+
+def fuse_options(f: Callable) -> Callable:
+    for opt in reversed(
+        [
+            click.option(
+                "--min-views",
+                type=click.IntRange(min=0),
+                default=2,
+                show_default=True,
+                help="Other views that must agree with a point.",
+            ),
+            click.option("--max-reproj-error", type=click.FloatRange(min=0), default=2.0, show_default=True),
+            click.option(
+                "--max-depth-error",
+                type=click.FloatRange(min=0),
+                default=0.01,
+                show_default=True,
+                help="Relative depth error.",
+            ),
+            click.option("--min-confidence", type=click.FloatRange(0, 1), default=0.0, show_default=True),
+            click.option("--voxel-size", type=click.FloatRange(min=0, min_open=True), default=None),
+        ]
+    ):
+        f = opt(f)
+    return f
+
+
+def _read_refs(refs: tuple[str, ...]) -> list[str]:
+    out: list[str] = []
+    for r in refs:
+        if r == "-":
+            out.extend(tok for line in sys.stdin for tok in line.split())
+        else:
+            out.append(r)
+    return out
+
+
+def _depth_options(kw: dict[str, Any], overwrite: bool):  # noqa: ANN202
+    from .depth import DepthOptions
+
+    return DepthOptions(
+        method=kw["method"],
+        num_disparities=kw["num_disparities"],
+        image_height=kw["image_height"] or None,
+        max_disparity=kw["max_disparity"],
+        num_neighbors=kw["num_neighbors"],
+        use_crf=not kw.get("no_crf", False),
+        subplane=not kw.get("no_subplane", False),
+        device=kw["device"],
+        overwrite=overwrite,
+    )
+
+
+def _fuse_options(kw: dict[str, Any]):  # noqa: ANN202
+    from .fuse import FuseOptions
+
+    return FuseOptions(
+        min_views=kw["min_views"],
+        max_reproj_error=kw["max_reproj_error"],
+        max_depth_error=kw["max_depth_error"],
+        min_confidence=kw["min_confidence"],
+        voxel_size=kw["voxel_size"],
+    )
+
+
+def _sfm_options(kw: dict[str, Any], overwrite: bool):  # noqa: ANN202
+    from .sfm import SfmOptions
+
+    return SfmOptions(
+        matcher=kw["matcher"],
+        camera_model=kw["camera_model"],
+        single_camera=kw["single_camera"],
+        max_image_size=kw["max_image_size"],
+        known_poses=kw["known_poses"],
+        overwrite=overwrite,
+    )
+
+
+def _select_options(kw: dict[str, Any]):  # noqa: ANN202
+    from .select_views import SelectOptions
+
+    return SelectOptions(max_neighbors=kw["max_neighbors"], quantile=kw["quantile"], stretch=kw["stretch"])
+
+
+def _emit(as_json: bool, payload: dict[str, Any], lines: list[str]) -> None:
+    if as_json:
+        click.echo(json.dumps(payload, indent=2, default=str))
+    else:
+        for line in lines:
+            click.echo(line)
+
+
+@click.group(
+    cls=DeepMVSGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100}
+)
+@click.version_option(__version__, prog_name="deepmvs")
+@click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr.")
+@click.option("-v", "--verbose", is_flag=True, help="More detail on stderr.")
+def cli(quiet: bool, verbose: bool) -> None:
+    """DeepMVS multi-view stereo: photos -> SfM -> disparity maps -> fused point cloud.
+
+    \b
+    Typical use:
+      deepmvs sfm photos/ -w ws
+      deepmvs select -w ws
+      deepmvs depth --all -w ws          (or --ref 12, --ref IMG_0012.jpg)
+      deepmvs fuse -w ws -o cloud.ply
+    or all at once:  deepmvs run photos/ -w ws -o cloud.ply
+    """
+    console.set_verbosity(0 if quiet else 2 if verbose else 1)
+
+
+@cli.command()
+@click.argument("images", type=click.Path(path_type=Path))
+@workspace_option
+@sfm_options
+@overwrite_option
+@json_option
+def sfm(images: Path, workspace: Path, overwrite: bool, as_json: bool, **kw: Any) -> None:
+    """Structure from motion with pycolmap: features, matching, mapping, undistortion.
+
+    \b
+    Examples:
+      deepmvs sfm photos/ -w ws
+      deepmvs sfm frames/ -w ws --matcher sequential --single-camera
+      deepmvs sfm photos/ -w ws --known-poses poses_model/
+    """
+    from .sfm import run_sfm
+
+    ws = Workspace(workspace)
+    res = run_sfm(images, ws, _sfm_options(kw, overwrite))
+    _emit(as_json, {"workspace": str(ws.root), **vars(res)}, [str(ws.sparse_dir)])
+
+
+@cli.command("select")
+@workspace_option
+@select_options
+@json_option
+def select_cmd(workspace: Path, as_json: bool, **kw: Any) -> None:
+    """Rank neighbours by shared sparse points and estimate each view's disparity range -> views.json.
+
+    \b
+    Example:
+      deepmvs select -w ws --max-neighbors 8
+    """
+    from .select_views import run_select
+
+    ws = Workspace(workspace)
+    doc = run_select(ws, _select_options(kw))
+    n_fb = sum(v["neighbor_rule"] != "shared_points" for v in doc["views"])
+    n_nr = sum(v["max_disparity"] is None for v in doc["views"])
+    console.info(
+        f"select: {len(doc['views'])} views; pose-rule fallback for {n_fb}; no disparity range for {n_nr}"
+    )
+    _emit(as_json, doc, [str(ws.views_path)])
+
+
+def _dense_command(step: str, runner_name: str, doc: str, with_refine: bool) -> None:
+    def command(
+        workspace: Path, refs: tuple[str, ...], all_views: bool, overwrite: bool, as_json: bool, **kw: Any
+    ) -> None:
+        from . import depth as depth_mod
+
+        ws = Workspace(workspace)
+        rep = getattr(depth_mod, runner_name)(ws, _read_refs(refs), all_views, _depth_options(kw, overwrite))
+        path_of = {"sweep": ws.sweep_path, "infer": ws.probs_path}.get(step, ws.depth_path)
+        names = rep.done + rep.skipped
+        _emit(
+            as_json,
+            {
+                "done": rep.done,
+                "skipped": rep.skipped,
+                "timings_s": rep.timings,
+                "outputs": [str(path_of(n)) for n in names],
+            },
+            [str(path_of(n)) for n in names],
+        )
+
+    command.__doc__ = doc
+    f: Callable = command
+    f = json_option(f)
+    f = overwrite_option(f)
+    if with_refine:
+        f = refine_options(f)
+    f = dense_options(f)
+    f = ref_options(f)
+    f = workspace_option(f)
+    cli.command(step)(f)
+
+
+_dense_command(
+    "sweep",
+    "run_sweep",
+    """Compute and store plane-sweep volumes (uint8) in WS/sweep.
+
+    \b
+    Example:
+      deepmvs sweep --ref 3 -w ws
+    """,
+    False,
+)
+_dense_command(
+    "infer",
+    "run_infer",
+    """Run the matcher: per-plane log-probabilities in WS/probs.
+
+    \b
+    Example:
+      deepmvs infer --ref 3 -w ws --method classical
+    """,
+    False,
+)
+_dense_command(
+    "refine",
+    "run_refine",
+    """DenseCRF refinement of WS/probs into WS/depth (--no-crf: argmax).
+
+    \b
+    Example:
+      deepmvs refine --ref 3 -w ws
+    """,
+    True,
+)
+_dense_command(
+    "depth",
+    "run_depth",
+    """Sweep, infer and refine in one process (no stored intermediates).
+
+    \b
+    Examples:
+      deepmvs depth --ref 12 -w ws
+      deepmvs depth --all -w ws --neighbors 8
+      deepmvs depth --ref IMG_0012.jpg --max-disparity 0.5 -w ws
+    """,
+    True,
+)
+
+
+@cli.command()
+@workspace_option
+@click.option(
+    "-o",
+    "--output",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Output PLY (default WS/fused.ply).",
+)
+@fuse_options
+@json_option
+def fuse(workspace: Path, output: Path | None, as_json: bool, **kw: Any) -> None:
+    """Fuse the depth maps into one point cloud (binary PLY with colours and normals).
+
+    \b
+    Example:
+      deepmvs fuse -w ws -o cloud.ply --min-views 2
+    """
+    from .fuse import run_fuse
+
+    rep = run_fuse(Workspace(workspace), output, _fuse_options(kw))
+    console.info(f"fuse: {rep.num_points} points from {rep.num_views} depth maps")
+    _emit(as_json, vars(rep), [rep.output])
+
+
+@cli.command()
+@click.argument("images", type=click.Path(path_type=Path))
+@workspace_option
+@click.option(
+    "-o",
+    "--output",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Output PLY (default WS/fused.ply).",
+)
+@sfm_options
+@select_options
+@dense_options
+@refine_options
+@fuse_options
+@overwrite_option
+@json_option
+def run(
+    images: Path, workspace: Path, output: Path | None, overwrite: bool, as_json: bool, **kw: Any
+) -> None:
+    """All steps in order (sfm, select, depth --all, fuse), resuming whatever is already done.
+
+    \b
+    Example:
+      deepmvs run photos/ -w ws -o cloud.ply
+    """
+    from .pipeline import run_pipeline
+
+    res = run_pipeline(
+        images,
+        Workspace(workspace),
+        output,
+        _sfm_options(kw, overwrite),
+        _select_options(kw),
+        _depth_options(kw, overwrite),
+        _fuse_options(kw),
+        overwrite,
+    )
+    _emit(as_json, res, [res["cloud"]])
+
+
+@cli.command()
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--views", "num_views", type=click.IntRange(min=2), default=8, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--width", type=click.IntRange(min=16), default=640, show_default=True)
+@click.option("--height", type=click.IntRange(min=16), default=480, show_default=True)
+@click.option("--kind", type=click.Choice(["outdoor", "room"]), default="outdoor", show_default=True)
+def synth(out: Path, num_views: int, seed: int, width: int, height: int, kind: str) -> None:
+    """Render a synthetic scene: images, exact depth, true poses (COLMAP model), GT mesh.
+
+    \b
+    Example:
+      deepmvs synth scene/ --views 8 --seed 3 && deepmvs sfm scene/images -w ws
+    """
+    from .synth import make_scene, write_scene
+
+    t0 = time.perf_counter()
+    scene = make_scene(seed=seed, num_views=num_views, width=width, height=height, kind=kind)
+    write_scene(scene, out)
+    console.info(f"synth: {num_views} views in {time.perf_counter() - t0:.1f} s")
+    click.echo(str(out))
+
+
+@cli.command()
+@click.option(
+    "-o",
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("deepmvs-demo"),
+    show_default=True,
+    help="Folder for the demo scene and workspace.",
+)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@overwrite_option
+def demo(out: Path, device: str, overwrite: bool) -> None:
+    """Run the whole pipeline on a generated synthetic scene and report where the results are."""
+    from .pipeline import run_demo
+
+    res = run_demo(out, device=device, overwrite=overwrite)
+    console.info(
+        f"\n[bold green]demo finished[/bold green] in {res['seconds']:.0f} s\n"
+        f"  point cloud:     {res['cloud']}\n  depth previews:  {res['depth_dir']}/*.png\n"
+        f"  logs:            {res['logs_dir']}\n  accuracy vs GT:  {res['evaluation']}"
+    )
+    click.echo(res["cloud"])
+
+
+def main() -> None:
+    cli(prog_name="deepmvs")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,75 @@
+"""Readers for posed image sets with ground truth, and a posed-workspace writer.
+
+Convention: poses returned here are ``cam_from_world`` (3 x 4); K uses the array-index pixel
+convention; depth is z-depth in model units with 0 = invalid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .camera import Camera
+from .errors import InputError
+from .sparse import write_model
+from .workspace import Workspace, atomic_dir
+
+
+@dataclass
+class PosedSample:
+    """Images with cameras and (optional) GT depth per view. View 0 is the reference."""
+
+    names: list[str]
+    images: list[np.ndarray]  # (H, W, 3) uint8 RGB
+    cameras: list[Camera]
+    depths: list[np.ndarray | None]
+
+
+def load_demon_sample(folder: Path) -> PosedSample:
+    """A DPSNet/DeMoN-format two-view sample: ``0000.jpg``, ``0001.jpg``, ``000{0,1}.npy`` depth,
+    ``cam.txt`` (3 x 3 K, shared) and ``poses.txt`` (one row-major 3 x 4 ``cam_from_world`` a line).
+
+    The K in ``cam.txt`` has cx = W / 2, which is the COLMAP-style convention (pixel centres at
+    +0.5); it is converted once here to the array-index convention.
+    """
+    folder = Path(folder)
+    try:
+        K = np.loadtxt(folder / "cam.txt").reshape(3, 3)
+        poses = np.loadtxt(folder / "poses.txt").reshape(-1, 3, 4)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{folder} is not a DeMoN/DPSNet sample (cam.txt, poses.txt): {exc}") from exc
+    images = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".png"))
+    if len(images) != len(poses):
+        raise InputError(f"{folder}: {len(images)} images but {len(poses)} poses in poses.txt")
+    names, rgbs, cams, depths = [], [], [], []
+    Kidx = K.copy()
+    Kidx[0, 2] -= 0.5
+    Kidx[1, 2] -= 0.5
+    for p, pose in zip(images, poses, strict=True):
+        bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(f"cannot read {p}")
+        d = folder / f"{p.stem}.npy"
+        names.append(p.name)
+        rgbs.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        cams.append(Camera(Kidx, pose, bgr.shape[1], bgr.shape[0]))
+        depths.append(np.load(d).astype(np.float32) if d.exists() else None)
+    return PosedSample(names, rgbs, cams, depths)
+
+
+def write_posed_workspace(ws: Workspace, sample: PosedSample, overwrite: bool = False) -> None:
+    """Write a sample's images and true poses as the workspace's ``images/`` and ``sparse/``
+    (a PINHOLE model without points; selection then uses the pose rule). Each folder is built
+    beside its destination and renamed into place."""
+    if ws.has_model() and not overwrite:
+        return
+    with atomic_dir(ws.images_dir) as tmp_images:
+        for name, img in zip(sample.names, sample.images, strict=True):
+            out = tmp_images / name
+            out.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    with atomic_dir(ws.sparse_dir) as tmp_sparse:
+        write_model(tmp_sparse, sample.names, sample.cameras)

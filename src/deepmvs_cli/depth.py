@@ -1,0 +1,359 @@
+"""The dense stages: ``sweep`` -> ``infer`` -> ``refine``, and ``depth`` (all three in one process).
+
+Each stage is a typed function over a :class:`Workspace`. ``depth`` never stores the large
+intermediates; ``sweep`` and ``infer`` store theirs (``WS/sweep``, ``WS/probs``) for inspection or for
+running the stages separately.
+
+Output ``WS/depth/<image name>.npz`` (see docs/formats.md): ``disparity`` (H x W float32 inverse depth,
+model units, 0 = infinity), ``disparity_label`` (plane-only), ``confidence`` (H x W float32 in [0, 1]),
+``K`` (3 x 3 at the output resolution, array-index pixel convention), ``cam_from_world`` (3 x 4), and
+metadata; plus a colour-mapped ``.png`` preview beside it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from . import console
+from .camera import Camera
+from .crf import CRFOptions, refine
+from .errors import DeepMVSError, InputError, PipelineError, WorkspaceError
+from .matching import get_matcher
+from .sparse import SparseModel, read_model
+from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, normalize_image
+from .workspace import Workspace, atomic_path, write_npz
+
+SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
+
+
+@dataclass(frozen=True)
+class DepthOptions:
+    method: str = "classical"
+    num_disparities: int = 100
+    image_height: int | None = 540
+    max_disparity: float | None = None
+    num_neighbors: int = 4
+    use_crf: bool = True
+    subplane: bool = True
+    device: str = "auto"
+    overwrite: bool = False
+    crf: CRFOptions = field(default_factory=CRFOptions)
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> CUDA when available, else CPU. ``cuda`` without a GPU is an input error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise InputError(
+            "--device cuda was requested but torch sees no CUDA device; use --device cpu or auto"
+        )
+    if name not in ("cpu", "cuda"):
+        raise InputError(f"unknown device {name!r}; choose auto, cpu or cuda")
+    return torch.device(name)
+
+
+def load_views(ws: Workspace) -> dict[str, Any]:
+    ws.require_views()
+    try:
+        return json.loads(ws.views_path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise WorkspaceError(
+            f"{ws.views_path} is unreadable ({exc}); rerun `deepmvs select -w {ws.root}`"
+        ) from exc
+
+
+def resolve_refs(views: dict[str, Any], refs: list[str], all_views: bool) -> list[dict[str, Any]]:
+    """Map ``--ref`` tokens (image ids or names) to ``views.json`` entries, in the given order."""
+    entries = views["views"]
+    if all_views:
+        return list(entries)
+    if not refs:
+        raise InputError("name at least one reference with --ref ID|NAME, or pass --all")
+    by_id = {str(e["id"]): e for e in entries}
+    by_name = {e["name"]: e for e in entries}
+    out = []
+    for tok in refs:
+        e = by_name.get(tok) or by_id.get(tok.strip())
+        if e is None:
+            sample = ", ".join(f"{x['id']} ({x['name']})" for x in entries[:3])
+            raise InputError(f"--ref {tok!r} is neither a registered image id nor a name (e.g. {sample})")
+        if e not in out:
+            out.append(e)
+    return out
+
+
+def read_rgb(path) -> np.ndarray:  # noqa: ANN001 - Path
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise WorkspaceError(f"cannot read {path}; rerun `deepmvs sfm` to regenerate the workspace images")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _image_for(ws: Workspace, name: str, camera: Camera) -> np.ndarray:
+    img = read_rgb(ws.image_path(name))
+    if img.shape[:2] != (camera.height, camera.width):
+        img = cv2.resize(img, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
+    return img
+
+
+def _max_disparity(entry: dict[str, Any], options: DepthOptions) -> float:
+    if options.max_disparity is not None:
+        if options.max_disparity <= 0:
+            raise InputError("--max-disparity must be positive")
+        return float(options.max_disparity)
+    if entry.get("max_disparity") is None:
+        raise InputError(
+            f"image {entry['name']} (id {entry['id']}) sees too few sparse points to estimate its disparity "
+            "range; pass --max-disparity (inverse depth in model units)"
+        )
+    return float(entry["max_disparity"])
+
+
+def prepare_sweep(
+    ws: Workspace, model: SparseModel, entry: dict[str, Any], options: DepthOptions
+) -> PlaneSweep:
+    """Load the reference and its first ``num_neighbors`` neighbours and set up the plane sweep."""
+    nbrs = entry["neighbors"][: options.num_neighbors]
+    if not nbrs:
+        raise InputError(
+            f"image {entry['name']} (id {entry['id']}) has no neighbours in views.json; "
+            "it shares no view with another image"
+        )
+    ref = model.view(entry["id"])
+    nviews = [model.view(n["id"]) for n in nbrs]
+    return build_sweep(
+        _image_for(ws, ref.name, ref.camera),
+        ref.camera,
+        [_image_for(ws, v.name, v.camera) for v in nviews],
+        [v.camera for v in nviews],
+        _max_disparity(entry, options),
+        options.num_disparities,
+        options.image_height,
+        resolve_device(options.device),
+    )
+
+
+def disparity_preview(disparity: np.ndarray, max_disparity: float) -> np.ndarray:
+    """(H, W, 3) BGR turbo colour map of a disparity map (near = red, far/infinity = blue)."""
+    x = np.clip(disparity / max(max_disparity, 1e-12), 0, 1)
+    return cv2.applyColorMap((x * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+
+
+def write_depth(ws: Workspace, entry: dict[str, Any], camera: Camera, result, meta: dict[str, Any]) -> None:  # noqa: ANN001
+    """Write ``depth/<name>.npz`` and its ``.png`` preview (each atomically)."""
+    name = entry["name"]
+    write_npz(
+        ws.depth_path(name),
+        disparity=result.disparity,
+        disparity_label=result.disparity_label,
+        confidence=result.confidence,
+        K=camera.K.astype(np.float64),
+        cam_from_world=camera.cam_from_world.astype(np.float64),
+        image_id=np.int64(entry["id"]),
+        image_name=np.str_(name),
+        meta=np.str_(json.dumps(meta)),
+    )
+    with atomic_path(ws.depth_preview_path(name), suffix=".png") as tmp:
+        cv2.imwrite(str(tmp), disparity_preview(result.disparity, meta["max_disparity"]))
+
+
+@dataclass
+class StageReport:
+    done: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    failed: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def add_time(self, key: str, seconds: float) -> None:
+        self.timings[key] = self.timings.get(key, 0.0) + seconds
+
+
+def _run_per_ref(
+    ws: Workspace, step: str, refs: list[str], all_views: bool, options: DepthOptions, out_path, work
+) -> StageReport:  # noqa: ANN001
+    """Shared loop: resolve refs, skip finished outputs, run ``work`` per reference, log the step."""
+    views = load_views(ws)
+    entries = resolve_refs(views, refs, all_views)
+    model = read_model(ws.sparse_dir)
+    rep = StageReport()
+    errors: list[DeepMVSError] = []
+    with console.progress() as prog:
+        task = prog.add_task(step, total=len(entries))
+        for entry in entries:
+            if out_path(entry["name"]).exists() and not options.overwrite:
+                rep.skipped.append(entry["name"])
+                prog.advance(task)
+                continue
+            try:
+                work(model, entry, rep)
+                rep.done.append(entry["name"])
+            except DeepMVSError as exc:
+                if len(entries) == 1:
+                    raise
+                console.warn(str(exc))
+                rep.failed.append(entry["name"])
+                errors.append(exc)
+            prog.advance(task)
+    if rep.skipped:
+        console.info(f"{step}: skipped {len(rep.skipped)} finished view(s) (use --overwrite to redo)")
+    ws.write_log(
+        step,
+        _options_dict(options),
+        rep.timings,
+        refs=[e["name"] for e in entries],
+        done=rep.done,
+        skipped=rep.skipped,
+        failed=rep.failed,
+    )
+    if errors:
+        kind = InputError if all(isinstance(e, InputError) for e in errors) else PipelineError
+        raise kind(f"{step} failed for {len(errors)} of {len(entries)} view(s); first: {errors[0]}")
+    return rep
+
+
+def _options_dict(options: DepthOptions) -> dict[str, Any]:
+    return asdict(options)
+
+
+def _meta(entry: dict[str, Any], sweep: PlaneSweep, options: DepthOptions, method: str) -> dict[str, Any]:
+    return {
+        "image_id": entry["id"],
+        "image_name": entry["name"],
+        "method": method,
+        "max_disparity": sweep.max_disparity,
+        "num_disparities": sweep.num_planes,
+        "neighbors": [n["name"] for n in entry["neighbors"][: options.num_neighbors]],
+        "crf": options.use_crf,
+        "subplane": options.subplane,
+    }
+
+
+def run_depth(
+    ws: Workspace, refs: list[str], all_views: bool = False, options: DepthOptions = DepthOptions()
+) -> StageReport:
+    """Sweep, infer and refine each reference in one process (no stored intermediates)."""
+    matcher = get_matcher(options.method)
+
+    def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:
+        t0 = time.perf_counter()
+        sweep = prepare_sweep(ws, model, entry, options)
+        t1 = time.perf_counter()
+        lp = matcher(sweep)
+        t2 = time.perf_counter()
+        res = refine(lp, sweep.ref_rgb, sweep.max_disparity, options.use_crf, options.subplane, options.crf)
+        t3 = time.perf_counter()
+        write_depth(ws, entry, sweep.ref_camera, res, _meta(entry, sweep, options, matcher.name))
+        rep.add_time("sweep_setup", t1 - t0)
+        rep.add_time("infer", t2 - t1)
+        rep.add_time("refine", t3 - t2)
+
+    return _run_per_ref(ws, "depth", refs, all_views, options, ws.depth_path, work)
+
+
+def run_sweep(
+    ws: Workspace, refs: list[str], all_views: bool = False, options: DepthOptions = DepthOptions()
+) -> StageReport:
+    """Compute and store the plane-sweep volumes (uint8, compressed) in ``WS/sweep``."""
+
+    def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:
+        t0 = time.perf_counter()
+        sweep = prepare_sweep(ws, model, entry, options)
+        vols = np.stack([encode_volume(*sweep.warp(n)) for n in range(sweep.num_neighbors)])
+        if vols.nbytes > SWEEP_SIZE_WARNING_BYTES:
+            console.warn(
+                f"sweep volume of {entry['name']} is {vols.nbytes / 2**20:.0f} MiB before compression; "
+                "`deepmvs depth` runs all stages without storing it"
+            )
+        write_npz(
+            ws.sweep_path(entry["name"]),
+            volumes=vols,
+            reference=sweep.ref_rgb,
+            disparities=sweep.disparities,
+            K=sweep.ref_camera.K,
+            cam_from_world=sweep.ref_camera.cam_from_world,
+            neighbors=np.array([n["name"] for n in entry["neighbors"][: options.num_neighbors]]),
+        )
+        rep.add_time("sweep", time.perf_counter() - t0)
+
+    return _run_per_ref(ws, "sweep", refs, all_views, options, ws.sweep_path, work)
+
+
+def load_stored_sweep(ws: Workspace, name: str, device: torch.device) -> PlaneSweep:
+    with np.load(ws.sweep_path(name)) as z:
+        vols, ref_rgb = z["volumes"], z["reference"]
+        disp, K, pose = z["disparities"], z["K"], z["cam_from_world"]
+    h, w = ref_rgb.shape[:2]
+    stored = [tuple(t.to(device) for t in decode_volume(v)) for v in vols]
+    return PlaneSweep(
+        ref_image=normalize_image(ref_rgb).to(device),
+        ref_rgb=ref_rgb,
+        ref_camera=Camera(K, pose, w, h),
+        nbr_images=[],
+        nbr_cameras=[],
+        disparities=disp,
+        homographies=[],
+        stored=stored,  # type: ignore[arg-type]
+    )
+
+
+def run_infer(
+    ws: Workspace, refs: list[str], all_views: bool = False, options: DepthOptions = DepthOptions()
+) -> StageReport:
+    """Run the matcher on each reference and store log-probabilities (float16) in ``WS/probs``.
+
+    Uses the stored sweep volume when ``deepmvs sweep`` wrote one, else sweeps on the fly.
+    """
+    matcher = get_matcher(options.method)
+    device = resolve_device(options.device)
+
+    def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:
+        t0 = time.perf_counter()
+        if ws.sweep_path(entry["name"]).exists():
+            sweep = load_stored_sweep(ws, entry["name"], device)
+        else:
+            sweep = prepare_sweep(ws, model, entry, options)
+        lp = matcher(sweep)
+        write_npz(
+            ws.probs_path(entry["name"]),
+            log_probs=lp.cpu().numpy().astype(np.float16),
+            reference=sweep.ref_rgb,
+            disparities=sweep.disparities,
+            K=sweep.ref_camera.K,
+            cam_from_world=sweep.ref_camera.cam_from_world,
+            meta=np.str_(json.dumps(_meta(entry, sweep, options, matcher.name))),
+        )
+        rep.add_time("infer", time.perf_counter() - t0)
+
+    return _run_per_ref(ws, "infer", refs, all_views, options, ws.probs_path, work)
+
+
+def run_refine(
+    ws: Workspace, refs: list[str], all_views: bool = False, options: DepthOptions = DepthOptions()
+) -> StageReport:
+    """DenseCRF (or argmax with ``use_crf=False``) on stored log-probabilities -> ``WS/depth``."""
+
+    def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:
+        path = ws.probs_path(entry["name"])
+        if not path.exists():
+            raise WorkspaceError(
+                f"{path} is missing: run `deepmvs infer --ref {entry['id']} -w {ws.root}` first"
+            )
+        t0 = time.perf_counter()
+        with np.load(path) as z:
+            lp = torch.from_numpy(z["log_probs"].astype(np.float32))
+            rgb, disp, K, pose = z["reference"], z["disparities"], z["K"], z["cam_from_world"]
+            meta = json.loads(str(z["meta"]))
+        res = refine(lp, rgb, float(disp[-1]), options.use_crf, options.subplane, options.crf)
+        meta.update(crf=options.use_crf, subplane=options.subplane)
+        write_depth(ws, entry, Camera(K, pose, rgb.shape[1], rgb.shape[0]), res, meta)
+        rep.add_time("refine", time.perf_counter() - t0)
+
+    return _run_per_ref(ws, "refine", refs, all_views, options, ws.depth_path, work)

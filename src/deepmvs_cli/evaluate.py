@@ -1,0 +1,86 @@
+"""Measuring results against ground truth: depth metrics, similarity alignment, cloud accuracy.
+
+Convention: depth maps are z-depth along the optical axis in model units, 0 = invalid/unknown.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .camera import Camera
+
+
+def depth_metrics(
+    pred: np.ndarray, gt: np.ndarray, min_depth: float = 1e-6, max_depth: float = np.inf
+) -> dict[str, float]:
+    """Standard depth metrics over pixels with GT in [min_depth, max_depth] (pred 0 or inf counts as
+    the far end of the range: a method must answer every pixel).
+
+    Returns abs_rel, abs_diff, sq_rel, rmse, rmse_log, a1, a2, a3 and the pixel count.
+    """
+    mask = (gt > min_depth) & (gt < max_depth) & np.isfinite(gt)
+    g = gt[mask].astype(np.float64)
+    p = pred[mask].astype(np.float64)
+    far = max_depth if np.isfinite(max_depth) else float(g.max()) if len(g) else 1.0
+    p = np.where((p > 0) & np.isfinite(p), p, far)
+    p = np.clip(p, min_depth, far)
+    if len(g) == 0:
+        return {"abs_rel": float("nan"), "n": 0}
+    ratio = np.maximum(p / g, g / p)
+    return {
+        "abs_rel": float(np.mean(np.abs(p - g) / g)),
+        "abs_diff": float(np.mean(np.abs(p - g))),
+        "sq_rel": float(np.mean((p - g) ** 2 / g)),
+        "rmse": float(np.sqrt(np.mean((p - g) ** 2))),
+        "rmse_log": float(np.sqrt(np.mean((np.log(p) - np.log(g)) ** 2))),
+        "a1": float(np.mean(ratio < 1.25)),
+        "a2": float(np.mean(ratio < 1.25**2)),
+        "a3": float(np.mean(ratio < 1.25**3)),
+        "n": int(mask.sum()),
+    }
+
+
+def sim3_from_centers(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) with dst ~ s R src + t, from corresponding camera centres (N >= 3).
+
+    Uses pycolmap's estimator (Umeyama) rather than a hand-written one.
+    """
+    import pycolmap
+
+    sim = pycolmap.estimate_sim3d(np.asarray(src, np.float64), np.asarray(dst, np.float64))
+    if sim is None:
+        raise ValueError("cannot align: degenerate camera centres")
+    M = np.asarray(sim.matrix())
+    s = float(np.cbrt(np.linalg.det(M[:, :3])))
+    return s, M[:, :3] / s, M[:, 3]
+
+
+def backproject_depth(depth: np.ndarray, camera: Camera, stride: int = 1) -> np.ndarray:
+    """World points (M, 3) of the pixels with depth > 0 (every ``stride``-th pixel)."""
+    d = depth[::stride, ::stride]
+    v, u = np.nonzero(d > 0)
+    z = d[v, u].astype(np.float64)
+    u, v = u * stride, v * stride
+    rays = np.stack([u, v, np.ones_like(u)], -1).astype(np.float64) @ np.linalg.inv(camera.K).T
+    return (rays * z[:, None] - camera.t) @ camera.R
+
+
+def cloud_accuracy_completeness(
+    points: np.ndarray, gt_points: np.ndarray, tolerance: float
+) -> dict[str, float]:
+    """Accuracy: share of ``points`` within ``tolerance`` of the GT points (and their median distance);
+    completeness: share of GT points within ``tolerance`` of ``points``."""
+    import open3d as o3d
+
+    a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(gt_points, np.float64)))
+    d_ab = np.asarray(a.compute_point_cloud_distance(b))
+    d_ba = np.asarray(b.compute_point_cloud_distance(a))
+    return {
+        "accuracy": float(np.mean(d_ab <= tolerance)) if len(d_ab) else 0.0,
+        "completeness": float(np.mean(d_ba <= tolerance)) if len(d_ba) else 0.0,
+        "median_error": float(np.median(d_ab)) if len(d_ab) else float("nan"),
+        "tolerance": float(tolerance),
+        "num_points": int(len(points)),
+        "num_gt_points": int(len(gt_points)),
+    }

@@ -1,0 +1,252 @@
+"""Fusion of per-view disparity maps into one point cloud (COLMAP-style multi-view consistency).
+
+For each view (in image-id order) every pixel with a finite depth (disparity > 0) and enough
+confidence is back-projected; each other view that the selection lists as a neighbour (all views when
+``views.json`` is absent) checks it: the point projects inside that view in front of it, the
+relative depth error against that view's map is <= ``max_depth_error``, and the point that view's
+map gives there reprojects into the first view within ``max_reproj_error`` pixels. Points with at
+least ``min_views`` agreeing other views are kept, averaged with the agreeing views' points, and
+the agreeing pixels are marked consumed so the same surface is not emitted again by a later view.
+
+Memory: all depth maps (N x H x W) plus the output points; nothing grows with N^2.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import console
+from .camera import Camera
+from .errors import InputError, PipelineError, WorkspaceError
+from .workspace import Workspace, atomic_path
+
+
+@dataclass(frozen=True)
+class FuseOptions:
+    min_views: int = 2
+    max_reproj_error: float = 2.0
+    max_depth_error: float = 0.01
+    min_confidence: float = 0.0
+    voxel_size: float | None = None
+    normals_knn: int = 30
+
+
+@dataclass
+class DepthMap:
+    """A stored depth result. ``camera`` is at the map's resolution (array-index pixel convention)."""
+
+    image_id: int
+    name: str
+    disparity: np.ndarray
+    confidence: np.ndarray
+    camera: Camera
+
+    @classmethod
+    def load(cls, path: Path) -> DepthMap:
+        try:
+            with np.load(path) as z:
+                disp = z["disparity"].astype(np.float32)
+                return cls(
+                    int(z["image_id"]),
+                    str(z["image_name"]),
+                    disp,
+                    z["confidence"].astype(np.float32),
+                    Camera(z["K"], z["cam_from_world"], disp.shape[1], disp.shape[0]),
+                )
+        except (OSError, KeyError, ValueError) as exc:
+            raise WorkspaceError(
+                f"{path} is not a deepmvs depth map ({exc}); rerun `deepmvs depth --overwrite`"
+            ) from exc
+
+
+@dataclass
+class FuseReport:
+    num_views: int = 0
+    candidates: int = 0
+    removed_no_depth: int = 0
+    removed_low_confidence: int = 0
+    removed_consumed: int = 0
+    removed_inconsistent: int = 0
+    num_points: int = 0
+    output: str = ""
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def why_empty(self) -> str:
+        return (
+            f"no point survived fusion of {self.num_views} depth map(s): of {self.candidates} pixels, "
+            f"{self.removed_no_depth} had no finite depth, {self.removed_low_confidence} were below "
+            f"--min-confidence, {self.removed_inconsistent} had fewer than --min-views agreeing views; "
+            "try a lower --min-views, a larger --max-depth-error / --max-reproj-error, or more views"
+        )
+
+
+def backproject(dm: DepthMap, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points (M, 3) and pixel coordinates (M, 2) of the masked pixels of ``dm``."""
+    v, u = np.nonzero(mask)
+    z = 1.0 / dm.disparity[v, u].astype(np.float64)
+    rays = np.stack([u, v, np.ones_like(u)], -1).astype(np.float64) @ np.linalg.inv(dm.camera.K).T
+    Xc = rays * z[:, None]
+    Xw = (Xc - dm.camera.t) @ dm.camera.R  # R^T (Xc - t) for row vectors
+    return Xw, np.stack([u, v], -1).astype(np.float64)
+
+
+def _check_view(
+    Xw: np.ndarray,
+    uv_i: np.ndarray,
+    cam_i: Camera,
+    other: DepthMap,
+    valid_other: np.ndarray,
+    opts: FuseOptions,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Which points ``other`` confirms. Returns (agree mask, other's points, their pixel rows, cols)."""
+    uv, z = other.camera.project(Xw)
+    h, w = other.disparity.shape
+    with np.errstate(invalid="ignore"):
+        uj = np.rint(uv[:, 0])
+        vj = np.rint(uv[:, 1])
+    ok = (z > 0) & (uj >= 0) & (uj < w) & (vj >= 0) & (vj < h)
+    idx = np.nonzero(ok)[0]
+    uj_i, vj_i = uj[idx].astype(np.int64), vj[idx].astype(np.int64)
+    good = valid_other[vj_i, uj_i]
+    idx, uj_i, vj_i = idx[good], uj_i[good], vj_i[good]
+    z_map = 1.0 / other.disparity[vj_i, uj_i].astype(np.float64)
+    depth_ok = np.abs(z[idx] - z_map) <= opts.max_depth_error * z_map
+    idx, uj_i, vj_i, z_map = idx[depth_ok], uj_i[depth_ok], vj_i[depth_ok], z_map[depth_ok]
+    rays = np.stack([uj_i, vj_i, np.ones_like(uj_i)], -1).astype(np.float64) @ np.linalg.inv(other.camera.K).T
+    Xo = (rays * z_map[:, None] - other.camera.t) @ other.camera.R
+    back, zb = cam_i.project(Xo)
+    err = np.linalg.norm(back - uv_i[idx], axis=1)
+    reproj_ok = (zb > 0) & (err <= opts.max_reproj_error)
+    agree = np.zeros(len(Xw), dtype=bool)
+    agree[idx[reproj_ok]] = True
+    pts = np.zeros_like(Xw)
+    pts[idx[reproj_ok]] = Xo[reproj_ok]
+    rows = np.full(len(Xw), -1, np.int64)
+    cols = np.full(len(Xw), -1, np.int64)
+    rows[idx[reproj_ok]] = vj_i[reproj_ok]
+    cols[idx[reproj_ok]] = uj_i[reproj_ok]
+    return agree, pts, rows, cols
+
+
+def _neighbor_ids(ws: Workspace, maps: list[DepthMap]) -> dict[int, list[int]]:
+    ids = [m.image_id for m in maps]
+    if ws.views_path.is_file():
+        doc = json.loads(ws.views_path.read_text())
+        have = set(ids)
+        out = {e["id"]: [n["id"] for n in e["neighbors"] if n["id"] in have] for e in doc["views"]}
+        return {i: out.get(i, [j for j in ids if j != i]) for i in ids}
+    return {i: [j for j in ids if j != i] for i in ids}
+
+
+def _colors(ws: Workspace, dm: DepthMap) -> np.ndarray:
+    img = cv2.imread(str(ws.image_path(dm.name)), cv2.IMREAD_COLOR)
+    if img is None:
+        return np.full((*dm.disparity.shape, 3), 0.5)
+    img = cv2.resize(img, (dm.disparity.shape[1], dm.disparity.shape[0]), interpolation=cv2.INTER_AREA)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float64) / 255.0
+
+
+def fuse_maps(
+    ws: Workspace, maps: list[DepthMap], options: FuseOptions
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, FuseReport]:
+    """Fuse depth maps. Returns (points (M, 3), colours (M, 3) in [0, 1], camera centres (M, 3), report)."""
+    if options.min_views < 0:
+        raise InputError("--min-views must be >= 0")
+    rep = FuseReport(num_views=len(maps))
+    by_id = {m.image_id: m for m in maps}
+    nbrs = _neighbor_ids(ws, maps)
+    base_valid = {m.image_id: (m.disparity > 0) & (m.confidence >= options.min_confidence) for m in maps}
+    consumed = {m.image_id: np.zeros(m.disparity.shape, bool) for m in maps}
+    pts_all, col_all, cen_all = [], [], []
+    with console.progress() as prog:
+        task = prog.add_task("fuse", total=len(maps))
+        for dm in sorted(maps, key=lambda m: m.image_id):
+            i = dm.image_id
+            finite = dm.disparity > 0
+            rep.candidates += finite.size
+            rep.removed_no_depth += int((~finite).sum())
+            rep.removed_low_confidence += int((finite & ~base_valid[i]).sum())
+            rep.removed_consumed += int((base_valid[i] & consumed[i]).sum())
+            mask = base_valid[i] & ~consumed[i]
+            Xw, uv = backproject(dm, mask)
+            count = np.zeros(len(Xw), np.int64)
+            acc = Xw.copy()
+            hits = []
+            for j in nbrs[i]:
+                agree, pts, rows, cols = _check_view(Xw, uv, dm.camera, by_id[j], base_valid[j], options)
+                count += agree
+                acc[agree] += pts[agree]
+                hits.append((j, agree, rows, cols))
+            keep = count >= options.min_views
+            rep.removed_inconsistent += int((~keep).sum())
+            for j, agree, rows, cols in hits:
+                sel = agree & keep
+                consumed[j][rows[sel], cols[sel]] = True
+            pts_all.append(acc[keep] / (count[keep, None] + 1))
+            cols_rgb = _colors(ws, dm)
+            col_all.append(cols_rgb[uv[keep, 1].astype(int), uv[keep, 0].astype(int)])
+            cen_all.append(np.repeat(dm.camera.center[None], int(keep.sum()), 0))
+            prog.advance(task)
+    P = np.concatenate(pts_all) if pts_all else np.zeros((0, 3))
+    C = np.concatenate(col_all) if col_all else np.zeros((0, 3))
+    O = np.concatenate(cen_all) if cen_all else np.zeros((0, 3))
+    rep.num_points = len(P)
+    return P, C, O, rep
+
+
+def make_point_cloud(points: np.ndarray, colors: np.ndarray, centers: np.ndarray, options: FuseOptions):  # noqa: ANN201
+    """open3d cloud with colours and normals oriented towards the camera that produced each point."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(points)
+    pcd.colors = o3d.utility.Vector3dVector(np.clip(colors, 0, 1))
+    if len(points) >= 3:
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=min(options.normals_knn, len(points) - 1)))
+        n = np.asarray(pcd.normals)
+        flip = np.sum(n * (centers - points), axis=1) < 0
+        n[flip] *= -1
+        pcd.normals = o3d.utility.Vector3dVector(n)
+    if options.voxel_size:
+        pcd = pcd.voxel_down_sample(options.voxel_size)
+    return pcd
+
+
+def run_fuse(
+    ws: Workspace, output: Path | None = None, options: FuseOptions = FuseOptions(), overwrite: bool = True
+) -> FuseReport:
+    """Fuse every depth map in the workspace and write a binary PLY (xyz, rgb, normals)."""
+    import open3d as o3d
+
+    ws.require_exists()
+    out = Path(output) if output is not None else ws.fused_path
+    if out.suffix.lower() != ".ply":
+        raise InputError(f"output {out} must end in .ply")
+    names = ws.depth_names()
+    if not names:
+        raise WorkspaceError(f"no depth maps in {ws.depth_dir}: run `deepmvs depth --all -w {ws.root}` first")
+    t0 = time.perf_counter()
+    maps = [DepthMap.load(ws.depth_path(n)) for n in names]
+    t1 = time.perf_counter()
+    P, C, O, rep = fuse_maps(ws, maps, options)
+    t2 = time.perf_counter()
+    if rep.num_points == 0:
+        raise PipelineError(rep.why_empty())
+    pcd = make_point_cloud(P, C, O, options)
+    rep.num_points = len(pcd.points)
+    with atomic_path(out, suffix=".ply") as tmp:
+        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+            raise PipelineError(f"open3d could not write {out}")
+    t3 = time.perf_counter()
+    rep.output = str(out)
+    rep.timings = {"load": t1 - t0, "fuse": t2 - t1, "normals_write": t3 - t2}
+    ws.write_log(
+        "fuse", asdict(options), rep.timings, report={k: v for k, v in asdict(rep).items() if k != "timings"}
+    )
+    return rep

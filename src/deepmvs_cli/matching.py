@@ -1,0 +1,109 @@
+"""The matcher slot: plane-sweep volume -> per-pixel log-probabilities over the D planes.
+
+A matcher is any callable ``matcher(sweep) -> (D, H, W) log-probabilities`` (float32 tensor) that
+treats its neighbours as an unordered set. ``classical`` (here) is a photometric ZNCC matcher; the
+DeepMVS network plugs into the same slot (``get_matcher("deepmvs", ...)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+import torch.nn.functional as F
+
+from .errors import InputError
+from .sweep import PlaneSweep
+
+_LUMA = torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)
+
+
+class Matcher(Protocol):
+    name: str
+
+    def __call__(self, sweep: PlaneSweep) -> torch.Tensor:
+        """Return (D, H, W) float32 log-probabilities over the sweep planes."""
+        ...
+
+
+def _box(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Mean over a k x k window (zero padded), separable, (P, C, H, W) -> same shape."""
+    p = k // 2
+    x = F.avg_pool2d(x, (k, 1), stride=1, padding=(p, 0), count_include_pad=True)
+    return F.avg_pool2d(x, (1, k), stride=1, padding=(0, p), count_include_pad=True)
+
+
+@dataclass
+class ClassicalMatcher:
+    """Windowed ZNCC with visibility masks, aggregated over neighbours by the mean of the top-k scores.
+
+    For each neighbour and plane, ZNCC between the reference and the warped neighbour is computed
+    over a ``window`` x ``window`` box using only the samples that land inside the neighbour (invisible
+    samples never vote); a score needs at least ``min_valid`` of the window valid. Per pixel and plane,
+    the best ``k = ceil(N / 2)`` (at most ``top_k``) neighbour scores are averaged -- a rule that does
+    not depend on the order of the neighbours and tolerates occlusion in the others. A plane no
+    neighbour can vote on gets the neutral score 0. Scores become a distribution by
+    ``log_softmax(score / temperature)``.
+    """
+
+    window: int = 7
+    temperature: float = 0.1
+    top_k: int = 4
+    min_valid: float = 0.5
+    var_floor: float = 1e-4
+    chunk: int = 10
+    name: str = "classical"
+
+    def zncc(self, ref: torch.Tensor, warped: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """ref (1, 1, H, W), warped (P, 1, H, W), valid (P, 1, H, W) -> (P, H, W), NaN where not scored."""
+        k = self.window
+        m = valid.to(warped.dtype)
+        sm = _box(m, k)
+        ok = sm >= self.min_valid
+        den = sm.clamp_min(1e-6)
+        mr, mw = _box(m * ref, k) / den, _box(m * warped, k) / den
+        vr = (_box(m * ref * ref, k) / den - mr * mr).clamp_min(0)
+        vw = (_box(m * warped * warped, k) / den - mw * mw).clamp_min(0)
+        cov = _box(m * ref * warped, k) / den - mr * mw
+        z = cov / torch.sqrt((vr + self.var_floor) * (vw + self.var_floor))
+        return torch.where(ok, z, torch.full_like(z, float("nan")))[:, 0]
+
+    @torch.no_grad()
+    def scores(self, sweep: PlaneSweep) -> torch.Tensor:
+        """(D, H, W) aggregated ZNCC scores."""
+        D = sweep.num_planes
+        H, W = sweep.hw
+        N = sweep.num_neighbors
+        if N == 0:
+            raise InputError("the classical matcher needs at least one neighbour view")
+        dev = sweep.ref_image.device
+        luma = _LUMA.to(dev)
+        ref = (sweep.ref_image[None] * luma).sum(1, keepdim=True)
+        k = max(1, min(self.top_k, (N + 1) // 2))
+        top = torch.full((k, D, H, W), float("-inf"), device=dev)
+        for n in range(N):
+            for p0 in range(0, D, self.chunk):
+                sl = slice(p0, min(D, p0 + self.chunk))
+                warped, valid = sweep.warp(n, sl)
+                z = self.zncc(ref, (warped * luma).sum(1, keepdim=True), valid)
+                z = torch.nan_to_num(z, nan=float("-inf"))
+                merged = torch.cat([top[:, sl], z[None]], dim=0)
+                top[:, sl] = torch.topk(merged, k, dim=0).values
+        finite = torch.isfinite(top)
+        count = finite.sum(0)
+        total = torch.where(finite, top, torch.zeros_like(top)).sum(0)
+        return torch.where(count > 0, total / count.clamp_min(1), torch.zeros_like(total))
+
+    def __call__(self, sweep: PlaneSweep) -> torch.Tensor:
+        return torch.log_softmax(self.scores(sweep) / self.temperature, dim=0)
+
+
+METHODS = ("classical",)
+
+
+def get_matcher(method: str, **options: object) -> Matcher:
+    """Look up a matcher by name. Unknown names raise :class:`InputError` listing the known ones."""
+    if method == "classical":
+        return ClassicalMatcher(**options)  # type: ignore[arg-type]
+    raise InputError(f"unknown method {method!r}; choose one of: {', '.join(METHODS)}")

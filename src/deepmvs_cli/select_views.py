@@ -1,0 +1,132 @@
+"""Neighbour and disparity-range selection (REFERENCE sections 1.2-1.3) -> ``views.json``.
+
+Neighbours are ranked by the number of sparse points they share with the reference (none-sharing
+views dropped, at most ``max_neighbors``, no triangulation-angle filtering). Where the sparse points
+are too few to rank (fewer than ``min_shared`` shared points with every other view), a pose-based rule
+ranks the views by viewing-direction overlap instead, and ``views.json`` records which rule was used.
+The maximum disparity is the ``quantile`` of the reference's sparse-point disparities (1 / z, points
+in front of the camera) times ``stretch``; the minimum is always 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError, WorkspaceError
+from .sparse import SparseModel, View, read_model
+from .workspace import Workspace, write_json
+
+VIEWS_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class SelectOptions:
+    max_neighbors: int = 16
+    quantile: float = 0.99
+    stretch: float = 1.333333
+    min_shared: int = 10  # below this for every candidate, fall back to the pose rule
+    min_points: int = 10  # fewer points in front of the camera: no disparity estimate
+
+
+def max_disparity_from_points(
+    view: View, points: np.ndarray, quantile: float = 0.99, stretch: float = 1.333333
+) -> tuple[float | None, int]:
+    """(max disparity or None, number of points used) from the view's sparse points in front of it."""
+    z = view.camera.to_cam(points)[:, 2] if len(points) else np.zeros(0)
+    z = z[z > 1e-9]
+    if len(z) == 0:
+        return None, 0
+    return float(np.quantile(1.0 / z, quantile) * stretch), int(len(z))
+
+
+def rank_by_shared_points(ref: View, others: list[View]) -> list[tuple[View, int]]:
+    """Other views sharing at least one sparse point with ``ref``, most shared first (ties: by id)."""
+    out = []
+    for v in others:
+        n = int(np.intersect1d(ref.point3D_ids, v.point3D_ids, assume_unique=True).size)
+        if n > 0:
+            out.append((v, n))
+    out.sort(key=lambda x: (-x[1], x[0].image_id))
+    return out
+
+
+def rank_by_viewing_direction(
+    ref: View, others: list[View], scene_depth: float | None
+) -> list[tuple[View, float]]:
+    """Pose rule: views whose optical axis is within 90 deg of the reference's, and which see the point
+    at ``scene_depth`` on the reference's optical axis in front of them, ranked by the cosine of the
+    angle between the axes (ties: by id)."""
+    d_ref = ref.camera.viewing_direction
+    depth = scene_depth if scene_depth and scene_depth > 0 else 1.0
+    target = ref.camera.center + depth * d_ref
+    out = []
+    for v in others:
+        cos = float(np.dot(d_ref, v.camera.viewing_direction))
+        z = v.camera.to_cam(target[None])[0, 2]
+        if cos > 0 and z > 0:
+            out.append((v, cos))
+    out.sort(key=lambda x: (-x[1], x[0].image_id))
+    return out
+
+
+def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -> dict[str, Any]:
+    """Build the ``views.json`` document for every registered view of ``model``."""
+    if options.max_neighbors < 1:
+        raise InputError("--max-neighbors must be at least 1")
+    if not 0 < options.quantile <= 1:
+        raise InputError("--quantile must be in (0, 1]")
+    entries = []
+    for ref in model.views:
+        others = [v for v in model.views if v.image_id != ref.image_id]
+        pts = model.points_of(ref)
+        max_disp, used = max_disparity_from_points(ref, pts, options.quantile, options.stretch)
+        if used < options.min_points:
+            max_disp = None
+        ranked = rank_by_shared_points(ref, others)
+        if ranked and ranked[0][1] >= options.min_shared:
+            rule = "shared_points"
+            nbrs = [{"id": v.image_id, "name": v.name, "shared_points": n} for v, n in ranked]
+        else:
+            rule = "viewing_direction"
+            shared = {v.image_id: n for v, n in ranked}
+            z = ref.camera.to_cam(pts)[:, 2] if len(pts) else np.zeros(0)
+            median_depth = float(np.median(z[z > 0])) if (z > 0).any() else None
+            nbrs = [
+                {
+                    "id": v.image_id,
+                    "name": v.name,
+                    "shared_points": shared.get(v.image_id, 0),
+                    "cos_angle": round(c, 6),
+                }
+                for v, c in rank_by_viewing_direction(ref, others, median_depth)
+            ]
+        entries.append(
+            {
+                "id": ref.image_id,
+                "name": ref.name,
+                "neighbors": nbrs[: options.max_neighbors],
+                "neighbor_rule": rule,
+                "max_disparity": max_disp,
+                "min_disparity": 0.0,
+                "num_points": used,
+            }
+        )
+    return {"format": VIEWS_FORMAT, "options": asdict(options), "views": entries}
+
+
+def run_select(
+    ws: Workspace, options: SelectOptions = SelectOptions(), overwrite: bool = True
+) -> dict[str, Any]:
+    """Read the workspace model, select neighbours and ranges, write ``views.json``; returns its content."""
+    ws.require_model()
+    model = read_model(ws.sparse_dir)
+    if len(model.views) < 2:
+        raise WorkspaceError(
+            f"{ws.sparse_dir} has {len(model.views)} registered image(s); dense steps need 2 or more"
+        )
+    doc = select_views(model, options)
+    write_json(ws.views_path, doc)
+    return doc
