@@ -21,7 +21,9 @@ def _plane_maps(depth=4.0, tilt=0.3):
         rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(c.K).T  # camera frame, z = 1
         rw = rays @ c.R  # world directions
         s = (depth - c.center @ n) / (rw @ n)  # ray parameter = z-depth since rays have z = 1
-        maps.append(DepthMap(i + 1, f"v{i}.png", (1.0 / s).astype(np.float32), np.ones((120, 160), np.float32), c))
+        maps.append(
+            DepthMap(i + 1, f"v{i}.png", (1.0 / s).astype(np.float32), np.ones((120, 160), np.float32), c)
+        )
     return maps, n, depth
 
 
@@ -58,8 +60,13 @@ def test_min_confidence_and_sky_are_counted(tmp_path):
 def _store(ws, maps):
     for m in maps:
         write_npz(
-            ws.depth_path(m.name), disparity=m.disparity, confidence=m.confidence, K=m.camera.K,
-            cam_from_world=m.camera.cam_from_world, image_id=np.int64(m.image_id), image_name=np.str_(m.name),
+            ws.depth_path(m.name),
+            disparity=m.disparity,
+            confidence=m.confidence,
+            K=m.camera.K,
+            cam_from_world=m.camera.cam_from_world,
+            image_id=np.int64(m.image_id),
+            image_name=np.str_(m.name),
         )
 
 

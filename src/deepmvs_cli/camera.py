@@ -48,7 +48,9 @@ class Camera:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "K", np.asarray(self.K, dtype=np.float64).reshape(3, 3))
-        object.__setattr__(self, "cam_from_world", np.asarray(self.cam_from_world, dtype=np.float64).reshape(3, 4))
+        object.__setattr__(
+            self, "cam_from_world", np.asarray(self.cam_from_world, dtype=np.float64).reshape(3, 4)
+        )
 
     @property
     def R(self) -> np.ndarray:
@@ -107,4 +109,6 @@ class Camera:
         Kc = np.asarray(camera.calibration_matrix(), dtype=np.float64)
         pose = image.cam_from_world
         pose = pose() if callable(pose) else pose  # pycolmap >= 3.13 exposes a method on some builds
-        return cls(K_from_colmap(Kc), np.asarray(pose.matrix(), dtype=np.float64), camera.width, camera.height)
+        return cls(
+            K_from_colmap(Kc), np.asarray(pose.matrix(), dtype=np.float64), camera.width, camera.height
+        )

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-console = Console(stderr=True, highlight=False)
+console = Console(stderr=True, highlight=False, soft_wrap=True)
 _verbosity = 1  # 0 quiet, 1 normal, 2 verbose
 
 
@@ -40,7 +40,7 @@ def progress() -> Iterator[Progress]:
         MofNCompleteColumn(),
         TimeElapsedColumn(),
         console=console,
-        disable=_verbosity < 1,
+        disable=_verbosity < 1 or not console.is_terminal,
         transient=False,
     ) as p:
         yield p

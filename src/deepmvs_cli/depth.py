@@ -36,6 +36,7 @@ SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
 @dataclass(frozen=True)
 class DepthOptions:
     method: str = "classical"
+    method_options: dict[str, Any] = field(default_factory=dict)  # matcher parameters (e.g. window)
     num_disparities: int = 100
     image_height: int | None = 540
     max_disparity: float | None = None
@@ -240,7 +241,7 @@ def run_depth(
     ws: Workspace, refs: list[str], all_views: bool = False, options: DepthOptions = DepthOptions()
 ) -> StageReport:
     """Sweep, infer and refine each reference in one process (no stored intermediates)."""
-    matcher = get_matcher(options.method)
+    matcher = get_matcher(options.method, **options.method_options)
 
     def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:
         t0 = time.perf_counter()
@@ -311,7 +312,7 @@ def run_infer(
 
     Uses the stored sweep volume when ``deepmvs sweep`` wrote one, else sweeps on the fly.
     """
-    matcher = get_matcher(options.method)
+    matcher = get_matcher(options.method, **options.method_options)
     device = resolve_device(options.device)
 
     def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:

@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
+import cv2
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -28,7 +30,20 @@ class Matcher(Protocol):
 
 
 def _box(x: torch.Tensor, k: int) -> torch.Tensor:
-    """Mean over a k x k window (zero padded), separable, (P, C, H, W) -> same shape."""
+    """Mean over a k x k window (zero padded), (P, C, H, W) -> same shape.
+
+    On the CPU this uses OpenCV's box filter per plane (about 2x faster than torch's pooling here);
+    elsewhere a separable ``avg_pool2d``.
+    """
+    if x.device.type == "cpu" and x.dtype == torch.float32:
+        a = x.contiguous().numpy()
+        out = np.empty_like(a)
+        for i in range(a.shape[0]):
+            for c in range(a.shape[1]):
+                cv2.boxFilter(
+                    a[i, c], -1, (k, k), dst=out[i, c], normalize=True, borderType=cv2.BORDER_CONSTANT
+                )
+        return torch.from_numpy(out)
     p = k // 2
     x = F.avg_pool2d(x, (k, 1), stride=1, padding=(p, 0), count_include_pad=True)
     return F.avg_pool2d(x, (1, k), stride=1, padding=(0, p), count_include_pad=True)
@@ -47,7 +62,7 @@ class ClassicalMatcher:
     ``log_softmax(score / temperature)``.
     """
 
-    window: int = 7
+    window: int = 15
     temperature: float = 0.1
     top_k: int = 4
     min_valid: float = 0.5
@@ -88,8 +103,10 @@ class ClassicalMatcher:
                 warped, valid = sweep.warp(n, sl)
                 z = self.zncc(ref, (warped * luma).sum(1, keepdim=True), valid)
                 z = torch.nan_to_num(z, nan=float("-inf"))
-                merged = torch.cat([top[:, sl], z[None]], dim=0)
-                top[:, sl] = torch.topk(merged, k, dim=0).values
+                for j in range(k):  # insert into the sorted top-k (cheaper than topk for small k)
+                    hi = torch.maximum(top[j, sl], z)
+                    z = torch.minimum(top[j, sl], z)
+                    top[j, sl] = hi
         finite = torch.isfinite(top)
         count = finite.sum(0)
         total = torch.where(finite, top, torch.zeros_like(top)).sum(0)

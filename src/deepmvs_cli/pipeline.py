@@ -125,3 +125,41 @@ def run_demo(
         metrics=ev,
     )
     return res
+
+
+def evaluate_posed_sample(
+    sample_dir: Path,
+    ws: Workspace,
+    depth_options: DepthOptions,
+    min_depth: float = 0.5,
+    max_depth: float = 10.0,
+) -> dict[str, Any]:
+    """Run the dense pipeline on a DeMoN/DPSNet-format sample with its given poses and score view 0.
+
+    The maximum disparity is 1 / ``min_depth`` unless ``depth_options`` sets one; the GT is masked to
+    [min_depth, max_depth] as in the published tables on these sets. The prediction is resized
+    (nearest) to the GT resolution.
+    """
+    import dataclasses
+
+    import cv2
+
+    from .datasets import load_demon_sample, write_posed_workspace
+    from .evaluate import depth_metrics
+
+    sample = load_demon_sample(sample_dir)
+    write_posed_workspace(ws, sample, overwrite=True)
+    run_select(ws, SelectOptions())
+    if depth_options.max_disparity is None:
+        depth_options = dataclasses.replace(depth_options, max_disparity=1.0 / min_depth)
+    t0 = time.perf_counter()
+    run_depth(ws, [sample.names[0]], False, dataclasses.replace(depth_options, overwrite=True))
+    seconds = time.perf_counter() - t0
+    with np.load(ws.depth_path(sample.names[0])) as z:
+        disp = z["disparity"]
+    gt = sample.depths[0]
+    disp = cv2.resize(disp, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_NEAREST)
+    pred = np.where(disp > 0, 1.0 / np.maximum(disp, 1e-12), 0.0)
+    m = depth_metrics(pred, gt, min_depth, max_depth)
+    m["seconds"] = seconds
+    return m

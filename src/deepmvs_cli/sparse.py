@@ -78,7 +78,9 @@ def read_model(path: Path, require_pinhole: bool = True) -> SparseModel:
 
     path = Path(path)
     if not path.is_dir() or not any((path / f"images.{e}").is_file() for e in ("bin", "txt")):
-        raise InputError(f"{path} is not a COLMAP model folder (expected cameras/images/points3D .bin or .txt)")
+        raise InputError(
+            f"{path} is not a COLMAP model folder (expected cameras/images/points3D .bin or .txt)"
+        )
     try:
         rec = pycolmap.Reconstruction(str(path))
     except Exception as exc:  # pycolmap raises plain RuntimeError/ValueError on corrupt files
@@ -96,9 +98,7 @@ def read_model(path: Path, require_pinhole: bool = True) -> SparseModel:
         K = Kc.copy()
         K[0, 2] -= 0.5
         K[1, 2] -= 0.5
-        ids = np.array(
-            sorted({int(p.point3D_id) for p in im.points2D if p.has_point3D()}), dtype=np.int64
-        )
+        ids = np.array(sorted({int(p.point3D_id) for p in im.points2D if p.has_point3D()}), dtype=np.int64)
         views.append(View(int(image_id), im.name, Camera(K, _pose_matrix(im), cam.width, cam.height), ids))
     pids = np.array(sorted(rec.point3D_ids()), dtype=np.int64)
     pts = np.array([rec.point3D(int(i)).xyz for i in pids], dtype=np.float64).reshape(-1, 3)

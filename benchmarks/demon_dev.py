@@ -1,0 +1,60 @@
+"""abs_rel etc. on ../shared/data/demon_test_dev with the given poses (view 0 = reference).
+
+Usage: .venv/bin/python benchmarks/demon_dev.py [--method classical] [--image-height 480] [--no-crf]
+Prints one row per sample and the per-group means (GT masked to [0.5, 10] m, max disparity 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from deepmvs_cli.depth import DepthOptions
+from deepmvs_cli.pipeline import evaluate_posed_sample
+from deepmvs_cli.workspace import Workspace
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demon_test_dev"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--method", default="classical")
+    ap.add_argument("--image-height", type=int, default=480)
+    ap.add_argument("--no-crf", action="store_true")
+    ap.add_argument("--no-subplane", action="store_true")
+    args = ap.parse_args()
+    if not DATA.is_dir():
+        sys.exit(f"skipped: {DATA} not found")
+    opts = DepthOptions(
+        method=args.method,
+        image_height=args.image_height,
+        use_crf=not args.no_crf,
+        subplane=not args.no_subplane,
+        device="auto",
+    )
+    rows = []
+    print(
+        f"{'sample':24s} {'abs_rel':>8s} {'abs_diff':>8s} {'sq_rel':>8s} {'rmse':>8s} {'rmse_log':>8s} "
+        f"{'a1':>6s} {'a2':>6s} {'a3':>6s} {'sec':>6s}"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in (DATA / "samples.txt").read_text().split():
+            m = evaluate_posed_sample(DATA / name, Workspace(Path(tmp) / name), opts)
+            rows.append((name, m))
+            print(
+                f"{name:24s} {m['abs_rel']:8.3f} {m['abs_diff']:8.3f} {m['sq_rel']:8.3f} {m['rmse']:8.3f} "
+                f"{m['rmse_log']:8.3f} {m['a1']:6.3f} {m['a2']:6.3f} {m['a3']:6.3f} {m['seconds']:6.1f}",
+                flush=True,
+            )
+    print("\ngroup means (abs_rel):")
+    for g in ("mvs", "sun3d", "rgbd", "scenes11"):
+        vals = [m["abs_rel"] for n, m in rows if n.startswith(g + "_")]
+        print(f"  {g:9s} {np.mean(vals):.3f}  (n={len(vals)})")
+
+
+if __name__ == "__main__":
+    main()

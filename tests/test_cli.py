@@ -1,0 +1,144 @@
+"""CLI behaviour: error paths (one line, exit code, nothing damaged) and stdout hygiene."""
+
+import json
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from deepmvs_cli.camera import Camera
+from deepmvs_cli.cli import cli
+from deepmvs_cli.datasets import PosedSample, write_posed_workspace
+from deepmvs_cli.workspace import Workspace
+from helpers import pinhole, render_plane, rot_y, texture
+
+
+def _run(*args, input=None):
+    return CliRunner().invoke(cli, list(args), input=input)
+
+
+def _one_error_line(res, code, pattern):
+    assert res.exit_code == code, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), res.stderr
+    assert pattern in lines[0], lines[0]
+
+
+@pytest.fixture()
+def posed_ws(tmp_path):
+    """A workspace with three posed views of a textured plane (no SfM needed)."""
+    rng = np.random.default_rng(0)
+    tex = texture(rng)
+    cams = [
+        Camera(pinhole(), np.c_[rot_y(a), [tx, 0, 0]], 160, 120)
+        for a, tx in [(0, 0), (0.03, -0.3), (-0.03, 0.3)]
+    ]
+    imgs = [render_plane(c, 3.0, tex) for c in cams]
+    ws = Workspace(tmp_path / "ws")
+    write_posed_workspace(ws, PosedSample(["a.png", "b.png", "c.png"], imgs, cams, [None] * 3))
+    return ws
+
+
+def test_missing_workspace(tmp_path):
+    res = _run("select", "-w", str(tmp_path / "nope"))
+    _one_error_line(res, 2, "does not exist")
+    assert not (tmp_path / "nope").exists()
+
+
+def test_depth_before_select(posed_ws):
+    _one_error_line(_run("depth", "--all", "-w", str(posed_ws.root)), 2, "deepmvs select")
+
+
+def test_sfm_missing_and_empty_folder(tmp_path):
+    _one_error_line(_run("sfm", str(tmp_path / "none"), "-w", str(tmp_path / "ws")), 2, "none")
+    (tmp_path / "empty").mkdir()
+    _one_error_line(_run("sfm", str(tmp_path / "empty"), "-w", str(tmp_path / "ws")), 2, "empty")
+    assert not (tmp_path / "ws" / "sparse").exists()
+
+
+def test_sfm_corrupt_images(tmp_path):
+    d = tmp_path / "imgs"
+    d.mkdir()
+    (d / "a.jpg").write_bytes(b"not a jpeg")
+    cv2.imwrite(str(d / "b.png"), np.zeros((40, 40, 3), np.uint8))
+    res = _run("sfm", str(d), "-w", str(tmp_path / "ws"))
+    assert res.exit_code == 2
+    assert "a.jpg" in res.stderr
+
+
+def test_bad_ref_and_range_error(posed_ws):
+    assert _run("select", "-w", str(posed_ws.root)).exit_code == 0
+    _one_error_line(_run("depth", "--ref", "42", "-w", str(posed_ws.root)), 2, "--ref '42'")
+    # the posed workspace has no sparse points: a clear error unless --max-disparity is given
+    _one_error_line(_run("depth", "--ref", "a.png", "-w", str(posed_ws.root)), 2, "--max-disparity")
+    assert not posed_ws.depth_path("a.png").exists()
+    _one_error_line(_run("depth", "-w", str(posed_ws.root)), 2, "--ref")
+
+
+def test_pose_fallback_then_depth_with_override_and_stdin_refs(posed_ws):
+    res = _run("select", "-w", str(posed_ws.root), "--json")
+    doc = json.loads(res.stdout)
+    assert all(v["neighbor_rule"] == "viewing_direction" and v["neighbors"] for v in doc["views"])
+    res = _run(
+        "depth",
+        "--ref",
+        "-",
+        "-w",
+        str(posed_ws.root),
+        "--max-disparity",
+        "0.6",
+        "--image-height",
+        "0",
+        "--num-disparities",
+        "48",
+        input="1\nb.png\n",
+    )
+    assert res.exit_code == 0, res.output
+    assert res.stdout.split() == [str(posed_ws.depth_path("a.png")), str(posed_ws.depth_path("b.png"))]
+    z = np.load(posed_ws.depth_path("a.png"))
+    inner = z["disparity"][20:-20, 20:-20]
+    assert np.median(np.abs(inner - 1 / 3.0)) < 0.6 / 47  # within a plane step of the truth
+
+
+def test_staged_commands_chain(posed_ws):
+    ws = str(posed_ws.root)
+    assert _run("select", "-w", ws).exit_code == 0
+    common = [
+        "--ref",
+        "a.png",
+        "-w",
+        ws,
+        "--max-disparity",
+        "0.6",
+        "--image-height",
+        "0",
+        "--num-disparities",
+        "32",
+    ]
+    _one_error_line(_run("refine", *common), 2, "deepmvs infer")
+    for step in ("sweep", "infer", "refine"):
+        res = _run(step, *common)
+        assert res.exit_code == 0, (step, res.output)
+    assert posed_ws.sweep_path("a.png").exists() and posed_ws.probs_path("a.png").exists()
+    z = np.load(posed_ws.depth_path("a.png"))
+    assert np.median(np.abs(z["disparity"][20:-20, 20:-20] - 1 / 3.0)) < 0.6 / 31
+
+
+def test_stdout_is_data_only(posed_ws):
+    env = {**os.environ, "DEEPMVS_WORKSPACE": str(posed_ws.root)}
+    p = subprocess.run(
+        [sys.executable, "-m", "deepmvs_cli", "select"], capture_output=True, text=True, env=env
+    )
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == str(posed_ws.views_path)
+    p = subprocess.run(
+        [sys.executable, "-m", "deepmvs_cli", "depth", "--ref", "nope"],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    assert p.returncode == 2 and p.stdout == "" and "error:" in p.stderr
