@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -309,3 +310,16 @@ def test_known_poses_pinhole_text_model_with_own_ids(et_ws, tmp_path):
         g = got.by_name(v.name).camera
         np.testing.assert_allclose(g.cam_from_world, v.camera.cam_from_world, atol=1e-9)
         np.testing.assert_allclose(g.K, v.camera.K, atol=1e-6)  # PINHOLE in, same intrinsics out
+
+
+def test_overwrite_removes_outputs_of_the_replaced_model(synth_scene, tmp_path):
+    ws = Workspace(tmp_path / "ws")
+    opts = SfmOptions(camera_model="PINHOLE", single_camera=True, max_image_size=640)
+    run_sfm(synth_scene / "images", ws, opts)
+    ws.views_path.write_text("{}")
+    ws.depth_dir.mkdir()
+    (ws.depth_dir / "view_000.png.npz").write_bytes(b"old")
+    res = run_sfm(synth_scene / "images", ws, dataclasses.replace(opts, overwrite=True))
+    assert res.num_registered == 6
+    assert not ws.views_path.exists() and not ws.depth_dir.exists()
+    assert ws.has_model()

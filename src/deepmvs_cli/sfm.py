@@ -562,6 +562,14 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
             with contextlib.suppress(OSError):
                 p.rmdir()
         raise
+    # Outputs of later steps were computed from the replaced model (other ids, poses, scale): drop them.
+    stale = [
+        p for p in (ws.views_path, ws.sweep_dir, ws.probs_dir, ws.depth_dir, ws.fused_path) if p.exists()
+    ]
+    if stale:
+        con.warn(f"removed outputs of the previous model: {', '.join(p.name for p in stale)}")
+        for p in stale:
+            os.replace(p, work / f"stale-{p.name}")
     shutil.rmtree(work, ignore_errors=True)
 
     timings["total"] = time.perf_counter() - t_start
