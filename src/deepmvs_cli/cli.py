@@ -7,6 +7,7 @@ failed, 2 usage or bad input. Library errors (:mod:`deepmvs_cli.errors`) become 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -17,12 +18,14 @@ import click
 from rich.markup import escape
 
 from . import __version__, console
-from .errors import DeepMVSError
+from .errors import DeepMVSError, InputError
 from .workspace import DEFAULT_WORKSPACE, Workspace
 
 
 class DeepMVSGroup(click.Group):
     """Maps :class:`DeepMVSError` to a one-line message and its exit code."""
+
+    command_class = None  # set below, once DeepMVSCommand exists
 
     def invoke(self, ctx: click.Context) -> Any:
         try:
@@ -35,6 +38,72 @@ class DeepMVSGroup(click.Group):
                 "[bold red]interrupted[/bold red] (finished files are complete; rerun to resume)"
             )
             ctx.exit(130)
+
+
+CONFIG_NAME = "deepmvs.toml"
+
+
+def _find_workspace(args: list[str]) -> Path:
+    """The workspace a command line names (before click parses it), for ``WS/deepmvs.toml``."""
+    for i, a in enumerate(args):
+        if a in ("-w", "--workspace") and i + 1 < len(args):
+            return Path(args[i + 1])
+        if a.startswith("--workspace="):
+            return Path(a.split("=", 1)[1])
+        if a.startswith("-w") and len(a) > 2:
+            return Path(a[2:])
+    return Path(os.environ.get("DEEPMVS_WORKSPACE", DEFAULT_WORKSPACE))
+
+
+def _load_toml(path: Path) -> dict[str, Any]:
+    import tomllib
+
+    try:
+        return tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise InputError(f"cannot read config file {path}: {exc}") from exc
+
+
+class DeepMVSCommand(click.Command):
+    """A command whose defaults come from config files: ``--config FILE`` (global option) over
+    ``WS/deepmvs.toml``; flags override both. Tables are command names, keys are option names
+    (``[depth] neighbors = 8``; dashes or underscores). Unknown keys are errors."""
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        if not any(a in ("-h", "--help") for a in args):
+            merged: dict[str, Any] = {}
+            sources = [_find_workspace(args) / CONFIG_NAME]
+            cfg = (ctx.find_root().obj or {}).get("config")
+            if cfg is not None:
+                sources.append(cfg)
+            for src in sources:
+                if src.is_file():
+                    merged.update(self._section(src, _load_toml(src)))
+            if merged:
+                ctx.default_map = {**(ctx.default_map or {}), **merged}
+                ctx.meta["deepmvs.config"] = merged
+        return super().parse_args(ctx, args)
+
+    def _section(self, src: Path, doc: dict[str, Any]) -> dict[str, Any]:
+        table = doc.get(self.name or "", {})
+        if not isinstance(table, dict):
+            raise InputError(f"{src}: [{self.name}] must be a table of option = value")
+        names: dict[str, str] = {}
+        for p in self.params:
+            if isinstance(p, click.Option) and p.name:
+                names[p.name] = p.name
+                for o in p.opts + p.secondary_opts:
+                    names[o.lstrip("-").replace("-", "_")] = p.name
+        out = {}
+        for key, value in table.items():
+            name = names.get(key.replace("-", "_"))
+            if name is None:
+                raise InputError(f"{src}: [{self.name}] has no option {key!r}; see `deepmvs {self.name} --help`")
+            out[name] = value
+        return out
+
+
+DeepMVSGroup.command_class = DeepMVSCommand
 
 
 def workspace_option(f: Callable) -> Callable:
@@ -250,7 +319,14 @@ def _emit(as_json: bool, payload: dict[str, Any], lines: list[str]) -> None:
 @click.version_option(__version__, prog_name="deepmvs")
 @click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr.")
 @click.option("-v", "--verbose", is_flag=True, help="More detail on stderr.")
-def cli(quiet: bool, verbose: bool) -> None:
+@click.option(
+    "--config",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    default=None,
+    help=f"TOML file of option defaults per command (over WS/{CONFIG_NAME}; flags override both).",
+)
+@click.pass_context
+def cli(ctx: click.Context, quiet: bool, verbose: bool, config: Path | None) -> None:
     """DeepMVS multi-view stereo: photos -> SfM -> disparity maps -> fused point cloud.
 
     \b
@@ -262,6 +338,7 @@ def cli(quiet: bool, verbose: bool) -> None:
     or all at once:  deepmvs run photos/ -w ws -o cloud.ply
     """
     console.set_verbosity(0 if quiet else 2 if verbose else 1)
+    ctx.obj = {"config": config}
 
 
 @cli.command()
