@@ -21,8 +21,9 @@ def test_precedence(posed_ws, tmp_path):  # noqa: F811
     cfg = tmp_path / "c.toml"
     cfg.write_text("[select]\nmax_neighbors = 2\n")
     assert _neighbors(posed_ws, "--config", str(cfg)) == 2
-    res = CliRunner().invoke(cli, ["--config", str(cfg), "select", "-w", str(posed_ws.root), "--max-neighbors", "1",
-                                   "--json"])
+    res = CliRunner().invoke(
+        cli, ["--config", str(cfg), "select", "-w", str(posed_ws.root), "--max-neighbors", "1", "--json"]
+    )
     assert max(len(v["neighbors"]) for v in json.loads(res.stdout)["views"]) == 1
 
 

@@ -98,7 +98,9 @@ class DeepMVSCommand(click.Command):
         for key, value in table.items():
             name = names.get(key.replace("-", "_"))
             if name is None:
-                raise InputError(f"{src}: [{self.name}] has no option {key!r}; see `deepmvs {self.name} --help`")
+                raise InputError(
+                    f"{src}: [{self.name}] has no option {key!r}; see `deepmvs {self.name} --help`"
+                )
             out[name] = value
         return out
 
