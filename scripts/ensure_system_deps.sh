@@ -1,15 +1,25 @@
 #!/bin/sh
-# Installs the one system library open3d needs (libusb-1.0) when it is missing (Debian/Ubuntu).
+# System packages (Debian/Ubuntu), installed only when missing:
+#   libusb-1.0-0  required by open3d
+#   chromium      optional: the report test renders the HTML page in headless Chromium (skipped without it)
 set -e
-if ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
-    exit 0
-fi
-if command -v apt-get >/dev/null 2>&1; then
-    SUDO=""
-    [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+SUDO=""
+[ "$(id -u)" -eq 0 ] || SUDO="sudo"
+updated=""
+apt_install() {
+    command -v apt-get >/dev/null 2>&1 || return 1
+    if [ -z "$updated" ]; then
+        $SUDO apt-get update -qq >/dev/null 2>&1 || true
+        updated=1
+    fi
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "$@" >/dev/null 2>&1
+}
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
     echo "installing libusb-1.0-0 (needed by open3d)" >&2
-    $SUDO apt-get update -qq >/dev/null 2>&1 || true
-    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null
-else
-    echo "warning: libusb-1.0 not found and apt-get unavailable; install libusb-1.0 for open3d" >&2
+    apt_install libusb-1.0-0 || { echo "error: install libusb-1.0 (Debian: libusb-1.0-0) for open3d" >&2; exit 1; }
 fi
+if [ "${DEEPMVS_SKIP_CHROMIUM:-0}" != "1" ] && ! command -v chromium >/dev/null 2>&1; then
+    echo "installing chromium (optional, for the HTML report test; DEEPMVS_SKIP_CHROMIUM=1 skips)" >&2
+    apt_install chromium || echo "warning: chromium not installed; the report rendering test will be skipped" >&2
+fi
+exit 0
