@@ -116,11 +116,15 @@ class ClassicalMatcher:
         return torch.log_softmax(self.scores(sweep) / self.temperature, dim=0)
 
 
-METHODS = ("classical",)
+METHODS = ("classical", "deepmvs")
 
 
 def get_matcher(method: str, **options: object) -> Matcher:
     """Look up a matcher by name. Unknown names raise :class:`InputError` listing the known ones."""
     if method == "classical":
         return ClassicalMatcher(**options)  # type: ignore[arg-type]
+    if method == "deepmvs":  # lazy: the network code is only imported when asked for
+        from .deep_matcher import DeepMVSMatcher
+
+        return DeepMVSMatcher(**options)  # type: ignore[arg-type]
     raise InputError(f"unknown method {method!r}; choose one of: {', '.join(METHODS)}")

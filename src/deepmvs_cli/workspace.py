@@ -235,3 +235,83 @@ class Workspace:
             },
         )
         return path
+
+    # --- exports, imports and meshes (export.py, poses_io.py, mesh.py) ---------------------------
+    # COLMAP's dense workspace is the workspace root itself: images/, sparse/, stereo/.
+    @property
+    def stereo_dir(self) -> Path:
+        return self.root / "stereo"
+
+    def colmap_depth_map_path(self, name: str, input_type: str = "geometric") -> Path:
+        return self.stereo_dir / "depth_maps" / f"{name}.{input_type}.bin"
+
+    def colmap_normal_map_path(self, name: str, input_type: str = "geometric") -> Path:
+        return self.stereo_dir / "normal_maps" / f"{name}.{input_type}.bin"
+
+    @property
+    def colmap_fusion_cfg_path(self) -> Path:
+        return self.stereo_dir / "fusion.cfg"
+
+    @property
+    def colmap_patch_match_cfg_path(self) -> Path:
+        return self.stereo_dir / "patch-match.cfg"
+
+    @property
+    def colmap_fusion_scratch_dir(self) -> Path:
+        """COLMAP dense workspace for ``pycolmap.stereo_fusion``; its sparse model encodes our view graph."""
+        return self.scratch_dir / "colmap_fusion"
+
+    @property
+    def export_dir(self) -> Path:
+        return self.root / "export"
+
+    def export_format_dir(self, fmt: str) -> Path:
+        """``export/<fmt>/``: per-image files of the plain formats (pfm, png16, npy) and the mvsnet tree."""
+        return self.export_dir / fmt
+
+    def export_file(self, fmt: str, name: str, suffix: str) -> Path:
+        """``export/<fmt>/<image name><suffix>``, e.g. ``export/pfm/IMG_1.jpg.depth.pfm``."""
+        return self.export_format_dir(fmt) / f"{name}{suffix}"
+
+    def mvsnet_cam_path(self, index: int) -> Path:
+        return self.export_format_dir("mvsnet") / "cams" / f"{index:08d}_cam.txt"
+
+    def mvsnet_image_path(self, index: int) -> Path:
+        return self.export_format_dir("mvsnet") / "images" / f"{index:08d}.jpg"
+
+    @property
+    def mvsnet_pair_path(self) -> Path:
+        return self.export_format_dir("mvsnet") / "pair.txt"
+
+    @property
+    def mvsnet_names_path(self) -> Path:
+        """``index name`` per line: which workspace image each MVSNet index is."""
+        return self.export_format_dir("mvsnet") / "image_names.txt"
+
+    @property
+    def mesh_path(self) -> Path:
+        return self.root / "mesh.ply"
+
+    @property
+    def imported_poses_dir(self) -> Path:
+        """COLMAP model converted from MVSNet cams / transforms.json for ``--known-poses``."""
+        return self.scratch_dir / "known_poses"
+
+    # --- report (report.py, `deepmvs report`) ----------------------------------------------------
+    @property
+    def report_dir(self) -> Path:
+        return self.root / "report"
+
+    @property
+    def report_index_path(self) -> Path:
+        return self.report_dir / "index.html"
+
+    def report_asset_path(self, name: str) -> Path:
+        """``report/assets/<name>``: the thumbnails and plots ``index.html`` links to (relative links)."""
+        return self.report_dir / "assets" / name
+
+    def log_steps(self) -> list[str]:
+        """Steps that have a finished log ``logs/<step>.json``, sorted by name."""
+        if not self.logs_dir.is_dir():
+            return []
+        return sorted(p.stem for p in self.logs_dir.glob("*.json") if not p.name.startswith(TMP_MARK))
