@@ -74,6 +74,8 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--paper-size", default="128x128", help="WxH of the paper-preset input")
+    ap.add_argument("--paper-neighbors", type=int, default=2, help="neighbours of the paper-preset input")
+    ap.add_argument("--paper-presets", default="paper,paper-stage1", help="comma list of presets to time")
     ap.add_argument("--skip-paper", action="store_true")
     args = ap.parse_args()
     dev = torch.device(args.device)
@@ -141,12 +143,12 @@ def main() -> None:
         # --- paper presets ---------------------------------------------------------------------------------
         if not args.skip_paper:
             pw, ph = (int(v) for v in args.paper_size.lower().split("x"))
-            ref_rgb, ref_cam, nbr_rgbs, nbr_cams = _scene(pw, ph, 2)
+            ref_rgb, ref_cam, nbr_rgbs, nbr_cams = _scene(pw, ph, args.paper_neighbors)
             sw = build_sweep(ref_rgb, ref_cam, nbr_rgbs, nbr_cams, 0.5, 100, None, dev)
             vgg = tmpd / "vgg19.pth"
             shapes = build_model("paper").vgg.conv_shapes()  # type: ignore[union-attr]
             torch.save({k: torch.randn(v) * 0.02 for k, v in shapes.items()}, vgg)
-            for preset in ("paper", "paper-stage1"):
+            for preset in args.paper_presets.split(","):
                 p = W.save_weights(build_model(preset), tmpd / f"{preset}.pt", {})
                 for mode in ("tiled", "full"):
                     mm = DeepMVSMatcher(str(p), device=dev, mode=mode, vgg_weights=vgg)
@@ -156,7 +158,9 @@ def main() -> None:
                         if dev.type == "cuda":
                             torch.cuda.synchronize()
 
-                    rows.append((f"{preset}: {mode}", f"{pw}x{ph}, N=2, D=100", _best(run, 1)))
+                    rows.append(
+                        (f"{preset}: {mode}", f"{pw}x{ph}, N={args.paper_neighbors}, D=100", _best(run, 1))
+                    )
     cpu = platform.processor() or platform.machine()
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"{cpu}, {os.cpu_count()} cores"
     print(f"device: {dev} ({name}); torch {torch.__version__}, {torch.get_num_threads()} threads")

@@ -509,7 +509,12 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
 
     known = None
     if options.known_poses is not None:
-        known = _load_known_poses(Path(options.known_poses), names, sizes, images_dir)
+        from .poses_io import (
+            known_poses_to_model,
+        )  # COLMAP folder as is; MVSNet cams / transforms.json converted
+
+        model_dir = known_poses_to_model(Path(options.known_poses), ws.imported_poses_dir, images_dir)
+        known = _load_known_poses(model_dir, names, sizes, images_dir)
         use = sorted(known.images[i].name for i in known.reg_image_ids())
         if len(use) < len(sizes):
             con.info(
