@@ -21,6 +21,8 @@ from . import __version__, console
 from .errors import DeepMVSError, InputError
 from .workspace import DEFAULT_WORKSPACE, Workspace
 
+DEFAULT_METHOD = "classical"  # becomes "deepmvs" once shipped weights beat classical on the dev data
+
 
 class DeepMVSGroup(click.Group):
     """Maps :class:`DeepMVSError` to a one-line message and its exit code."""
@@ -148,9 +150,10 @@ def sfm_options(f: Callable) -> Callable:
             click.option("--max-image-size", type=click.IntRange(min=100), default=2000, show_default=True),
             click.option(
                 "--known-poses",
-                type=click.Path(exists=True, file_okay=False, path_type=Path),
+                type=click.Path(exists=True, path_type=Path),
                 default=None,
-                help="COLMAP model folder with trusted poses: triangulate instead of mapping.",
+                help="Trusted poses (COLMAP model folder, MVSNet cams/ folder or transforms.json): "
+                "triangulate instead of mapping.",
             ),
         ]
     ):
@@ -187,7 +190,38 @@ def ref_options(f: Callable) -> Callable:
 def dense_options(f: Callable) -> Callable:
     for opt in reversed(
         [
-            click.option("--method", default="classical", show_default=True, help="Matcher: classical."),
+            click.option(
+                "--method",
+                type=click.Choice(["classical", "deepmvs"]),
+                default=DEFAULT_METHOD,
+                show_default=True,
+                help="Matcher: the DeepMVS network or classical ZNCC.",
+            ),
+            click.option(
+                "--model",
+                default="lite",
+                show_default=True,
+                help="deepmvs: preset (lite, paper, paper-stage1) or a weights file PATH.",
+            ),
+            click.option(
+                "--mode",
+                type=click.Choice(["full", "tiled"]),
+                default="full",
+                show_default=True,
+                help="deepmvs paper presets: whole-image patch matching, or the paper's 128/64 tiles.",
+            ),
+            click.option(
+                "--vgg-weights",
+                type=click.Path(exists=True, dir_okay=False, path_type=Path),
+                default=None,
+                help="deepmvs paper preset: torchvision VGG-19 weights file (default: the torch hub cache).",
+            ),
+            click.option(
+                "--vgg-input",
+                type=click.Choice(["imagenet", "raw"]),
+                default=None,
+                help="deepmvs: VGG input normalisation (raw for the authors' released checkpoint).",
+            ),
             click.option("--num-disparities", type=click.IntRange(min=2), default=100, show_default=True),
             click.option(
                 "--image-height",
@@ -263,8 +297,18 @@ def _read_refs(refs: tuple[str, ...]) -> list[str]:
 def _depth_options(kw: dict[str, Any], overwrite: bool):  # noqa: ANN202
     from .depth import DepthOptions
 
+    method_options: dict[str, Any] = {}
+    if kw["method"] == "deepmvs":
+        method_options = {
+            "model": kw["model"],
+            "mode": kw["mode"],
+            "vgg_weights": kw["vgg_weights"],
+            "vgg_input": kw["vgg_input"],
+            "device": kw["device"],
+        }
     return DepthOptions(
         method=kw["method"],
+        method_options=method_options,
         num_disparities=kw["num_disparities"],
         image_height=kw["image_height"] or None,
         max_disparity=kw["max_disparity"],
@@ -479,18 +523,40 @@ _dense_command(
     help="Output PLY (default WS/fused.ply).",
 )
 @fuse_options
+@click.option(
+    "--backend",
+    type=click.Choice(["own", "colmap"]),
+    default="own",
+    show_default=True,
+    help="own: built-in fusion; colmap: pycolmap.stereo_fusion on exported maps (CPU).",
+)
+@click.option(
+    "--max-normal-error",
+    type=click.FloatRange(min=0),
+    default=10.0,
+    show_default=True,
+    help="colmap backend: normal consistency in degrees.",
+)
 @json_option
-def fuse(workspace: Path, output: Path | None, as_json: bool, **kw: Any) -> None:
+def fuse(
+    workspace: Path, output: Path | None, backend: str, max_normal_error: float, as_json: bool, **kw: Any
+) -> None:
     """Fuse the depth maps into one point cloud (binary PLY with colours and normals).
 
     \b
-    Example:
+    Examples:
       deepmvs fuse -w ws -o cloud.ply --min-views 2
+      deepmvs fuse -w ws -o cloud.ply --backend colmap
     """
-    from .fuse import run_fuse
+    if backend == "colmap":
+        from .export import fuse_colmap
 
-    rep = run_fuse(Workspace(workspace), output, _fuse_options(kw))
-    console.info(f"fuse: {rep.num_points} points from {rep.num_views} depth maps")
+        rep = fuse_colmap(Workspace(workspace), output, _fuse_options(kw), max_normal_error=max_normal_error)
+    else:
+        from .fuse import run_fuse
+
+        rep = run_fuse(Workspace(workspace), output, _fuse_options(kw))
+    console.info(f"fuse ({backend}): {rep.num_points} points from {rep.num_views} depth maps")
     _emit(as_json, vars(rep), [rep.output])
 
 
@@ -588,3 +654,6 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+
+# Commands defined in their own modules register themselves on ``cli``.
+from . import cli_export, cli_train, cli_view  # noqa: E402,F401

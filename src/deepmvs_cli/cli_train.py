@@ -1,0 +1,363 @@
+"""``deepmvs train`` and ``deepmvs eval`` (registered on the main click group)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import click
+
+from . import console
+from .cli import cli
+from .errors import InputError
+
+
+def _parse_sets(items: tuple[str, ...]) -> dict[str, str]:
+    out = {}
+    for it in items:
+        key, sep, value = it.partition("=")
+        if not sep or not key.strip():
+            raise InputError(f"--set {it!r}: write KEY=VALUE (e.g. --set patch=96x128)")
+        out[key.strip().replace("-", "_")] = value
+    return out
+
+
+def _print_presets() -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from .train import PRESETS, TrainConfig
+
+    names = list(PRESETS)
+    t = Table(title="deepmvs train presets (--preset NAME, change any value with --set KEY=VALUE)")
+    t.add_column("setting")
+    for n in names:
+        t.add_column(n)
+    dicts = {n: PRESETS[n].to_dict() for n in names}
+    for key in TrainConfig().to_dict():
+        t.add_row(key, *[str(dicts[n][key]) for n in names])
+    Console(file=sys.stdout, soft_wrap=False, width=160).print(t)
+
+
+@cli.command()
+@click.option(
+    "-o",
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="Output folder (checkpoints, logs, weights).",
+)
+@click.option("--preset", default=None, help="Settings preset: lite (CPU), paper-stage1, paper-stage2.")
+@click.option(
+    "--data",
+    "data",
+    multiple=True,
+    help="Training data, repeatable: synth | mvs-synth:DIR | demon:DIR | colmap:WORKSPACE:GT_DIR.",
+)
+@click.option(
+    "--init",
+    "init",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    default=None,
+    help="Initialise from these weights where names match (stage 2 from stage 1).",
+)
+@click.option(
+    "--resume", is_flag=True, help="Continue from the latest checkpoint in OUT (fresh start if none)."
+)
+@click.option(
+    "--resume-from",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    default=None,
+    help="Continue from this checkpoint file.",
+)
+@click.option(
+    "--export",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Where the final weights go (default OUT/final.pt).",
+)
+@click.option("--steps", type=click.IntRange(min=0), default=None)
+@click.option("--batch-size", type=click.IntRange(min=1), default=None)
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None)
+@click.option("--seed", type=int, default=None)
+@click.option(
+    "--workers", "num_workers", type=click.IntRange(min=0), default=None, help="Data loader workers."
+)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None)
+@click.option(
+    "--val-every", type=click.IntRange(min=0), default=None, help="Validate every N steps (0: never)."
+)
+@click.option(
+    "--textures",
+    type=click.Path(exists=True, file_okay=False),
+    default=None,
+    help="A folder of photos used as synthetic textures (besides scikit-image's samples).",
+)
+@click.option(
+    "--set",
+    "sets",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Any TrainConfig value, repeatable (e.g. --set patch=96x128 --set max_neighbors=3).",
+)
+@click.option("--list", "list_presets", is_flag=True, help="Show the presets and every setting, then exit.")
+@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
+def train(
+    out: Path | None,
+    preset: str | None,
+    data: tuple[str, ...],
+    init: Path | None,
+    resume: bool,
+    resume_from: Path | None,
+    export: Path | None,
+    sets: tuple[str, ...],
+    list_presets: bool,
+    as_json: bool,
+    **kw: Any,
+) -> None:
+    """Train the DeepMVS network (REFERENCE section 3) with checkpoints, logs and validation.
+
+    \b
+    Examples:
+      deepmvs train -o runs/lite --preset lite --resume
+      deepmvs train -o runs/s1 --preset paper-stage1 --data mvs-synth:/data/GTAV_540 --device cuda
+      deepmvs train -o runs/s2 --preset paper-stage2 --init runs/s1/final.pt --device cuda
+      deepmvs train -o runs/mine --preset lite --data demon:my_samples --set image_size=192x256
+      deepmvs train --list
+    """
+    from .train import PRESETS, TrainConfig
+    from .train import train as run_train
+
+    if list_presets:
+        _print_presets()
+        return
+    if out is None:
+        raise InputError("name the output folder with -o/--out")
+    saved = out / "config.json"
+    if (resume or resume_from) and preset is None and saved.is_file():
+        try:
+            config = TrainConfig.from_dict(json.loads(saved.read_text()))
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{saved} is unreadable ({exc}); pass --preset to start from a preset") from exc
+        console.info(f"train: settings from {saved}")
+    else:
+        name = preset or "lite"
+        if name not in PRESETS:
+            raise InputError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
+        config = PRESETS[name]
+    changes: dict[str, Any] = {k: v for k, v in kw.items() if v is not None}
+    if data:
+        changes["data"] = tuple(data)
+    if init is not None:
+        changes["init"] = str(init)
+    config = config.replace(**changes).replace(**_parse_sets(sets))
+    if config.model == "paper" and not config.init and not (resume or resume_from):
+        console.warn(
+            "paper-stage2 without --init trains the full network from scratch (the paper starts from stage 1)"
+        )
+    res = run_train(config, out, resume=resume_from or resume, export=export)
+    payload = dict(vars(res))
+    if as_json:
+        from .eval import clean
+
+        click.echo(json.dumps(clean(payload), indent=2))
+    else:
+        click.echo(res.weights)
+
+
+@cli.command("eval")
+@click.option(
+    "--demon",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    default=None,
+    help="A DPSNet/DeMoN-format sample, or a folder of them (view 0 = reference, given poses).",
+)
+@click.option(
+    "-w",
+    "--workspace",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    default=None,
+    help="A workspace to score (with --gt).",
+)
+@click.option(
+    "--gt",
+    "gt_dir",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    default=None,
+    help="Folder of GT z-depth maps <image name>.npy (model units, 0 = none) for --workspace.",
+)
+@click.option(
+    "--method",
+    "methods",
+    multiple=True,
+    help="classical | deepmvs, repeatable (side by side). Workspace default: its existing depth maps.",
+)
+@click.option(
+    "--model",
+    "models",
+    multiple=True,
+    help="deepmvs: lite | paper | a weights file; repeatable (one column each).",
+)
+@click.option(
+    "--min-depth", type=click.FloatRange(min=0), default=None, help="DeMoN default 0.5 (max disparity 2)."
+)
+@click.option(
+    "--max-depth", type=click.FloatRange(min=0, min_open=True), default=None, help="DeMoN default 10."
+)
+@click.option("--num-disparities", type=click.IntRange(min=2), default=100, show_default=True)
+@click.option(
+    "--image-height",
+    type=click.IntRange(min=0),
+    default=480,
+    show_default=True,
+    help="Dense resolution (0 keeps the size).",
+)
+@click.option("--max-disparity", type=float, default=None, help="Override the maximum disparity.")
+@click.option("--neighbors", "num_neighbors", type=click.IntRange(1, 16), default=4, show_default=True)
+@click.option("--no-crf", is_flag=True, help="Argmax instead of DenseCRF.")
+@click.option("--no-subplane", is_flag=True, help="Plane-quantised disparities only.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option(
+    "--thresholds",
+    default=None,
+    help="Comma-separated disparity-error thresholds of the completeness curve (default 0.005 .. 0.2).",
+)
+@click.option(
+    "--border", type=click.IntRange(min=0), default=0, show_default=True, help="Ignore this many pixels."
+)
+@click.option("--no-rephoto", is_flag=True, help="Skip the photometric error.")
+@click.option("--limit", type=click.IntRange(min=1), default=None, help="Only the first N samples / images.")
+@click.option(
+    "-o",
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("deepmvs-eval"),
+    show_default=True,
+    help="Folder for results.json, completeness.png and the working workspaces.",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print the results as JSON on stdout (no table).")
+def eval_cmd(
+    demon: Path | None,
+    workspace: Path | None,
+    gt_dir: Path | None,
+    methods: tuple[str, ...],
+    models: tuple[str, ...],
+    out: Path,
+    as_json: bool,
+    **kw: Any,
+) -> None:
+    """Score depth maps: geometric, photometric (rephotography) and completeness errors (the paper's)
+    plus abs_rel, abs_diff, sq_rel, rmse, rmse_log, a1/a2/a3; per image, then averaged.
+
+    \b
+    Examples:
+      deepmvs eval --demon samples/ --method classical --method deepmvs --model runs/lite/final.pt
+      deepmvs eval --demon samples/ --method deepmvs --model runs/lite/best.pt --model runs/lite/final.pt
+      deepmvs eval -w ws --gt gt_depth/
+      deepmvs eval -w ws --gt gt_depth/ --method classical --json
+    """
+    from .depth import DepthOptions
+    from .eval import (
+        DEFAULT_THRESHOLDS,
+        EvalOptions,
+        evaluate_demon,
+        evaluate_workspace,
+        summarise,
+        write_results,
+    )
+    from .workspace import Workspace
+
+    if (demon is None) == (workspace is None):
+        raise InputError("give either --demon DIR or --workspace WS with --gt DIR")
+    if workspace is not None and gt_dir is None:
+        raise InputError("--workspace needs --gt DIR (GT depth maps <image name>.npy)")
+    thresholds = DEFAULT_THRESHOLDS
+    if kw["thresholds"]:
+        try:
+            thresholds = tuple(sorted(float(x) for x in kw["thresholds"].split(",") if x.strip()))
+        except ValueError as exc:
+            raise InputError(f"--thresholds {kw['thresholds']!r}: comma-separated numbers") from exc
+        if not thresholds:
+            raise InputError("--thresholds needs at least one value")
+    dopt = DepthOptions(
+        num_disparities=kw["num_disparities"],
+        image_height=kw["image_height"] or None,
+        max_disparity=kw["max_disparity"],
+        num_neighbors=kw["num_neighbors"],
+        use_crf=not kw["no_crf"],
+        subplane=not kw["no_subplane"],
+        device=kw["device"],
+    )
+    opts = EvalOptions(
+        methods=tuple(methods) or ("classical",),
+        models=tuple(models),
+        depth=dopt,
+        min_depth=kw["min_depth"],
+        max_depth=kw["max_depth"],
+        thresholds=thresholds,
+        border=kw["border"],
+        rephoto=not kw["no_rephoto"],
+        limit=kw["limit"],
+    )
+    work = out / "work"
+    if demon is not None:
+        rows = evaluate_demon(demon, work, opts)
+        title = f"{demon.name}"
+    else:
+        assert workspace is not None and gt_dir is not None
+        rows = evaluate_workspace(Workspace(workspace), gt_dir, work, opts, tuple(methods) or None)
+        title = f"{workspace.name}"
+    summary = summarise(rows, thresholds)
+    files = write_results(out, rows, summary, title)
+    if as_json:
+        from .eval import clean
+
+        click.echo(json.dumps(clean({"summary": summary, "images": rows, **files}), indent=2))
+        return
+    _print_tables(summary)
+    console.info(f"eval: {files['results']}, plot {files['plot']}")
+
+
+def _print_tables(summary: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from .eval import HEADLINE_THRESHOLDS, METRIC_KEYS
+
+    out = Console(file=sys.stdout, soft_wrap=False)
+    methods = summary["methods"]
+    t = Table(title="mean over images")
+    t.add_column("metric")
+    for m in methods:
+        t.add_column(m, justify="right")
+    for k in [*METRIC_KEYS, *[f"compl@{x:g}" for x in HEADLINE_THRESHOLDS], "images"]:
+        t.add_row(k, *[_f(summary["mean"][m].get(k)) for m in methods])
+    out.print(t)
+    groups = [g for g in summary["groups"] if g != "all"]
+    if len(groups) > 1 or (groups and groups[0] != "other"):
+        g_t = Table(title="per group (abs_rel / geo / photo)")
+        g_t.add_column("group")
+        for m in methods:
+            g_t.add_column(m, justify="right")
+        for g in groups:
+            cells = []
+            for m in methods:
+                r = summary["groups"][g].get(m)
+                cells.append("-" if r is None else f"{_f(r['abs_rel'])} / {_f(r['geo'])} / {_f(r['photo'])}")
+            n = max((r["images"] for r in summary["groups"][g].values()), default=0)
+            g_t.add_row(f"{g} ({n})", *cells)
+        out.print(g_t)
+
+
+def _f(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, int):
+        return str(v)
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        return str(v)
+    return "nan" if x != x else f"{x:.4f}"

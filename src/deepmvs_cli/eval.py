@@ -1,0 +1,512 @@
+"""Scoring disparity maps against ground truth (REFERENCE section 5): ``deepmvs eval``.
+
+Metrics per reference image, then averaged over the images (and per group of DeMoN sample names):
+
+* **geometric error**: mean |disp - disp_gt| over pixels with GT (disparity = inverse depth, model units);
+* **photometric (rephotography) error**: every neighbour is warped into the reference with the predicted
+  disparity; the per-pixel, per-channel median of the valid samples is compared with the reference
+  colour; the error is the L1 norm of the RGB difference (colours in [0, 1], summed over the three
+  channels, as the authors' ``eval.py``), averaged over the pixels that at least one neighbour sees;
+* **completeness**: the fraction of GT pixels whose disparity error is below a threshold, over a range of
+  thresholds (also drawn as a PNG);
+* the standard depth metrics abs_rel, abs_diff, sq_rel, rmse, rmse_log, a1 / a2 / a3
+  (:func:`deepmvs_cli.evaluate.depth_metrics`), GT masked to [min_depth, max_depth].
+
+Inputs: a folder of DPSNet/DeMoN-format samples (each run through the dense pipeline with its given
+poses; view 0 is the reference, the others its neighbours), or a workspace plus a folder of GT depth
+maps ``<image name>.npy`` (its existing depth maps, or fresh ones per ``--method``).
+
+Conventions: GT depth maps are z-depth (0 / NaN = no GT); a prediction is resized (nearest) to the GT
+resolution, its camera with it; pixel coordinates are array-index (top-left pixel centre at (0, 0)).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from . import console
+from .camera import Camera
+from .depth import DepthOptions
+from .errors import InputError
+from .workspace import Workspace, atomic_path, write_json
+
+DEFAULT_THRESHOLDS = tuple(float(x) for x in np.round(np.linspace(0.005, 0.2, 40), 4))
+HEADLINE_THRESHOLDS = (0.01, 0.05, 0.1)
+DEMON_GROUPS = ("mvs", "sun3d", "rgbd", "scenes11")
+METRIC_KEYS = (
+    "geo",
+    "photo",
+    "abs_rel",
+    "abs_diff",
+    "sq_rel",
+    "rmse",
+    "rmse_log",
+    "a1",
+    "a2",
+    "a3",
+)
+
+
+# --------------------------------------------------------------------------------------------------
+# Metrics
+# --------------------------------------------------------------------------------------------------
+def gt_mask(depth_gt: np.ndarray, min_depth: float = 0.0, max_depth: float = np.inf) -> np.ndarray:
+    """Pixels with GT in (min_depth, max_depth) -- the mask of :func:`evaluate.depth_metrics`."""
+    g = np.asarray(depth_gt, np.float64)
+    return np.isfinite(g) & (g > max(min_depth, 0.0)) & (g < max_depth)
+
+
+def geometric_error(disp: np.ndarray, disp_gt: np.ndarray, mask: np.ndarray) -> float:
+    """Mean |disp - disp_gt| over ``mask`` (NaN when the mask is empty)."""
+    if not mask.any():
+        return float("nan")
+    return float(np.mean(np.abs(disp[mask].astype(np.float64) - disp_gt[mask])))
+
+
+def completeness_curve(
+    disp: np.ndarray, disp_gt: np.ndarray, mask: np.ndarray, thresholds: tuple[float, ...] | np.ndarray
+) -> np.ndarray:
+    """Fraction of the GT pixels (``mask``) whose |disp - disp_gt| is below each threshold. A pixel
+    without a prediction (NaN / negative disparity) never counts as complete. Non-decreasing."""
+    t = np.asarray(thresholds, np.float64)
+    n = int(mask.sum())
+    if n == 0:
+        return np.full(len(t), np.nan)
+    d = disp[mask].astype(np.float64)
+    err = np.where(np.isfinite(d) & (d >= 0), np.abs(d - disp_gt[mask]), np.inf)
+    err.sort()
+    return np.searchsorted(err, t, side="left") / n
+
+
+def rephoto(
+    ref_camera: Camera,
+    disparity: np.ndarray,
+    nbr_images: list[np.ndarray],
+    nbr_cameras: list[Camera],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Rephotography of the reference from its neighbours with ``disparity`` (H x W, at the resolution
+    of ``ref_camera``; 0 = infinity, negative / NaN = no prediction).
+
+    Returns ((H, W, 3) float32 per-channel median of the valid neighbour samples in [0, 1], NaN where
+    no neighbour sees the pixel; (H, W) int count of valid samples).
+    """
+    H, W = disparity.shape
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([u.ravel(), v.ravel(), np.ones(H * W)])
+    rays = np.linalg.inv(ref_camera.K) @ rays  # (3, HW), camera z = 1
+    d = disparity.astype(np.float64).ravel()
+    have = np.isfinite(d) & (d >= 0)
+    d = np.where(have, d, 0.0)
+    samples = np.full((len(nbr_images), H, W, 3), np.nan, np.float32)
+    for i, (img, cam) in enumerate(zip(nbr_images, nbr_cameras, strict=True)):
+        R, t = cam.relative_to(ref_camera)
+        x = R @ rays + t[:, None] * d[None]  # homogeneous point [ray / d, 1] scaled by d >= 0
+        z = x[2]
+        front = have & (z > 1e-9)
+        zs = np.where(front, z, 1.0)
+        p = cam.K @ (x / zs)
+        mx = np.where(front, p[0], -10.0).reshape(H, W).astype(np.float32)
+        my = np.where(front, p[1], -10.0).reshape(H, W).astype(np.float32)
+        inside = (mx >= 0) & (mx <= cam.width - 1) & (my >= 0) & (my <= cam.height - 1)
+        im = img.astype(np.float32) / (255.0 if img.dtype == np.uint8 else 1.0)
+        s = cv2.remap(im, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+        samples[i][inside] = s[inside]
+    count = np.isfinite(samples[..., 0]).sum(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels: no neighbour sees them
+        med = np.nanmedian(samples, axis=0) if len(nbr_images) else np.full((H, W, 3), np.nan, np.float32)
+    return med.astype(np.float32), count
+
+
+def photometric_error(
+    ref_image: np.ndarray,
+    ref_camera: Camera,
+    disparity: np.ndarray,
+    nbr_images: list[np.ndarray],
+    nbr_cameras: list[Camera],
+    border: int = 0,
+) -> tuple[float, int]:
+    """(mean L1 RGB rephotography error in [0, 3], number of pixels scored); see the module docstring.
+    ``ref_image`` is (H, W, 3) uint8 at the resolution of ``disparity``."""
+    med, count = rephoto(ref_camera, disparity, nbr_images, nbr_cameras)
+    ref = ref_image.astype(np.float32) / 255.0
+    ok = count > 0
+    if border > 0:
+        ok[:border] = ok[-border:] = False
+        ok[:, :border] = ok[:, -border:] = False
+    if not ok.any():
+        return float("nan"), 0
+    err = np.abs(med - ref).sum(-1)
+    return float(err[ok].mean()), int(ok.sum())
+
+
+def image_metrics(
+    disparity: np.ndarray,
+    depth_gt: np.ndarray,
+    *,
+    min_depth: float = 0.0,
+    max_depth: float = np.inf,
+    thresholds: tuple[float, ...] = DEFAULT_THRESHOLDS,
+    ref_image: np.ndarray | None = None,
+    ref_camera: Camera | None = None,
+    nbr_images: list[np.ndarray] | None = None,
+    nbr_cameras: list[Camera] | None = None,
+    border: int = 0,
+) -> dict[str, Any]:
+    """Every metric of one reference image. ``disparity`` is resized (nearest) to the GT resolution;
+    the rephotography runs at that resolution when a reference image, camera and neighbours are given
+    (``ref_camera`` at the resolution of ``disparity``)."""
+    from .evaluate import depth_metrics
+
+    gt = np.asarray(depth_gt, np.float32)
+    Hg, Wg = gt.shape
+    disp = np.asarray(disparity, np.float32)
+    if disp.shape != gt.shape:
+        disp = cv2.resize(disp, (Wg, Hg), interpolation=cv2.INTER_NEAREST)
+    mask = gt_mask(gt, min_depth, max_depth)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        disp_gt = np.where(mask, 1.0 / gt.astype(np.float64), 0.0)
+        pred_depth = np.where(np.isfinite(disp) & (disp > 0), 1.0 / np.maximum(disp, 1e-12), 0.0)
+    m: dict[str, Any] = depth_metrics(pred_depth, gt, min_depth if min_depth > 0 else 1e-6, max_depth)
+    m["geo"] = geometric_error(disp, disp_gt, mask)
+    curve = completeness_curve(disp, disp_gt, mask, thresholds)
+    m["completeness"] = [float(x) for x in curve]
+    for t in HEADLINE_THRESHOLDS:
+        m[f"compl@{t:g}"] = float(completeness_curve(disp, disp_gt, mask, (t,))[0])
+    m["photo"], m["photo_n"] = float("nan"), 0
+    if ref_image is not None and ref_camera is not None and nbr_images:
+        cam = ref_camera.resized(Wg, Hg) if (ref_camera.height, ref_camera.width) != (Hg, Wg) else ref_camera
+        img = ref_image
+        if img.shape[:2] != (Hg, Wg):
+            img = cv2.resize(img, (Wg, Hg), interpolation=cv2.INTER_AREA)
+        m["photo"], m["photo_n"] = photometric_error(img, cam, disp, nbr_images, nbr_cameras or [], border)
+    return m
+
+
+# --------------------------------------------------------------------------------------------------
+# Aggregation and the plot
+# --------------------------------------------------------------------------------------------------
+def group_of(name: str) -> str:
+    """DeMoN sample names -> their test set (mvs, sun3d, rgbd, scenes11); anything else -> "other"."""
+    head = name.lower().split("_")[0].split("-")[0]
+    return head if head in DEMON_GROUPS else "other"
+
+
+def _mean(xs: list[float]) -> float:
+    a = np.array([x for x in xs if x is not None and np.isfinite(x)], np.float64)
+    return float(a.mean()) if len(a) else float("nan")
+
+
+def summarise(rows: list[dict[str, Any]], thresholds: tuple[float, ...]) -> dict[str, Any]:
+    """Means over images per method, and per (group, method); mean completeness curves per method."""
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    keys = [*METRIC_KEYS, *[f"compl@{t:g}" for t in HEADLINE_THRESHOLDS]]
+    out: dict[str, Any] = {"methods": methods, "mean": {}, "groups": {}, "completeness": {}}
+    for meth in methods:
+        rs = [r for r in rows if r["method"] == meth]
+        out["mean"][meth] = {k: _mean([r["metrics"].get(k) for r in rs]) for k in keys} | {"images": len(rs)}
+        curves = np.array([r["metrics"]["completeness"] for r in rs], np.float64)
+        out["completeness"][meth] = [float(x) for x in np.nanmean(curves, 0)] if len(rs) else []
+    groups = list(dict.fromkeys(r["group"] for r in rows))
+    for g in groups:
+        out["groups"][g] = {}
+        for meth in methods:
+            rs = [r for r in rows if r["method"] == meth and r["group"] == g]
+            if rs:
+                out["groups"][g][meth] = {k: _mean([r["metrics"].get(k) for r in rs]) for k in keys} | {
+                    "images": len(rs)
+                }
+    out["thresholds"] = list(thresholds)
+    return out
+
+
+_COLOURS = [(200, 80, 20), (30, 140, 230), (40, 170, 60), (160, 50, 170), (20, 20, 200), (100, 100, 100)]
+
+
+def plot_completeness(
+    curves: dict[str, list[float]], thresholds: tuple[float, ...] | list[float], path: Path, title: str = ""
+) -> Path:
+    """Draw completeness-vs-threshold curves (one per method) into a PNG with OpenCV."""
+    W, H = 720, 480
+    L, R, T, B = 70, 20, 40, 60
+    img = np.full((H, W, 3), 255, np.uint8)
+    t = np.asarray(thresholds, np.float64)
+    x_max = float(t.max()) if len(t) else 1.0
+
+    def px(xv: float, yv: float) -> tuple[int, int]:
+        return int(round(L + xv / x_max * (W - L - R))), int(round(H - B - yv * (H - T - B)))
+
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for k in range(6):  # y grid 0 .. 1
+        y = k / 5
+        cv2.line(img, px(0, y), px(x_max, y), (225, 225, 225), 1)
+        cv2.putText(img, f"{y:.1f}", (L - 40, px(0, y)[1] + 5), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+    for k in range(6):
+        x = x_max * k / 5
+        cv2.line(img, px(x, 0), px(x, 1), (225, 225, 225), 1)
+        cv2.putText(img, f"{x:.3g}", (px(x, 0)[0] - 14, H - B + 20), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+    cv2.rectangle(img, px(0, 1), px(x_max, 0), (0, 0, 0), 1)
+    cv2.putText(
+        img, "disparity error threshold", (W // 2 - 110, H - 15), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA
+    )
+    cv2.putText(img, "completeness", (5, T - 15), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    if title:
+        cv2.putText(img, title, (W // 2 - 8 * len(title) // 2, T - 15), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    for i, ys in enumerate(curves.values()):
+        pts = [px(float(x), float(y)) for x, y in zip(t, ys, strict=False) if np.isfinite(y)]
+        if len(pts) >= 2:
+            cv2.polylines(img, [np.array(pts, np.int32)], False, _COLOURS[i % len(_COLOURS)], 2, cv2.LINE_AA)
+    n = len(curves)
+    if n:  # legend in the lower right (completeness curves rise towards the top)
+        lw = 50 + 9 * max(len(k) for k in curves)
+        x0, y1 = W - R - 10 - lw, H - B - 10
+        cv2.rectangle(img, (x0, y1 - 22 * n - 6), (W - R - 10, y1), (255, 255, 255), -1)
+        cv2.rectangle(img, (x0, y1 - 22 * n - 6), (W - R - 10, y1), (160, 160, 160), 1)
+        for i, name in enumerate(curves):
+            ly = y1 - 22 * (n - i) + 8
+            cv2.line(img, (x0 + 8, ly), (x0 + 38, ly), _COLOURS[i % len(_COLOURS)], 2, cv2.LINE_AA)
+            cv2.putText(img, name, (x0 + 46, ly + 5), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    path = Path(path)
+    with atomic_path(path, suffix=".png") as tmp:
+        if not cv2.imwrite(str(tmp), img):
+            raise InputError(f"cannot write {path}")
+    return path
+
+
+# --------------------------------------------------------------------------------------------------
+# Runs
+# --------------------------------------------------------------------------------------------------
+@dataclass
+class EvalOptions:
+    methods: tuple[str, ...] = ("classical",)
+    models: tuple[str, ...] = ()  # deepmvs: "lite" | "paper" | weights paths (one column each)
+    depth: DepthOptions = field(default_factory=DepthOptions)
+    min_depth: float | None = None
+    max_depth: float | None = None
+    thresholds: tuple[float, ...] = DEFAULT_THRESHOLDS
+    border: int = 0
+    rephoto: bool = True
+    limit: int | None = None
+
+
+def method_runs(methods: tuple[str, ...], models: tuple[str, ...]) -> list[tuple[str, str, str | None]]:
+    """(label, method, model) per column: ``deepmvs`` once per ``--model`` (labelled
+    ``deepmvs:<name>`` when there are several), other methods once."""
+    out: list[tuple[str, str, str | None]] = []
+    for meth in dict.fromkeys(methods):
+        if meth == "deepmvs" and len(models) > 1:
+            for m in models:
+                p = Path(m)
+                out.append((f"deepmvs:{p.stem if p.suffix else m}", meth, m))
+        else:
+            out.append((meth, meth, models[0] if meth == "deepmvs" and models else None))
+    return out
+
+
+def depth_options_for(method: str, options: EvalOptions, model: str | None = None) -> DepthOptions:
+    """The dense options of ``method`` (``deepmvs`` gets its model and the device)."""
+    mo: dict[str, Any] = dict(options.depth.method_options)
+    if method == "deepmvs":
+        if model:
+            mo["model"] = model
+        mo.setdefault("device", options.depth.device)
+    return dataclasses.replace(options.depth, method=method, method_options=mo, overwrite=True)
+
+
+def demon_samples(root: Path) -> list[Path]:
+    root = Path(root)
+    if (root / "cam.txt").is_file():
+        return [root]
+    if not root.is_dir():
+        raise InputError(f"{root} is not a folder of DPSNet/DeMoN-format samples")
+    out = sorted(p for p in root.iterdir() if (p / "cam.txt").is_file() and (p / "poses.txt").is_file())
+    if not out:
+        raise InputError(f"{root}: no DPSNet/DeMoN-format samples (folders with cam.txt and poses.txt)")
+    return out
+
+
+def _read_prediction(ws: Workspace, name: str) -> tuple[np.ndarray, Camera]:
+    path = ws.depth_path(name)
+    if not path.exists():
+        raise InputError(f"{path} is missing: no depth map for {name}")
+    with np.load(path) as z:
+        disp = z["disparity"].astype(np.float32)
+        K, pose = z["K"], z["cam_from_world"]
+    return disp, Camera(K, pose, disp.shape[1], disp.shape[0])
+
+
+def evaluate_demon(root: Path, work: Path, options: EvalOptions) -> list[dict[str, Any]]:
+    """Run every method on every sample (view 0 = reference, the other views its neighbours, given
+    poses; max disparity 1 / min_depth; GT masked to [min_depth, max_depth], default [0.5, 10])."""
+    from .datasets import load_demon_sample, write_posed_workspace
+    from .depth import run_depth
+    from .select_views import SelectOptions, run_select
+
+    min_d = 0.5 if options.min_depth is None else options.min_depth
+    max_d = 10.0 if options.max_depth is None else options.max_depth
+    if min_d <= 0:
+        raise InputError("--min-depth must be positive for DeMoN-format samples (it sets the max disparity)")
+    samples = demon_samples(root)[: options.limit or None]
+    runs = method_runs(options.methods, options.models)
+    rows = []
+    with console.progress() as prog:
+        task = prog.add_task("eval", total=len(samples) * len(runs))
+        for sdir in samples:
+            sample = load_demon_sample(sdir)
+            if sample.depths[0] is None:
+                raise InputError(
+                    f"{sdir}: the reference view has no GT depth ({Path(sample.names[0]).stem}.npy)"
+                )
+            for label, meth, model in runs:
+                ws = Workspace(Path(work) / _safe(label) / sdir.name)
+                write_posed_workspace(ws, sample, overwrite=True)
+                run_select(ws, SelectOptions())
+                dopt = depth_options_for(meth, options, model)
+                if dopt.max_disparity is None:
+                    dopt = dataclasses.replace(dopt, max_disparity=1.0 / min_d)
+                t0 = time.perf_counter()
+                run_depth(ws, [sample.names[0]], False, dopt)
+                secs = time.perf_counter() - t0
+                disp, cam = _read_prediction(ws, sample.names[0])
+                m = image_metrics(
+                    disp,
+                    sample.depths[0],
+                    min_depth=min_d,
+                    max_depth=max_d,
+                    thresholds=options.thresholds,
+                    ref_image=sample.images[0] if options.rephoto else None,
+                    ref_camera=cam,
+                    nbr_images=sample.images[1:],
+                    nbr_cameras=sample.cameras[1:],
+                    border=options.border,
+                )
+                m["seconds"] = secs
+                rows.append({"name": sdir.name, "group": group_of(sdir.name), "method": label, "metrics": m})
+                prog.advance(task)
+    return rows
+
+
+def _safe(label: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in label)
+
+
+def _scratch_workspace(src: Workspace, dst: Workspace) -> None:
+    """A workspace sharing ``src``'s images and model (symlinks) with its own depth maps."""
+    dst.root.mkdir(parents=True, exist_ok=True)
+    for a, b in ((src.images_dir, dst.images_dir), (src.sparse_dir, dst.sparse_dir)):
+        if b.is_symlink() or b.exists():
+            if b.is_symlink() or b.is_file():
+                b.unlink()
+            else:
+                shutil.rmtree(b)
+        b.symlink_to(a.resolve(), target_is_directory=True)
+    if src.views_path.exists():
+        shutil.copyfile(src.views_path, dst.views_path)
+
+
+def evaluate_workspace(
+    ws: Workspace, gt_dir: Path, work: Path, options: EvalOptions, methods: tuple[str, ...] | None
+) -> list[dict[str, Any]]:
+    """Score a workspace's depth maps against ``gt_dir/<image name>.npy`` (z-depth, model units).
+
+    ``methods`` None: the depth maps already in the workspace; else each method is run (into
+    ``work/<method>``, which shares the workspace's images and model) for the images that have GT.
+    Rephotography uses each reference's first ``depth.num_neighbors`` neighbours of ``views.json``.
+    """
+    from .depth import load_views, read_rgb, run_depth
+    from .select_views import run_select
+    from .sparse import read_model
+    from .train_data import gt_path
+
+    ws.require_model()
+    model = read_model(ws.sparse_dir)
+    names = [v.name for v in model.views if gt_path(gt_dir, v.name) is not None]
+    if not names:
+        raise InputError(f"{gt_dir}: no GT depth map <image name>.npy for any image of {ws.root}")
+    runs: list[tuple[str, Workspace]] = []
+    if methods is None:
+        names = [n for n in names if ws.depth_path(n).exists()]
+        if not names:
+            raise InputError(
+                f"{ws.depth_dir}: no depth maps for the images with GT; pass --method to compute them"
+            )
+        runs.append(("workspace", ws))
+    else:
+        if not ws.views_path.exists():
+            run_select(ws)
+        for label, meth, model_arg in method_runs(methods, options.models):
+            sw = Workspace(Path(work) / _safe(label))
+            _scratch_workspace(ws, sw)
+            run_depth(sw, names[: options.limit or None], False, depth_options_for(meth, options, model_arg))
+            runs.append((label, sw))
+    names = names[: options.limit or None]
+    views = load_views(ws) if ws.views_path.exists() else {"views": []}
+    nbrs_of = {e["name"]: [n["name"] for n in e["neighbors"]] for e in views["views"]}
+    min_d = 0.0 if options.min_depth is None else options.min_depth
+    max_d = np.inf if options.max_depth is None else options.max_depth
+    rows = []
+    cache: dict[str, np.ndarray] = {}
+
+    def image(name: str, cam: Camera) -> np.ndarray:
+        if name not in cache:
+            img = read_rgb(ws.image_path(name))
+            if img.shape[:2] != (cam.height, cam.width):
+                img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+            cache[name] = img
+        return cache[name]
+
+    for label, w in runs:
+        for name in names:
+            disp, cam = _read_prediction(w, name)
+            gt = np.load(gt_path(gt_dir, name)).astype(np.float32)
+            nb = nbrs_of.get(name, [])[: options.depth.num_neighbors] if options.rephoto else []
+            nviews = [model.by_name(n) for n in nb]
+            ref_view = model.by_name(name)
+            m = image_metrics(
+                disp,
+                gt,
+                min_depth=min_d,
+                max_depth=max_d,
+                thresholds=options.thresholds,
+                ref_image=image(name, ref_view.camera) if nb else None,
+                ref_camera=cam,
+                nbr_images=[image(v.name, v.camera) for v in nviews],
+                nbr_cameras=[v.camera for v in nviews],
+                border=options.border,
+            )
+            rows.append({"name": name, "group": "all", "method": label, "metrics": m})
+    return rows
+
+
+def write_results(
+    out: Path, rows: list[dict[str, Any]], summary: dict[str, Any], title: str
+) -> dict[str, str]:
+    """``out/results.json`` (per image + summary) and ``out/completeness.png``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    plot = plot_completeness(summary["completeness"], summary["thresholds"], out / "completeness.png", title)
+    res = out / "results.json"
+    write_json(res, clean({"summary": summary, "images": rows}))
+    return {"results": str(res), "plot": str(plot)}
+
+
+def clean(obj: Any) -> Any:
+    """JSON-safe copy: numpy scalars -> Python, NaN / inf -> None."""
+    if isinstance(obj, dict):
+        return {str(k): clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [clean(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
