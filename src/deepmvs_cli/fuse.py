@@ -218,21 +218,32 @@ def make_point_cloud(points: np.ndarray, colors: np.ndarray, centers: np.ndarray
     return pcd
 
 
+def ply_output(ws: Workspace, output: Path | None, default: Path) -> Path:
+    """The output path of a step that writes a PLY (checked before any work is done)."""
+    ws.require_exists()
+    out = Path(output) if output is not None else default
+    if out.suffix.lower() != ".ply":
+        raise InputError(f"output {out} must end in .ply")
+    return out
+
+
+def load_depth_maps(ws: Workspace) -> list[DepthMap]:
+    """Every finished depth map of the workspace, sorted by image name."""
+    names = ws.depth_names()
+    if not names:
+        raise WorkspaceError(f"no depth maps in {ws.depth_dir}: run `deepmvs depth --all -w {ws.root}` first")
+    return [DepthMap.load(ws.depth_path(n)) for n in names]
+
+
 def run_fuse(
     ws: Workspace, output: Path | None = None, options: FuseOptions = FuseOptions(), overwrite: bool = True
 ) -> FuseReport:
     """Fuse every depth map in the workspace and write a binary PLY (xyz, rgb, normals)."""
     import open3d as o3d
 
-    ws.require_exists()
-    out = Path(output) if output is not None else ws.fused_path
-    if out.suffix.lower() != ".ply":
-        raise InputError(f"output {out} must end in .ply")
-    names = ws.depth_names()
-    if not names:
-        raise WorkspaceError(f"no depth maps in {ws.depth_dir}: run `deepmvs depth --all -w {ws.root}` first")
+    out = ply_output(ws, output, ws.fused_path)
     t0 = time.perf_counter()
-    maps = [DepthMap.load(ws.depth_path(n)) for n in names]
+    maps = load_depth_maps(ws)
     t1 = time.perf_counter()
     P, C, O, rep = fuse_maps(ws, maps, options)
     t2 = time.perf_counter()

@@ -34,8 +34,8 @@ import cv2
 import numpy as np
 
 from . import console
-from .errors import InputError, PipelineError, WorkspaceError
-from .fuse import DepthMap, FuseOptions
+from .errors import InputError, PipelineError
+from .fuse import DepthMap, FuseOptions, load_depth_maps, ply_output
 from .workspace import Workspace, atomic_path
 
 METHODS = ("tsdf", "poisson")
@@ -283,15 +283,9 @@ def run_mesh(ws: Workspace, output: Path | None = None, options: MeshOptions | N
         raise InputError(f"unknown mesh method {options.method!r}; choose one of {', '.join(METHODS)}")
     if not 0 <= options.density_quantile < 1:
         raise InputError("--density-quantile must be in [0, 1)")
-    ws.require_exists()
-    out = Path(output) if output is not None else ws.mesh_path
-    if out.suffix.lower() != ".ply":
-        raise InputError(f"output {out} must end in .ply")
-    names = ws.depth_names()
-    if not names:
-        raise WorkspaceError(f"no depth maps in {ws.depth_dir}: run `deepmvs depth --all -w {ws.root}` first")
+    out = ply_output(ws, output, ws.mesh_path)
     t0 = time.perf_counter()
-    maps = [DepthMap.load(ws.depth_path(n)) for n in names]
+    maps = load_depth_maps(ws)
     voxel = options.voxel_size
     extent = None
     if voxel is None or (options.method == "poisson" and options.poisson_depth is None):
