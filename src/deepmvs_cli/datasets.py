@@ -73,3 +73,67 @@ def write_posed_workspace(ws: Workspace, sample: PosedSample, overwrite: bool = 
             cv2.imwrite(str(out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     with atomic_dir(ws.sparse_dir) as tmp_sparse:
         write_model(tmp_sparse, sample.names, sample.cameras)
+
+
+def _quat_to_R(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) -> 3 x 3 rotation (written out: numpy has none built in)."""
+    q = np.array([qw, qx, qy, qz], dtype=np.float64)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise InputError(f"cannot read {path}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def load_scannet_mvs2d(folder: Path) -> PosedSample:
+    """The MVS2D ScanNet demo layout: ``rgb/*.jpg``, ``depth/<frame>.png`` (uint16 mm, 0 = invalid,
+    only for some frames), ``pose/<frame>.txt`` (4 x 4 **world-to-camera**), ``intrinsics.txt``
+    (3 x 3, COLMAP-style centre convention assumed). The frame with depth comes first."""
+    folder = Path(folder)
+    K = np.loadtxt(folder / "intrinsics.txt").reshape(3, 3)
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    frames = sorted(p.stem for p in (folder / "rgb").glob("*.jpg"))
+    frames.sort(key=lambda f: not (folder / "depth" / f"{f}.png").exists())
+    names, imgs, cams, depths = [], [], [], []
+    for f in frames:
+        img = _read_rgb(folder / "rgb" / f"{f}.jpg")
+        pose = np.loadtxt(folder / "pose" / f"{f}.txt").reshape(4, 4)[:3]
+        d = folder / "depth" / f"{f}.png"
+        names.append(f"{f}.jpg")
+        imgs.append(img)
+        cams.append(Camera(K, pose, img.shape[1], img.shape[0]))
+        depths.append(
+            cv2.imread(str(d), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0 if d.exists() else None
+        )
+    return PosedSample(names, imgs, cams, depths)
+
+
+def load_tum_style_rgbd(folder: Path, K: np.ndarray, depth_scale: float, depth_ext: str) -> PosedSample:
+    """slambook2-style RGB-D frames: ``color/<i>.png``, ``depth/<i><depth_ext>`` (uint16, depth = value /
+    ``depth_scale``), ``pose.txt`` lines ``tx ty tz qx qy qz qw`` **camera-to-world** (one per frame,
+    in order). ``K`` is given in the array-index convention."""
+    folder = Path(folder)
+    poses = np.loadtxt(folder / "pose.txt").reshape(-1, 7)
+    names, imgs, cams, depths = [], [], [], []
+    for i, row in enumerate(poses, start=1):
+        img = _read_rgb(folder / "color" / f"{i}.png")
+        R_wc = _quat_to_R(*row[3:])
+        R = R_wc.T
+        t = -R @ row[:3]
+        d = cv2.imread(str(folder / "depth" / f"{i}{depth_ext}"), cv2.IMREAD_UNCHANGED)
+        names.append(f"{i}.png")
+        imgs.append(img)
+        cams.append(Camera(K, np.c_[R, t], img.shape[1], img.shape[0]))
+        depths.append(None if d is None else d.astype(np.float32) / depth_scale)
+    return PosedSample(names, imgs, cams, depths)

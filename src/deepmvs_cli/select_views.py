@@ -56,17 +56,31 @@ def rank_by_shared_points(ref: View, others: list[View]) -> list[tuple[View, int
 def rank_by_viewing_direction(
     ref: View, others: list[View], scene_depth: float | None
 ) -> list[tuple[View, float]]:
-    """Pose rule: views whose optical axis is within 90 deg of the reference's, and which see the point
-    at ``scene_depth`` on the reference's optical axis in front of them, ranked by the cosine of the
-    angle between the axes (ties: by id)."""
+    """Pose rule: views whose optical axis is within 90 deg of the reference's and which see a point
+    of the reference's optical axis (inside their image, in front of them), ranked by the cosine of
+    the angle between the axes (ties: by id).
+
+    The point is taken at ``scene_depth`` when it is known (median sparse-point depth); otherwise at
+    depths from 0.5 to 16 times the median distance to the other cameras, any of which may qualify.
+    """
     d_ref = ref.camera.viewing_direction
-    depth = scene_depth if scene_depth and scene_depth > 0 else 1.0
-    target = ref.camera.center + depth * d_ref
+    if scene_depth and scene_depth > 0:
+        depths = np.array([scene_depth])
+    else:
+        base = (
+            np.median([np.linalg.norm(v.camera.center - ref.camera.center) for v in others])
+            if others
+            else 1.0
+        )
+        depths = max(float(base), 1e-6) * np.array([0.5, 1.0, 2.0, 4.0, 8.0, 16.0])
+    targets = ref.camera.center + depths[:, None] * d_ref
     out = []
     for v in others:
         cos = float(np.dot(d_ref, v.camera.viewing_direction))
-        z = v.camera.to_cam(target[None])[0, 2]
-        if cos > 0 and z > 0:
+        uv, z = v.camera.project(targets)
+        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= v.camera.width - 1)
+        inside &= (uv[:, 1] >= 0) & (uv[:, 1] <= v.camera.height - 1)
+        if cos > 0 and inside.any():
             out.append((v, cos))
     out.sort(key=lambda x: (-x[1], x[0].image_id))
     return out
