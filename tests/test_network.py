@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from deepmvs_cli import weights as W
 from deepmvs_cli.camera import Camera
-from deepmvs_cli.deep_matcher import DeepMVSMatcher, axis_tiles, shipped_weights
+from deepmvs_cli.deep_matcher import DeepMVSMatcher, axis_tiles
 from deepmvs_cli.errors import InputError
 from deepmvs_cli.matching import get_matcher
 from deepmvs_cli.network import (
@@ -330,9 +330,10 @@ def test_stage2_initialises_from_stage1():
 
 
 # --- the matcher ------------------------------------------------------------------------------------
-def test_lite_matcher_without_weights_says_how_to_pass_them():
-    if shipped_weights("lite") is not None:
-        pytest.skip("trained lite weights are shipped")
+def test_lite_matcher_without_weights_says_how_to_pass_them(monkeypatch):
+    import deepmvs_cli.deep_matcher as dm
+
+    monkeypatch.setattr(dm, "shipped_weights", lambda preset="lite": None)  # as on a checkout without them
     with pytest.raises(InputError, match="--model PATH"):
         DeepMVSMatcher("lite")
     with pytest.raises(InputError, match="--model PATH"):

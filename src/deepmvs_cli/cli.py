@@ -18,10 +18,9 @@ import click
 from rich.markup import escape
 
 from . import __version__, console
+from .constants import DEFAULT_METHOD
 from .errors import DeepMVSError, InputError
 from .workspace import DEFAULT_WORKSPACE, Workspace
-
-DEFAULT_METHOD = "classical"  # becomes "deepmvs" once shipped weights beat classical on the dev data
 
 
 class DeepMVSGroup(click.Group):

@@ -23,6 +23,7 @@ import torch
 
 from . import console
 from .camera import Camera
+from .constants import DEFAULT_METHOD
 from .crf import CRFOptions, refine
 from .errors import DeepMVSError, InputError, PipelineError, WorkspaceError
 from .matching import get_matcher
@@ -35,7 +36,7 @@ SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
 
 @dataclass(frozen=True)
 class DepthOptions:
-    method: str = "classical"
+    method: str = DEFAULT_METHOD
     method_options: dict[str, Any] = field(default_factory=dict)  # matcher parameters (e.g. window)
     num_disparities: int = 100
     image_height: int | None = 540
