@@ -28,7 +28,7 @@ import math
 import random
 import time
 import typing
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -219,39 +219,27 @@ def _tuple_elem(hint: Any) -> type:
     return str
 
 
+# REFERENCE section 3, stage 1: pretraining network, Adam 1e-5, clip 1.0, 320k iterations, batch 1.
+_PAPER_STAGE1 = TrainConfig(
+    name="paper-stage1",
+    model="paper-stage1",
+    steps=320_000,
+    batch_size=1,
+    lr=1e-5,
+    grad_clip=1.0,
+    patch=(64, 64),
+    synth_size=(360, 480),
+    val_patch=(64, 64),
+    val_every=5000,
+    checkpoint_every=5000,
+    log_every=50,
+    num_workers=4,
+)
+
 PRESETS: dict[str, TrainConfig] = {
-    # REFERENCE section 3, stage 1: pretraining network, Adam 1e-5, clip 1.0, 320k iterations, batch 1.
-    "paper-stage1": TrainConfig(
-        name="paper-stage1",
-        model="paper-stage1",
-        steps=320_000,
-        batch_size=1,
-        lr=1e-5,
-        grad_clip=1.0,
-        patch=(64, 64),
-        synth_size=(360, 480),
-        val_patch=(64, 64),
-        val_every=5000,
-        checkpoint_every=5000,
-        log_every=50,
-        num_workers=4,
-    ),
+    "paper-stage1": _PAPER_STAGE1,
     # Stage 2: full network initialised from stage 1 (--init), Adam 1e-6, clip 0.1, 320k iterations.
-    "paper-stage2": TrainConfig(
-        name="paper-stage2",
-        model="paper",
-        steps=320_000,
-        batch_size=1,
-        lr=1e-6,
-        grad_clip=0.1,
-        patch=(64, 64),
-        synth_size=(360, 480),
-        val_patch=(64, 64),
-        val_every=5000,
-        checkpoint_every=5000,
-        log_every=50,
-        num_workers=4,
-    ),
+    "paper-stage2": replace(_PAPER_STAGE1, name="paper-stage2", model="paper", lr=1e-6, grad_clip=0.1),
     # CPU-sized: the lite network (matching at 1/4 resolution), Adam 5e-4 with warmup and cosine decay,
     # batch 4 of 96 x 128 crops from 192 x 256 synthetic renders (about 1-2 s per step on 2 CPU cores).
     "lite": TrainConfig(
