@@ -249,7 +249,10 @@ def test_colmap_prints_nothing_and_corrupt_images_are_skipped(tmp_path):
         "run_sfm(Path(sys.argv[1]), Workspace(sys.argv[2]), SfmOptions(max_image_size=320))"
     )
     proc = subprocess.run(
-        [sys.executable, "-c", code, str(img), str(ws.root)], capture_output=True, text=True, timeout=300,
+        [sys.executable, "-c", code, str(img), str(ws.root)],
+        capture_output=True,
+        text=True,
+        timeout=300,
         env={**os.environ, "TTY_COMPATIBLE": "1"},  # rich draws progress only on a terminal: pretend
     )
     assert proc.returncode == 0, proc.stderr[-2000:]

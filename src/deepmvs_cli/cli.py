@@ -283,6 +283,16 @@ def fuse_options(f: Callable) -> Callable:
     return f
 
 
+def max_normal_error_option(f: Callable) -> Callable:
+    return click.option(
+        "--max-normal-error",
+        type=click.FloatRange(min=0),
+        default=10.0,
+        show_default=True,
+        help="COLMAP fusion (--backend colmap / export --fuse): normal consistency in degrees.",
+    )(f)
+
+
 def _read_refs(refs: tuple[str, ...]) -> list[str]:
     out: list[str] = []
     for r in refs:
@@ -529,13 +539,7 @@ _dense_command(
     show_default=True,
     help="own: built-in fusion; colmap: pycolmap.stereo_fusion on exported maps (CPU).",
 )
-@click.option(
-    "--max-normal-error",
-    type=click.FloatRange(min=0),
-    default=10.0,
-    show_default=True,
-    help="colmap backend: normal consistency in degrees.",
-)
+@max_normal_error_option
 @json_option
 def fuse(
     workspace: Path, output: Path | None, backend: str, max_normal_error: float, as_json: bool, **kw: Any

@@ -9,7 +9,15 @@ from typing import Any
 import click
 
 from . import console
-from .cli import _emit, _fuse_options, cli, fuse_options, json_option, workspace_option
+from .cli import (
+    _emit,
+    _fuse_options,
+    cli,
+    fuse_options,
+    json_option,
+    max_normal_error_option,
+    workspace_option,
+)
 from .workspace import Workspace
 
 
@@ -53,13 +61,7 @@ from .workspace import Workspace
     default=None,
     help="PLY of --fuse (default WS/fused.ply).",
 )
-@click.option(
-    "--max-normal-error",
-    type=click.FloatRange(min=0),
-    default=10.0,
-    show_default=True,
-    help="COLMAP fusion's normal consistency (degrees).",
-)
+@max_normal_error_option
 @fuse_options
 @json_option
 def export_cmd(
