@@ -97,6 +97,13 @@ class Camera:
             uv = (pc @ self.K.T)[:, :2] / z[:, None]
         return uv, z
 
+    def unproject(self, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """N x 2 pixel coordinates (array-index convention) with N z-depths -> N x 3 world points."""
+        uv = np.asarray(uv, dtype=np.float64)
+        rays = np.concatenate([uv, np.ones((len(uv), 1))], axis=1) @ np.linalg.inv(self.K).T  # z = 1
+        Xc = rays * np.asarray(z, dtype=np.float64)[:, None]
+        return (Xc - self.t) @ self.R  # R^T (Xc - t) for row vectors
+
     def relative_to(self, ref: Camera) -> tuple[np.ndarray, np.ndarray]:
         """(R, t) of ``self_from_ref``: maps reference-camera coordinates into this camera."""
         R = self.R @ ref.R.T

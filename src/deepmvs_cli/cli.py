@@ -283,6 +283,16 @@ def fuse_options(f: Callable) -> Callable:
     return f
 
 
+def cloud_output_option(f: Callable) -> Callable:
+    return click.option(
+        "-o",
+        "--output",
+        type=click.Path(dir_okay=False, path_type=Path),
+        default=None,
+        help="Output PLY of the fused cloud (default WS/fused.ply).",
+    )(f)
+
+
 def max_normal_error_option(f: Callable) -> Callable:
     return click.option(
         "--max-normal-error",
@@ -524,13 +534,7 @@ _dense_command(
 
 @cli.command()
 @workspace_option
-@click.option(
-    "-o",
-    "--output",
-    type=click.Path(dir_okay=False, path_type=Path),
-    default=None,
-    help="Output PLY (default WS/fused.ply).",
-)
+@cloud_output_option
 @fuse_options
 @click.option(
     "--backend",
@@ -566,13 +570,7 @@ def fuse(
 @cli.command()
 @click.argument("images", type=click.Path(path_type=Path))
 @workspace_option
-@click.option(
-    "-o",
-    "--output",
-    type=click.Path(dir_okay=False, path_type=Path),
-    default=None,
-    help="Output PLY (default WS/fused.ply).",
-)
+@cloud_output_option
 @sfm_options
 @select_options
 @dense_options

@@ -13,6 +13,7 @@ from .cli import (
     _emit,
     _fuse_options,
     cli,
+    cloud_output_option,
     fuse_options,
     json_option,
     max_normal_error_option,
@@ -54,13 +55,7 @@ from .workspace import Workspace
 @click.option(
     "--fuse", "do_fuse", is_flag=True, help="Then fuse the COLMAP maps with pycolmap.stereo_fusion."
 )
-@click.option(
-    "-o",
-    "--output",
-    type=click.Path(dir_okay=False, path_type=Path),
-    default=None,
-    help="PLY of --fuse (default WS/fused.ply).",
-)
+@cloud_output_option
 @max_normal_error_option
 @fuse_options
 @json_option

@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .camera import Camera
+from .camera import Camera, K_from_colmap
 from .errors import InputError
 from .sparse import write_model
 from .workspace import Workspace, atomic_dir
@@ -45,9 +45,7 @@ def load_demon_sample(folder: Path) -> PosedSample:
     if len(images) != len(poses):
         raise InputError(f"{folder}: {len(images)} images but {len(poses)} poses in poses.txt")
     names, rgbs, cams, depths = [], [], [], []
-    Kidx = K.copy()
-    Kidx[0, 2] -= 0.5
-    Kidx[1, 2] -= 0.5
+    Kidx = K_from_colmap(K)
     for p, pose in zip(images, poses, strict=True):
         bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
         if bgr is None:
@@ -100,9 +98,7 @@ def load_scannet_mvs2d(folder: Path) -> PosedSample:
     only for some frames), ``pose/<frame>.txt`` (4 x 4 **world-to-camera**), ``intrinsics.txt``
     (3 x 3, COLMAP-style centre convention assumed). The frame with depth comes first."""
     folder = Path(folder)
-    K = np.loadtxt(folder / "intrinsics.txt").reshape(3, 3)
-    K[0, 2] -= 0.5
-    K[1, 2] -= 0.5
+    K = K_from_colmap(np.loadtxt(folder / "intrinsics.txt").reshape(3, 3))
     frames = sorted(p.stem for p in (folder / "rgb").glob("*.jpg"))
     frames.sort(key=lambda f: not (folder / "depth" / f"{f}.png").exists())
     names, imgs, cams, depths = [], [], [], []

@@ -208,7 +208,7 @@ def _run_per_ref(
         console.info(f"{step}: skipped {len(rep.skipped)} finished view(s) (use --overwrite to redo)")
     ws.write_log(
         step,
-        _options_dict(options),
+        asdict(options),
         rep.timings,
         refs=[e["name"] for e in entries],
         done=rep.done,
@@ -219,10 +219,6 @@ def _run_per_ref(
         kind = InputError if all(isinstance(e, InputError) for e in errors) else PipelineError
         raise kind(f"{step} failed for {len(errors)} of {len(entries)} view(s); first: {errors[0]}")
     return rep
-
-
-def _options_dict(options: DepthOptions) -> dict[str, Any]:
-    return asdict(options)
 
 
 def _meta(entry: dict[str, Any], sweep: PlaneSweep, options: DepthOptions, method: str) -> dict[str, Any]:

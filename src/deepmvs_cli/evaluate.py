@@ -59,10 +59,7 @@ def backproject_depth(depth: np.ndarray, camera: Camera, stride: int = 1) -> np.
     """World points (M, 3) of the pixels with depth > 0 (every ``stride``-th pixel)."""
     d = depth[::stride, ::stride]
     v, u = np.nonzero(d > 0)
-    z = d[v, u].astype(np.float64)
-    u, v = u * stride, v * stride
-    rays = np.stack([u, v, np.ones_like(u)], -1).astype(np.float64) @ np.linalg.inv(camera.K).T
-    return (rays * z[:, None] - camera.t) @ camera.R
+    return camera.unproject(np.stack([u * stride, v * stride], -1), d[v, u])
 
 
 def cloud_accuracy_completeness(

@@ -89,11 +89,8 @@ class FuseReport:
 def backproject(dm: DepthMap, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World points (M, 3) and pixel coordinates (M, 2) of the masked pixels of ``dm``."""
     v, u = np.nonzero(mask)
-    z = 1.0 / dm.disparity[v, u].astype(np.float64)
-    rays = np.stack([u, v, np.ones_like(u)], -1).astype(np.float64) @ np.linalg.inv(dm.camera.K).T
-    Xc = rays * z[:, None]
-    Xw = (Xc - dm.camera.t) @ dm.camera.R  # R^T (Xc - t) for row vectors
-    return Xw, np.stack([u, v], -1).astype(np.float64)
+    uv = np.stack([u, v], -1).astype(np.float64)
+    return dm.camera.unproject(uv, 1.0 / dm.disparity[v, u].astype(np.float64)), uv
 
 
 def _check_view(
@@ -118,8 +115,7 @@ def _check_view(
     z_map = 1.0 / other.disparity[vj_i, uj_i].astype(np.float64)
     depth_ok = np.abs(z[idx] - z_map) <= opts.max_depth_error * z_map
     idx, uj_i, vj_i, z_map = idx[depth_ok], uj_i[depth_ok], vj_i[depth_ok], z_map[depth_ok]
-    rays = np.stack([uj_i, vj_i, np.ones_like(uj_i)], -1).astype(np.float64) @ np.linalg.inv(other.camera.K).T
-    Xo = (rays * z_map[:, None] - other.camera.t) @ other.camera.R
+    Xo = other.camera.unproject(np.stack([uj_i, vj_i], -1), z_map)
     back, zb = cam_i.project(Xo)
     err = np.linalg.norm(back - uv_i[idx], axis=1)
     reproj_ok = (zb > 0) & (err <= opts.max_reproj_error)

@@ -29,22 +29,24 @@ def run_pipeline(
     from .sfm import run_sfm
 
     t: dict[str, float] = {}
-    t0 = time.perf_counter()
-    console.info("[bold]1/4 sfm[/bold]")
-    run_sfm(images, ws, sfm_options)
-    t["sfm"] = time.perf_counter() - t0
-    console.info("[bold]2/4 select[/bold]")
-    if overwrite or not ws.views_path.exists():
-        run_select(ws, select_options)
-    else:
-        console.info("select: views.json exists (use --overwrite to redo)")
-    t["select"] = time.perf_counter() - t0 - t["sfm"]
-    console.info("[bold]3/4 depth[/bold]")
-    rep = run_depth(ws, [], True, depth_options)
-    t["depth"] = time.perf_counter() - t0 - t["sfm"] - t["select"]
-    console.info("[bold]4/4 fuse[/bold]")
-    frep = run_fuse(ws, output, fuse_options)
-    t["fuse"] = time.perf_counter() - t0 - sum(t.values())
+
+    def step(i: int, name: str, fn):  # noqa: ANN001, ANN202 - a timed pipeline step
+        console.info(f"[bold]{i}/4 {name}[/bold]")
+        t0 = time.perf_counter()
+        out = fn()
+        t[name] = time.perf_counter() - t0
+        return out
+
+    def select() -> None:
+        if overwrite or not ws.views_path.exists():
+            run_select(ws, select_options)
+        else:
+            console.info("select: views.json exists (use --overwrite to redo)")
+
+    step(1, "sfm", lambda: run_sfm(images, ws, sfm_options))
+    step(2, "select", select)
+    rep = step(3, "depth", lambda: run_depth(ws, [], True, depth_options))
+    frep = step(4, "fuse", lambda: run_fuse(ws, output, fuse_options))
     return {
         "cloud": frep.output,
         "num_points": frep.num_points,

@@ -62,12 +62,6 @@ class SparseModel:
         return self.points[idx[ok]]
 
 
-def _pose_matrix(image) -> np.ndarray:  # noqa: ANN001 - pycolmap.Image
-    pose = image.cam_from_world
-    pose = pose() if callable(pose) else pose
-    return np.asarray(pose.matrix(), dtype=np.float64)
-
-
 def read_model(path: Path, require_pinhole: bool = True) -> SparseModel:
     """Read a COLMAP model folder (binary or text) with registered images.
 
@@ -94,12 +88,8 @@ def read_model(path: Path, require_pinhole: bool = True) -> SparseModel:
                 f"{path}: camera {im.camera_id} is {cam.model_name}; dense steps need an undistorted "
                 "PINHOLE model (run `deepmvs sfm`, which undistorts)"
             )
-        Kc = np.asarray(cam.calibration_matrix(), dtype=np.float64)
-        K = Kc.copy()
-        K[0, 2] -= 0.5
-        K[1, 2] -= 0.5
         ids = np.array(sorted({int(p.point3D_id) for p in im.points2D if p.has_point3D()}), dtype=np.int64)
-        views.append(View(int(image_id), im.name, Camera(K, _pose_matrix(im), cam.width, cam.height), ids))
+        views.append(View(int(image_id), im.name, Camera.from_pycolmap(im, cam), ids))
     pids = np.array(sorted(rec.point3D_ids()), dtype=np.int64)
     pts = np.array([rec.point3D(int(i)).xyz for i in pids], dtype=np.float64).reshape(-1, 3)
     return SparseModel(views, pids, pts)
