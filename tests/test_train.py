@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import cv2
@@ -138,6 +139,28 @@ def test_sample_shapes_and_label_rule(seq):
     top_disp = float(seq.frame(0).disparity.max())
     assert m > 0 and m <= max(float(seq.frame(i).disparity.max()) for i in range(len(seq))) * 2.0 + 1e-6
     assert top_disp > 0
+
+
+def test_wide_max_disparity_puts_the_scene_in_the_low_planes(seq):
+    """max_disp_wide_prob = 1: max disparity = frame max GT disparity x a factor drawn log-uniformly
+    in max_disp_wide, so the labels only reach about (D - 1) / factor."""
+    opt = dataclasses.replace(OPT, max_disp_wide_prob=1.0, max_disp_wide=(5.0, 8.0))
+    factors, tops = [], []
+    for k in range(6):
+        s = draw_sample(seq, 1, np.random.default_rng(k), opt)
+        assert s is not None
+        r = int(s["ref_index"])
+        top = float(seq.frame(r).disparity[seq.frame(r).valid].max())
+        factors.append(float(s["max_disparity"]) / top)
+        tops.append(int(s["label"].max()))
+    assert all(5.0 - 1e-6 <= f <= 8.0 + 1e-6 for f in factors)
+    assert len({round(f, 6) for f in factors}) > 1  # drawn, not fixed
+    assert max(tops) <= round((D - 1) / 5.0) + 1
+    # the paper rule (default) keeps the factor within max_disp_clip
+    s = draw_sample(seq, 1, np.random.default_rng(0), OPT)
+    r = int(s["ref_index"])
+    f = float(s["max_disparity"]) / float(seq.frame(r).disparity[seq.frame(r).valid].max())
+    assert OPT.max_disp_clip[0] - 1e-6 <= f <= OPT.max_disp_clip[1] + 1e-6
 
 
 def test_invalid_gt_is_minus_one_and_sky_is_label_zero():

@@ -101,6 +101,8 @@ class TrainConfig:
     max_disp_std: float = 0.2
     max_disp_clip: tuple[float, float] = (0.8, 2.0)
     max_disp_quantile: float = 1.0
+    max_disp_wide_prob: float = 0.0
+    max_disp_wide: tuple[float, float] = (1.0, 10.0)
     image_size: tuple[int, int] | None = None  # (H, W) resize of file datasets
     photometric: bool = True
     aug_gain: tuple[float, float] = (0.7, 1.35)
@@ -262,6 +264,11 @@ PRESETS: dict[str, TrainConfig] = {
         num_workers=1,
     ),
 }
+# Fine-tuning of ``lite`` (``--init`` its weights) for user-fixed depth ranges: 60 % of the samples take
+# a max disparity 1-10x the nearest point (scene in the low planes, as with ``--min-depth 0.5`` indoors).
+PRESETS["lite-wide"] = replace(
+    PRESETS["lite"], name="lite-wide", steps=4000, lr=3e-4, warmup_steps=100, max_disp_wide_prob=0.6
+)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -77,6 +77,11 @@ class SampleOptions:
     max_disp_std: float = 0.2
     max_disp_clip: tuple[float, float] = (0.8, 2.0)  # ... with the factor clipped to this range
     max_disp_quantile: float = 1.0  # 1.0 = the maximum (paper); < 1 is robust to GT outliers
+    # With this probability the factor is instead log-uniform in ``max_disp_wide``: a range fixed by the
+    # user (``--min-depth``, ``--max-disparity``) leaves the scene in the lowest planes, which the paper
+    # rule (nearest point near the last plane) never shows the network.
+    max_disp_wide_prob: float = 0.0
+    max_disp_wide: tuple[float, float] = (1.0, 10.0)
     image_size: tuple[int, int] | None = None  # (H, W) every frame is resized to (None: native)
     photometric: bool = True
     aug_gain: tuple[float, float] = (0.7, 1.35)  # exposure factor per view
@@ -258,7 +263,11 @@ def draw_sample(
         top = float(gt.max() if opt.max_disp_quantile >= 1 else np.quantile(gt, opt.max_disp_quantile))
         if not top > 0:
             continue  # everything at infinity: no range to learn
-        factor = float(np.clip(rng.normal(opt.max_disp_mean, opt.max_disp_std), *opt.max_disp_clip))
+        if opt.max_disp_wide_prob > 0 and rng.random() < opt.max_disp_wide_prob:
+            lo, hi = np.log(opt.max_disp_wide[0]), np.log(opt.max_disp_wide[1])
+            factor = float(np.exp(rng.uniform(lo, hi)))
+        else:
+            factor = float(np.clip(rng.normal(opt.max_disp_mean, opt.max_disp_std), *opt.max_disp_clip))
         max_disp = top * factor
         nbr_idx = [int(i) for i in rng.choice(cands, size=num_neighbors, replace=False)]
         nbr_frames = [seq.frame(i) for i in nbr_idx]
