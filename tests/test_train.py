@@ -163,6 +163,21 @@ def test_wide_max_disparity_puts_the_scene_in_the_low_planes(seq):
     assert OPT.max_disp_clip[0] - 1e-6 <= f <= OPT.max_disp_clip[1] + 1e-6
 
 
+def test_plain_surfaces_remove_texture_but_not_geometry():
+    textured = synth_sequence(5, TINY_SYNTH).frame(0)
+    plain = synth_sequence(5, dataclasses.replace(TINY_SYNTH, plain_prob=1.0)).frame(0)
+    assert np.array_equal(textured.disparity, plain.disparity)
+    hit = textured.disparity > 0
+
+    def detail(img):  # mean |Laplacian| on surfaces, away from depth edges
+        lap = np.abs(cv2.Laplacian(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), cv2.CV_32F))
+        edge = cv2.dilate(cv2.Canny((textured.disparity * 50).astype(np.uint8), 1, 2), np.ones((5, 5)))
+        keep = hit & (edge == 0)
+        return float(lap[keep].mean())
+
+    assert detail(plain.image) < 0.3 * detail(textured.image)
+
+
 def test_invalid_gt_is_minus_one_and_sky_is_label_zero():
     seq = _plane_sequence(invalid_box=(0, 64, 0, 8), sky_rows=10)
     opt = SampleOptions(patch=(64, 80), num_planes=D, max_neighbors=2, min_valid=0.5)

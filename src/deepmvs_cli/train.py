@@ -124,6 +124,7 @@ class TrainConfig:
     synth_mix_prob: float = 0.3
     synth_pattern_prob: float = 0.15
     synth_low_contrast_prob: float = 0.15
+    synth_plain_prob: float = 0.0
     synth_supersample: int = 2
     synth_reuse: int = 4
     textures: str | None = None
@@ -265,9 +266,16 @@ PRESETS: dict[str, TrainConfig] = {
     ),
 }
 # Fine-tuning of ``lite`` (``--init`` its weights) for user-fixed depth ranges: 60 % of the samples take
-# a max disparity 1-10x the nearest point (scene in the low planes, as with ``--min-depth 0.5`` indoors).
+# a max disparity 1-10x the nearest point (scene in the low planes, as with ``--min-depth 0.5`` indoors),
+# and a quarter of the objects are untextured (textureless walls and tables at finite depth, not sky).
 PRESETS["lite-wide"] = replace(
-    PRESETS["lite"], name="lite-wide", steps=4000, lr=3e-4, warmup_steps=100, max_disp_wide_prob=0.6
+    PRESETS["lite"],
+    name="lite-wide",
+    steps=4000,
+    lr=3e-4,
+    warmup_steps=100,
+    max_disp_wide_prob=0.6,
+    synth_plain_prob=0.25,
 )
 
 

@@ -109,6 +109,7 @@ class SynthOptions:
     mix_prob: float = 0.3  # of those: blended with the procedural tile
     pattern_prob: float = 0.15  # per mosaic cell: a repetitive grating / checker instead of a photo
     low_contrast_prob: float = 0.15  # weak texture: contrast x 0.15 .. 0.5
+    plain_prob: float = 0.0  # per object: untextured (smooth shading only), like a white wall or a table top
     supersample: int = 2
     reuse: int = 4  # consecutive batches cut from one scene (per loader worker)
     textures: str | None = None  # a folder of the user's photos, added to scikit-image's samples
@@ -647,6 +648,12 @@ def synth_sequence(
     ren.tile = texture_tile(
         rng, ren.tile, photos if photos is not None else photo_textures(opt.textures), opt
     )
+    if opt.plain_prob > 0:
+        # textureless surfaces at finite depth, so that "no texture" does not mean "sky"; a separate
+        # stream keeps every other draw of the scene unchanged
+        prng = np.random.default_rng([scene_seed, 11])
+        n = len(ren.textured) - 1  # the last entry is the sky
+        ren.textured[:n] &= prng.random(n) >= opt.plain_prob
     cams = [v.camera.resized(W, H) for v in scene.views]
     for _ in range(int(rng.integers(opt.extra_views[0], opt.extra_views[1] + 1))):
         b = int(rng.integers(n_arc))
