@@ -257,6 +257,17 @@ def refine_options(f: Callable) -> Callable:
     return click.option("--no-subplane", is_flag=True, help="Keep plane-quantised disparities only.")(f)
 
 
+def range_option(f: Callable) -> Callable:
+    from .depth import DepthOptions
+
+    return click.option(
+        "--refine-range/--no-refine-range",
+        default=DepthOptions.refine_range,
+        show_default=True,
+        help="Second pass over the disparity range the first pass answered (when much narrower).",
+    )(f)
+
+
 def fuse_options(f: Callable) -> Callable:
     for opt in reversed(
         [
@@ -336,6 +347,7 @@ def _depth_options(kw: dict[str, Any], overwrite: bool):  # noqa: ANN202
         subplane=not kw.get("no_subplane", False),
         device=kw["device"],
         overwrite=overwrite,
+        refine_range=kw.get("refine_range", DepthOptions.refine_range),
     )
 
 
@@ -451,7 +463,9 @@ def select_cmd(workspace: Path, as_json: bool, **kw: Any) -> None:
     _emit(as_json, doc, [str(ws.views_path)])
 
 
-def _dense_command(step: str, runner_name: str, doc: str, with_refine: bool) -> None:
+def _dense_command(
+    step: str, runner_name: str, doc: str, with_refine: bool, with_range: bool = False
+) -> None:
     def command(
         workspace: Path, refs: tuple[str, ...], all_views: bool, overwrite: bool, as_json: bool, **kw: Any
     ) -> None:
@@ -478,6 +492,8 @@ def _dense_command(step: str, runner_name: str, doc: str, with_refine: bool) -> 
     f = overwrite_option(f)
     if with_refine:
         f = refine_options(f)
+    if with_range:
+        f = range_option(f)
     f = dense_options(f)
     f = ref_options(f)
     f = workspace_option(f)
@@ -529,6 +545,7 @@ _dense_command(
       deepmvs depth --ref IMG_0012.jpg --max-disparity 0.5 -w ws
     """,
     True,
+    True,
 )
 
 
@@ -575,6 +592,7 @@ def fuse(
 @select_options
 @dense_options
 @refine_options
+@range_option
 @fuse_options
 @overwrite_option
 @json_option

@@ -10,7 +10,7 @@ from typing import Any
 import click
 
 from . import console
-from .cli import cli
+from .cli import cli, range_option
 from .errors import InputError
 
 
@@ -218,6 +218,7 @@ def train(
 @click.option("--neighbors", "num_neighbors", type=click.IntRange(1, 16), default=4, show_default=True)
 @click.option("--no-crf", is_flag=True, help="Argmax instead of DenseCRF.")
 @click.option("--no-subplane", is_flag=True, help="Plane-quantised disparities only.")
+@range_option
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option(
     "--thresholds",
@@ -289,6 +290,7 @@ def eval_cmd(
         use_crf=not kw["no_crf"],
         subplane=not kw["no_subplane"],
         device=kw["device"],
+        refine_range=kw["refine_range"],
     )
     opts = EvalOptions(
         methods=tuple(methods) or ("classical",),

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -47,6 +47,12 @@ class DepthOptions:
     device: str = "auto"
     overwrite: bool = False
     crf: CRFOptions = field(default_factory=CRFOptions)
+    # Two-pass range: after a first pass over [0, max], sweep again over [0, margin x the quantile of the
+    # first pass's answered disparities] when that is much narrower (a coarse-to-fine search, like
+    # cascade MVS networks): a wide user-fixed range then gets the plane density of a tight one.
+    refine_range: bool = False
+    refine_range_quantile: float = 0.98
+    refine_range_margin: float = 1.25
 
 
 def resolve_device(name: str) -> torch.device:
@@ -117,6 +123,22 @@ def _max_disparity(entry: dict[str, Any], options: DepthOptions) -> float:
             "range; pass --max-disparity (inverse depth in model units)"
         )
     return float(entry["max_disparity"])
+
+
+def narrowed_range(log_probs: torch.Tensor, max_disparity: float, options: DepthOptions) -> float | None:
+    """The second-pass max disparity of :attr:`DepthOptions.refine_range`, or None to keep the range.
+
+    From the argmax of the first pass: ``margin x`` the ``quantile`` of its non-zero disparities (zero =
+    sky / infinity is no evidence of the near end), kept only when below 0.8 x the first range.
+    """
+    D = log_probs.shape[0]
+    labels = log_probs.argmax(0).cpu().numpy()
+    pos = labels[labels > 0]
+    if pos.size < 0.05 * labels.size:
+        return None
+    top = float(np.quantile(pos, options.refine_range_quantile)) + 1.0  # the next plane up
+    new = min(max_disparity, options.refine_range_margin * top * max_disparity / (D - 1))
+    return new if new < 0.8 * max_disparity else None
 
 
 def prepare_sweep(
@@ -245,10 +267,19 @@ def run_depth(
         sweep = prepare_sweep(ws, model, entry, options)
         t1 = time.perf_counter()
         lp = matcher(sweep)
+        meta_extra: dict[str, Any] = {}
+        if options.refine_range:
+            narrow = narrowed_range(lp, sweep.max_disparity, options)
+            meta_extra["first_max_disparity"] = sweep.max_disparity
+            if narrow is not None:
+                del lp
+                sweep = prepare_sweep(ws, model, entry, replace(options, max_disparity=narrow))
+                lp = matcher(sweep)
         t2 = time.perf_counter()
         res = refine(lp, sweep.ref_rgb, sweep.max_disparity, options.use_crf, options.subplane, options.crf)
         t3 = time.perf_counter()
-        write_depth(ws, entry, sweep.ref_camera, res, _meta(entry, sweep, options, matcher.name))
+        meta = {**_meta(entry, sweep, options, matcher.name), **meta_extra}
+        write_depth(ws, entry, sweep.ref_camera, res, meta)
         rep.add_time("sweep_setup", t1 - t0)
         rep.add_time("infer", t2 - t1)
         rep.add_time("refine", t3 - t2)
