@@ -50,7 +50,7 @@ class DepthOptions:
     # Two-pass range: after a first pass over [0, max], sweep again over [0, margin x the quantile of the
     # first pass's answered disparities] when that is much narrower (a coarse-to-fine search, like
     # cascade MVS networks): a wide user-fixed range then gets the plane density of a tight one.
-    refine_range: bool = True
+    refine_range: bool = False
     refine_range_quantile: float = 0.98
     refine_range_margin: float = 1.25
 
