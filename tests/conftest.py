@@ -3,9 +3,15 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))  # tests/helpers.py
+
+from deepmvs_cli.camera import Camera  # noqa: E402
+from deepmvs_cli.datasets import PosedSample, write_posed_workspace  # noqa: E402
+from deepmvs_cli.workspace import Workspace  # noqa: E402
+from helpers import pinhole, render_plane, rot_y, texture  # noqa: E402
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -26,3 +32,18 @@ def synth_scene(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("scene")
     write_scene(make_scene(seed=3, num_views=6, width=320, height=240), out)
     return out
+
+
+@pytest.fixture()
+def posed_ws(tmp_path):
+    """A workspace with three posed views of a textured plane (no SfM needed)."""
+    rng = np.random.default_rng(0)
+    tex = texture(rng)
+    cams = [
+        Camera(pinhole(), np.c_[rot_y(a), [tx, 0, 0]], 160, 120)
+        for a, tx in [(0, 0), (0.03, -0.3), (-0.03, 0.3)]
+    ]
+    imgs = [render_plane(c, 3.0, tex) for c in cams]
+    ws = Workspace(tmp_path / "ws")
+    write_posed_workspace(ws, PosedSample(["a.png", "b.png", "c.png"], imgs, cams, [None] * 3))
+    return ws

@@ -7,14 +7,9 @@ import sys
 
 import cv2
 import numpy as np
-import pytest
 from click.testing import CliRunner
 
-from deepmvs_cli.camera import Camera
 from deepmvs_cli.cli import cli
-from deepmvs_cli.datasets import PosedSample, write_posed_workspace
-from deepmvs_cli.workspace import Workspace
-from helpers import pinhole, render_plane, rot_y, texture
 
 
 def _run(*args, input=None):
@@ -26,21 +21,6 @@ def _one_error_line(res, code, pattern):
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:"), res.stderr
     assert pattern in lines[0], lines[0]
-
-
-@pytest.fixture()
-def posed_ws(tmp_path):
-    """A workspace with three posed views of a textured plane (no SfM needed)."""
-    rng = np.random.default_rng(0)
-    tex = texture(rng)
-    cams = [
-        Camera(pinhole(), np.c_[rot_y(a), [tx, 0, 0]], 160, 120)
-        for a, tx in [(0, 0), (0.03, -0.3), (-0.03, 0.3)]
-    ]
-    imgs = [render_plane(c, 3.0, tex) for c in cams]
-    ws = Workspace(tmp_path / "ws")
-    write_posed_workspace(ws, PosedSample(["a.png", "b.png", "c.png"], imgs, cams, [None] * 3))
-    return ws
 
 
 def test_missing_workspace(tmp_path):

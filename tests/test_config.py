@@ -5,7 +5,6 @@ import json
 from click.testing import CliRunner
 
 from deepmvs_cli.cli import cli
-from test_cli import posed_ws  # noqa: F401 - fixture
 
 
 def _neighbors(ws, *args):

@@ -5,12 +5,8 @@ import json
 import numpy as np
 import torch
 
-from deepmvs_cli.camera import Camera
-from deepmvs_cli.datasets import PosedSample, write_posed_workspace
 from deepmvs_cli.depth import DepthOptions, narrowed_range, run_depth
 from deepmvs_cli.select_views import SelectOptions, run_select
-from deepmvs_cli.workspace import Workspace
-from helpers import pinhole, render_plane, rot_y, texture
 
 
 def _log_probs(labels: np.ndarray, D: int) -> torch.Tensor:
@@ -32,16 +28,8 @@ def test_narrowed_range_follows_the_answered_planes():
     assert narrowed_range(_log_probs(np.zeros((40, 50), np.int64), D), 2.0, opt) is None  # all sky
 
 
-def test_refine_range_resweeps_a_wide_range_at_the_finer_step(tmp_path):
-    rng = np.random.default_rng(0)
-    tex = texture(rng)
-    cams = [
-        Camera(pinhole(), np.c_[rot_y(a), [tx, 0, 0]], 160, 120)
-        for a, tx in [(0, 0), (0.03, -0.3), (-0.03, 0.3)]
-    ]
-    ws = Workspace(tmp_path / "ws")
-    imgs = [render_plane(c, 3.0, tex) for c in cams]
-    write_posed_workspace(ws, PosedSample(["a.png", "b.png", "c.png"], imgs, cams, [None] * 3))
+def test_refine_range_resweeps_a_wide_range_at_the_finer_step(posed_ws):
+    ws = posed_ws
     run_select(ws, SelectOptions())
     errs = {}
     for rr in (False, True):

@@ -10,7 +10,7 @@ from typing import Any
 import click
 
 from . import console
-from .cli import cli, range_option
+from .cli import cli, range_option, refine_options
 from .errors import InputError
 
 
@@ -216,8 +216,7 @@ def train(
 )
 @click.option("--max-disparity", type=float, default=None, help="Override the maximum disparity.")
 @click.option("--neighbors", "num_neighbors", type=click.IntRange(1, 16), default=4, show_default=True)
-@click.option("--no-crf", is_flag=True, help="Argmax instead of DenseCRF.")
-@click.option("--no-subplane", is_flag=True, help="Plane-quantised disparities only.")
+@refine_options
 @range_option
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option(

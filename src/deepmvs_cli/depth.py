@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import cv2
@@ -273,7 +273,7 @@ def run_depth(
             meta_extra["first_max_disparity"] = sweep.max_disparity
             if narrow is not None:
                 del lp
-                sweep = prepare_sweep(ws, model, entry, replace(options, max_disparity=narrow))
+                sweep = sweep.with_max_disparity(narrow)
                 lp = matcher(sweep)
         t2 = time.perf_counter()
         res = refine(lp, sweep.ref_rgb, sweep.max_disparity, options.use_crf, options.subplane, options.crf)

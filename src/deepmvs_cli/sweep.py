@@ -18,7 +18,7 @@ mask, so that a legitimately mid-grey sample is never mistaken for "outside".
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -156,10 +156,23 @@ class PlaneSweep:
             return vol[planes, :, rs], mask[planes, :, rs]
         return warp_planes(self.nbr_images[n], self.homographies[n][planes], self.hw, rows)
 
+    def with_max_disparity(self, max_disparity: float) -> PlaneSweep:
+        """The same views swept over [0, ``max_disparity``] with as many planes (images shared)."""
+        if self.stored is not None:
+            raise ValueError("a stored sweep volume cannot be re-swept; build the sweep from the images")
+        disp = plane_disparities(max_disparity, self.num_planes)
+        return replace(
+            self, disparities=disp, homographies=_homographies(self.ref_camera, self.nbr_cameras, disp)
+        )
+
     def to(self, device: torch.device) -> PlaneSweep:
         self.ref_image = self.ref_image.to(device)
         self.nbr_images = [im.to(device) for im in self.nbr_images]
         return self
+
+
+def _homographies(ref_camera: Camera, nbr_cameras: Sequence[Camera], disp: np.ndarray) -> list[torch.Tensor]:
+    return [torch.from_numpy(sweep_homographies(ref_camera, c, disp)) for c in nbr_cameras]
 
 
 def build_sweep(
@@ -186,7 +199,7 @@ def build_sweep(
         nbr_rgbs = [r[0] for r in resized]
         nbr_cameras = [r[1] for r in resized]
     disp = plane_disparities(max_disparity, num_planes)
-    hs = [torch.from_numpy(sweep_homographies(ref_camera, c, disp)) for c in nbr_cameras]
+    hs = _homographies(ref_camera, nbr_cameras, disp)
     dev = torch.device(device)
     return PlaneSweep(
         ref_image=normalize_image(ref_rgb).to(dev),
