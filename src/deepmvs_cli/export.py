@@ -47,6 +47,7 @@ from . import console
 from .camera import Camera, K_to_colmap
 from .errors import InputError, PipelineError, WorkspaceError
 from .fuse import DepthMap, FuseOptions
+from .sparse import add_camera_copy
 from .workspace import Workspace, atomic_path, write_json
 
 FORMATS = ("colmap", "pfm", "png16", "npy", "mvsnet")
@@ -647,16 +648,7 @@ def _graph_model(ws: Workspace, out_dir: Path, nbrs: dict[str, list[str]]) -> in
     for image_id in sorted(name_to_id.values()):
         im = src.image(image_id)
         cam = src.camera(im.camera_id)
-        if im.camera_id not in rec.cameras:
-            rec.add_camera_with_trivial_rig(
-                pycolmap.Camera(
-                    model=cam.model_name,
-                    width=cam.width,
-                    height=cam.height,
-                    params=list(cam.params),
-                    camera_id=cam.camera_id,
-                )
-            )
+        add_camera_copy(rec, cam)
         pose = im.cam_from_world
         pose = pose() if callable(pose) else pose
         pts2d = pycolmap.Point2DList([pycolmap.Point2D(np.zeros(2)) for _ in range(obs[image_id])])

@@ -36,6 +36,7 @@ from typing import Any
 
 from . import console as con
 from .errors import InputError, PipelineError
+from .sparse import add_camera_copy
 from .workspace import Workspace
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
@@ -406,16 +407,7 @@ def _load_known_poses(path: Path, names: Sequence[str], sizes: dict[str, tuple[i
                 f"known-poses camera {im.camera_id} ({path}) is {cam.width}x{cam.height} but {im.name} is "
                 f"{w}x{h}: the model must describe the images at the size they have on disk"
             )
-        if im.camera_id not in rec.cameras:
-            rec.add_camera_with_trivial_rig(
-                pycolmap.Camera(
-                    model=cam.model_name,
-                    width=cam.width,
-                    height=cam.height,
-                    params=list(cam.params),
-                    camera_id=cam.camera_id,
-                )
-            )
+        add_camera_copy(rec, cam)
         new = pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=im.image_id)
         rec.add_image_with_trivial_frame(new, im.cam_from_world())
     if rec.num_reg_images() < 2:

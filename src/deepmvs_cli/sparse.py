@@ -95,6 +95,22 @@ def read_model(path: Path, require_pinhole: bool = True) -> SparseModel:
     return SparseModel(views, pids, pts)
 
 
+def add_camera_copy(rec, cam) -> None:  # noqa: ANN001 - pycolmap.Reconstruction, pycolmap.Camera
+    """Add a copy of ``cam`` (same id, model, size and parameters) to ``rec`` unless it has that id."""
+    import pycolmap
+
+    if cam.camera_id not in rec.cameras:
+        rec.add_camera_with_trivial_rig(
+            pycolmap.Camera(
+                model=cam.model_name,
+                width=cam.width,
+                height=cam.height,
+                params=list(cam.params),
+                camera_id=cam.camera_id,
+            )
+        )
+
+
 def write_model(
     path: Path,
     names: Sequence[str],
