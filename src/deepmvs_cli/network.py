@@ -44,6 +44,7 @@ import warnings
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -70,6 +71,17 @@ VGG_FILE_NAME = "vgg19-dcbb9e9d.pth"  # torchvision's ImageNet weights, as kept 
 ARCHS = ("paper", "lite")
 AGGREGATIONS = ("unet", "plain")
 VGG_INPUTS = ("imagenet", "raw")
+BACKBONES = ("cnn", "mobilenet_v2")
+# torchvision ``mobilenet_v2().features[1:7]`` inverted residuals: (in, out, stride, expansion).
+MOBILENET_V2_BLOCKS = (
+    (32, 16, 1, 1),
+    (16, 24, 2, 6),
+    (24, 24, 1, 6),
+    (24, 32, 2, 6),
+    (32, 32, 1, 6),
+    (32, 32, 1, 6),
+)
+MOBILENET_V2_FILE_NAME = "mobilenet_v2-b0353104.pth"  # torchvision's ImageNet weights
 
 
 @dataclass(frozen=True)
@@ -99,6 +111,16 @@ class ModelConfig:
         feature_channels: lite: siamese CNN widths at full, 1/2, 1/4 resolution.
         match_features: lite: width of the matching features (a 1x1 projection of the last CNN layer).
         mask_invisible: lite: the neighbour max ignores neighbours that see a pixel at no plane.
+        backbone: lite: "cnn" (the small strided CNN) or "mobilenet_v2" (torchvision's MobileNetV2
+            ``features[0:7]``, strides 4 and 8, resampled onto the 1/4 grid and fused to
+            ``feature_channels[2]`` widths; ImageNet weights via
+            :func:`deepmvs_cli.weights.load_mobilenet_v2`).
+        zncc: lite: add the classical evidence -- windowed ZNCC of each neighbour at each plane,
+            computed on the luma averaged onto the 1/4 grid (or at half resolution) -- to the per-plane
+            matching input and as a volume channel of its own.
+        zncc_window: ZNCC window side on its grid (5 on the 1/4 grid = 20 px at full resolution).
+        zncc_stride: the ZNCC grid: 4 (luma averaged onto the features' 1/4 grid) or 2 (half
+            resolution, then 2x2 means onto the 1/4 grid; finer, about 4x the cost).
     """
 
     name: str
@@ -122,6 +144,10 @@ class ModelConfig:
     feature_channels: tuple[int, ...] = (16, 32, 48)
     match_features: int = 24
     mask_invisible: bool = False
+    backbone: str = "cnn"
+    zncc: bool = False
+    zncc_window: int = 5
+    zncc_stride: int = 4
 
     def __post_init__(self) -> None:
         for f in fields(self):  # lists from JSON / weight files -> tuples (hashable, frozen)
@@ -134,6 +160,14 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.aggregation must be one of {AGGREGATIONS}, got {self.aggregation!r}"
             )
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"ModelConfig.backbone must be one of {BACKBONES}, got {self.backbone!r}")
+        if self.backbone != "cnn" and self.arch != "lite":
+            raise ValueError("ModelConfig.backbone applies to the lite architecture only")
+        if self.zncc and (self.arch != "lite" or self.zncc_window < 1 or self.zncc_window % 2 == 0):
+            raise ValueError("ModelConfig.zncc needs the lite architecture and an odd zncc_window >= 1")
+        if self.zncc_stride not in (2, 4):
+            raise ValueError("ModelConfig.zncc_stride must be 2 or 4")
         if self.vgg_input not in VGG_INPUTS:
             raise ValueError(f"ModelConfig.vgg_input must be one of {VGG_INPUTS}, got {self.vgg_input!r}")
         if self.num_planes < 2:
@@ -201,6 +235,11 @@ PRESETS: dict[str, ModelConfig] = {
         mask_invisible=True,
     ),
 }
+# lite2: the lite network on an ImageNet MobileNetV2 stem (fine-tuned) with the classical ZNCC evidence
+# as an extra per-plane input; "lite2-no-zncc" is its ablation without the ZNCC input (the other
+# ablation, the same network from random weights, is a training setting: ``backbone_init="random"``).
+PRESETS["lite2"] = replace(PRESETS["lite"], name="lite2", backbone="mobilenet_v2", zncc=True)
+PRESETS["lite2-no-zncc"] = replace(PRESETS["lite2"], name="lite2-no-zncc", zncc=False)
 
 
 def get_config(config: str | ModelConfig, **overrides: Any) -> ModelConfig:
@@ -353,6 +392,156 @@ def upsample_to(x: Tensor, stride: int, out_hw: tuple[int, int]) -> Tensor:
     return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
 
 
+def regrid(x: Tensor, out_hw: tuple[int, int], scale: float, offset: float) -> Tensor:
+    """Bilinear samples of (M, C, h, w) at index positions ``scale * j + offset`` (both axes, border
+    values extended) -> (M, C, *out_hw). Aligns feature grids whose pixel centres differ."""
+    H, W = out_hw
+    h, w = x.shape[-2:]
+    dev, dt = x.device, x.dtype
+    px = torch.arange(W, device=dev, dtype=dt) * scale + offset
+    py = torch.arange(H, device=dev, dtype=dt) * scale + offset
+    gx = 2.0 * px / max(w - 1, 1) - 1.0
+    gy = 2.0 * py / max(h - 1, 1) - 1.0
+    grid = torch.stack(torch.meshgrid(gy, gx, indexing="ij")[::-1], dim=-1)
+    grid = grid[None].expand(x.shape[0], -1, -1, -1)
+    return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=True)
+
+
+_LUMA = (0.299, 0.587, 0.114)
+
+
+def luma_grid(images: Tensor, stride: int) -> Tensor:
+    """(M, 3, h, w) RGB -> (M, 1, h // s, w // s) luma, s x s means (pixel j centred on input
+    s j + (s - 1) / 2, the :func:`stride_matrix` grid)."""
+    wts = torch.tensor(_LUMA, device=images.device, dtype=images.dtype).view(1, 3, 1, 1)
+    return F.avg_pool2d((images * wts).sum(1, keepdim=True), stride)
+
+
+def plane_zncc(
+    ref: Tensor, nbr: Tensor, hom: Tensor, window: int, min_valid: float = 0.5, var_floor: float = 1e-4
+) -> Tensor:
+    """Windowed ZNCC of the reference with each warped neighbour, the classical matcher's score
+    (:class:`deepmvs_cli.matching.ClassicalMatcher`: only samples inside the neighbour count, a score
+    needs ``min_valid`` of the window valid).
+
+    Args:
+        ref: (M, 1, h, w) reference luma; nbr: (M, 1, Hn, Wn) neighbour luma (same grid convention);
+        hom: (M, P, 3, 3) reference pixel -> neighbour pixel on these grids.
+    Returns:
+        (M, 1, P, h, w) scores in [-1, 1], 0 where not scored. Not differentiated (fixed evidence).
+    """
+    with torch.no_grad():
+        M, P = hom.shape[:2]
+        h, w = ref.shape[-2:]
+        warped, valid = warp_stack(nbr, hom, (h, w))  # (M, 1, P, h, w)
+        wv = warped.transpose(1, 2).reshape(M * P, 1, h, w)
+        m = valid.transpose(1, 2).reshape(M * P, 1, h, w)
+        r = ref[:, None].expand(M, P, 1, h, w).reshape(M * P, 1, h, w)
+        mr, mw = m * r, m * wv
+        st = torch.cat([m, mr, mw, mr * r, mw * wv, mr * wv], dim=1)
+        st = box_mean(st, window)
+        sm, sr, sw, srr, sww, srw = st.unbind(1)
+        den = sm.clamp_min(1e-6)
+        er, ew = sr / den, sw / den
+        vr = (srr / den - er * er).clamp_min(0)
+        vw = (sww / den - ew * ew).clamp_min(0)
+        z = (srw / den - er * ew) / torch.sqrt((vr + var_floor) * (vw + var_floor))
+        z = torch.where(sm >= min_valid, z.clamp(-1, 1), torch.zeros_like(z))
+        return z.reshape(M, P, h, w)[:, None]
+
+
+def box_mean(x: Tensor, k: int) -> Tensor:
+    """Zero-padded k x k mean of every (h, w) slice of a (M, C, h, w) tensor. On the CPU OpenCV's box
+    filter (O(1) per pixel, several times faster than torch's pooling here); elsewhere separable pooling."""
+    if x.device.type == "cpu" and x.dtype == torch.float32:
+        import cv2
+
+        a = x.contiguous().numpy()
+        out = np.empty_like(a)
+        for i in range(a.shape[0]):
+            for c in range(a.shape[1]):
+                cv2.boxFilter(
+                    a[i, c], -1, (k, k), dst=out[i, c], normalize=True, borderType=cv2.BORDER_CONSTANT
+                )
+        return torch.from_numpy(out)
+    p = k // 2
+    x = F.avg_pool2d(x, (k, 1), stride=1, padding=(p, 0), count_include_pad=True)
+    return F.avg_pool2d(x, (1, k), stride=1, padding=(0, p), count_include_pad=True)
+
+
+def quarter_grid(z: Tensor, out_hw: tuple[int, int]) -> Tensor:
+    """(M, 1, P, h2, w2) half-resolution maps -> (M, 1, P, *out_hw) 2x2 means on the 1/4 grid."""
+    M, _, P, h2, w2 = z.shape
+    q = F.avg_pool2d(z.reshape(M * P, 1, h2, w2), 2)
+    H, W = out_hw
+    q = q[..., :H, :W]
+    if q.shape[-2:] != (H, W):
+        q = F.pad(q, (0, W - q.shape[-1], 0, H - q.shape[-2]))
+    return q.reshape(M, 1, P, H, W)
+
+
+class MobileNetV2Stem(nn.Module):
+    """torchvision's ``mobilenet_v2().features[0:7]`` with the same module names (``features.0.0.weight``
+    ...), so its ImageNet state_dict loads directly. Returns the stride-4 (24 ch, after block 3) and
+    stride-8 (32 ch, after block 6) maps. Written out here because torchvision cannot be installed
+    beside the pinned CPU torch build; batch norm is frozen (running statistics never updated: training
+    batches of a few crops are too small for them), its affine parameters train.
+    Input: RGB in [-0.5, 0.5]; ImageNet normalisation is applied inside."""
+
+    def __init__(self) -> None:
+        super().__init__()
+
+        def cbr(cin: int, cout: int, k: int, stride: int = 1, groups: int = 1) -> nn.Sequential:
+            return nn.Sequential(
+                nn.Conv2d(cin, cout, k, stride, (k - 1) // 2, groups=groups, bias=False),
+                nn.BatchNorm2d(cout),
+                nn.ReLU6(inplace=True),
+            )
+
+        layers: list[nn.Module] = [cbr(3, 32, 3, 2)]
+        for cin, cout, stride, t in MOBILENET_V2_BLOCKS:
+            layers.append(_InvertedResidual(cin, cout, stride, t, cbr))
+        self.features = nn.Sequential(*layers)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.train()  # batch norm frozen from the start
+
+    def reset_parameters(self) -> None:
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+                m.reset_running_stats()
+
+    def train(self, mode: bool = True) -> MobileNetV2Stem:
+        super().train(mode)
+        for m in self.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                m.eval()
+        return self
+
+    def forward(self, images: Tensor) -> tuple[Tensor, Tensor]:
+        x = (images + 0.5 - self.mean) / self.std
+        x = self.features[:4](x)
+        return x, self.features[4:](x)
+
+
+class _InvertedResidual(nn.Module):
+    def __init__(self, cin: int, cout: int, stride: int, t: int, cbr: Any) -> None:
+        super().__init__()
+        hidden = cin * t
+        layers: list[nn.Module] = [] if t == 1 else [cbr(cin, hidden, 1)]
+        layers += [cbr(hidden, hidden, 3, stride, groups=hidden)]
+        layers += [nn.Conv2d(hidden, cout, 1, bias=False), nn.BatchNorm2d(cout)]
+        self.conv = nn.Sequential(*layers)
+        self.residual = stride == 1 and cin == cout
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.conv(x) if self.residual else self.conv(x)
+
+
 def _up2(x: Tensor, like: Tensor) -> Tensor:
     """Bilinear x2 upsampling with ``align_corners=True`` (the paper), to ``like``'s spatial size."""
     return F.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=True)
@@ -483,21 +672,28 @@ class DeepMVSNet(nn.Module):
         c = self.config
         D = c.num_planes
         f1, f2, f4 = c.feature_channels
-        self.features = _seq(
-            _conv(3, f1, 3),  # full resolution
-            _conv(f1, f2, 4, stride=2, pad=1),  # 1/2: output pixel i centred on input 2i + 0.5
-            _conv(f2, f2, 3),
-            _conv(f2, f4, 4, stride=2, pad=1),  # 1/4
-            _conv(f4, f4, 3),
-            _conv(f4, f4, 3),
-        )
+        if c.backbone == "mobilenet_v2":
+            self.mobilenet = MobileNetV2Stem()
+            # strides 4 (24 ch) and 8 (32 ch), both resampled onto the 1/4 grid, fused to f4 channels
+            self.features_fuse = _seq(_conv(24 + 32, f4, 3), _conv(f4, f4, 3))
+        else:
+            self.features = _seq(
+                _conv(3, f1, 3),  # full resolution
+                _conv(f1, f2, 4, stride=2, pad=1),  # 1/2: output pixel i centred on input 2i + 0.5
+                _conv(f2, f2, 3),
+                _conv(f2, f4, 4, stride=2, pad=1),  # 1/4
+                _conv(f4, f4, 3),
+                _conv(f4, f4, 3),
+            )
         self.match_proj = nn.Conv2d(f4, c.match_features, 1)  # linear matching features
         C = c.match_features
         Mh = c.match_channels[0]
         # per-plane pointwise MLP == a 1x1 conv on [ref (C), warped (C), ref*warped (C), valid (1)]
-        self.match_in = nn.Conv2d(3 * C + 1, Mh, 1)
+        # (+ the ZNCC score of the plane when ``zncc``)
+        z = int(c.zncc)
+        self.match_in = nn.Conv2d(3 * C + 1 + z, Mh, 1)
         self.match_out = nn.Conv2d(Mh, c.plane_channels - 1, 1)
-        vol = c.plane_channels * D
+        vol = (c.plane_channels + z) * D
         e0, e1 = c.enc_channels
         U, L = c.unet_channels, c.unet_levels
         self.enc_1 = _seq(_conv(vol, e0, 1), _conv(e0, e1, 3))
@@ -511,11 +707,27 @@ class DeepMVSNet(nn.Module):
         )
 
     def reset_parameters(self) -> None:
-        """Xavier-normal weights and zero biases for every trainable conv (the authors' ``weights_init``)."""
+        """Xavier-normal weights and zero biases for every trainable conv (the authors' ``weights_init``);
+        the MobileNetV2 stem keeps torchvision's layout (bias-free convs + batch norm at identity)."""
         for m in self.modules():
-            if isinstance(m, nn.Conv2d) and isinstance(m.weight, nn.Parameter):
+            if isinstance(m, nn.Conv2d) and isinstance(m.weight, nn.Parameter) and m.bias is not None:
                 nn.init.xavier_normal_(m.weight)
                 nn.init.zeros_(m.bias)
+        if getattr(self, "mobilenet", None) is not None:
+            self.mobilenet.reset_parameters()
+
+    def lite_features(self, images: Tensor) -> Tensor:
+        """(M, 3, h, w) images in [-0.5, 0.5] -> (M, f4, h // 4, w // 4) features on the 1/4 grid
+        (pixel i centred on input pixel 4 i + 1.5)."""
+        if self.config.backbone == "cnn":
+            return self.features(images)
+        h4, w4 = images.shape[-2] // 4, images.shape[-1] // 4
+        f4, f8 = self.mobilenet(images)
+        # MobileNetV2's 3x3/s2/p1 convs centre stride-s pixel i on input pixel s * i: resample onto the
+        # 1/4 grid (4 j + 1.5), i.e. at i = j + 3/8 (stride 4) and i = j / 2 + 3/16 (stride 8)
+        f4 = regrid(f4, (h4, w4), 1.0, 0.375)
+        f8 = regrid(f8, (h4, w4), 0.5, 0.1875)
+        return self.features_fuse(torch.cat([f4, f8], dim=1))
 
     def num_trainable(self) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
@@ -573,12 +785,15 @@ class DeepMVSNet(nn.Module):
                     ref if ref_full is None else ref_full, ref.shape[-2:], crop_offset
                 )
             return out
-        f4 = self.features(ref)
+        f4 = self.lite_features(ref)
         feat = self.match_proj(f4)
         C = c.match_features
         w_ref = self.match_in.weight[:, :C]
         ref_term = F.conv2d(feat, w_ref, self.match_in.bias)
-        return {"feat": feat, "ctx": f4, "ref_term": ref_term}
+        out = {"feat": feat, "ctx": f4, "ref_term": ref_term}
+        if c.zncc:
+            out["luma"] = luma_grid(ref, c.zncc_stride)
+        return out
 
     def vgg_features(
         self, ref_full: Tensor, crop_hw: tuple[int, int], crop_offset: tuple[int, int] | None
@@ -660,30 +875,49 @@ class DeepMVSNet(nn.Module):
         return x
 
     # -- lite arch --------------------------------------------------------------------------------------
-    def lite_plane_volume(self, ctx: dict[str, Any], nbr_feat: Tensor, hom: Tensor) -> Tensor:
+    def lite_plane_volume(
+        self,
+        ctx: dict[str, Any],
+        nbr_feat: Tensor,
+        hom: Tensor,
+        nbr_luma: Tensor | None = None,
+        hom_half: Tensor | None = None,
+    ) -> Tensor:
         """Per-plane matching for M = B x N neighbour feature maps.
 
         Args:
             ctx: :meth:`reference_context` (lite), batch B.
             nbr_feat: (B, N, C, hn, wn) neighbour matching features at 1/4 resolution.
             hom: (B, N, P, 3, 3) homographies already on the 1/4 grid (S H S^-1).
+            nbr_luma, hom_half: ``zncc`` only: (B, N, 1, Hn // s, Wn // s) neighbour luma on the ZNCC grid
+                (``zncc_stride`` s) and the homographies on that grid.
         Returns:
-            (B, N, plane_channels, P, h', w'): channels c < plane_channels - 1 are validity x evidence, the
-            last is the validity itself (flattened to the volume's channel = c * D + d by the caller).
+            (B, N, plane_channels (+1 with zncc), P, h', w'): channels c < plane_channels - 1 are
+            validity x evidence, then the ZNCC score (0 where not scored), the last is the validity itself
+            (flattened to the volume's channel = c * D + d by the caller).
         """
         B, N, C = nbr_feat.shape[:3]
         P = hom.shape[2]
         h, w = ctx["feat"].shape[-2:]
         warped, valid = warp_stack(nbr_feat.flatten(0, 1), hom.flatten(0, 1), (h, w))  # (BN,C,P,h,w)
         ref = ctx["feat"][:, None].expand(B, N, -1, -1, -1).reshape(B * N, C, 1, h, w)
-        Wt = self.match_in.weight[:, :, 0, 0]  # (Mh, 3C + 1)
-        x = torch.cat([warped, ref * warped, valid], dim=1)  # (BN, 2C + 1, P, h, w)
+        Wt = self.match_in.weight[:, :, 0, 0]  # (Mh, 3C + 1 [+ 1])
+        parts = [warped, ref * warped, valid]
+        if self.config.zncc:
+            assert nbr_luma is not None and hom_half is not None
+            rl = ctx["luma"][:, None].expand(B, N, -1, -1, -1).flatten(0, 1)
+            z = plane_zncc(rl, nbr_luma.flatten(0, 1), hom_half.flatten(0, 1), self.config.zncc_window)
+            if self.config.zncc_stride == 2:
+                z = quarter_grid(z, (h, w))
+            z = z * valid
+            parts.append(z)
+        x = torch.cat(parts, dim=1)  # (BN, 2C + 1 [+ 1], P, h, w)
         hid = torch.einsum("mc,ncphw->nmphw", Wt[:, C:], x)
         hid = hid + ctx["ref_term"][:, None, :, None].expand(B, N, -1, 1, -1, -1).reshape(B * N, -1, 1, h, w)
         hid = F.selu(hid)
         Wo = self.match_out.weight[:, :, 0, 0]
         ev = torch.einsum("mc,ncphw->nmphw", Wo, hid) + self.match_out.bias.view(1, -1, 1, 1, 1)
-        vol = torch.cat([ev * valid, valid], dim=1)  # (BN, plane_channels, P, h, w)
+        vol = torch.cat([ev * valid, *parts[3:], valid], dim=1)  # (BN, plane_channels [+ 1], P, h, w)
         return vol.reshape(B, N, -1, P, h, w)
 
     def lite_unet(self, vol: Tensor) -> Tensor:
@@ -732,14 +966,31 @@ class DeepMVSNet(nn.Module):
             f = self.aggregate_volume(vol, vgg)
             return f.reshape(B, N, *f.shape[1:])
         s = self.config.feature_stride
-        nf = self.match_proj(self.features(nbrs.flatten(0, 1)))
+        nf = self.match_proj(self.lite_features(nbrs.flatten(0, 1)))
         nf = nf.reshape(B, N, *nf.shape[1:])
         S = stride_matrix(s, dtype=homographies.dtype, device=homographies.device)
         hom = S @ homographies @ torch.linalg.inv(S)
+        nl, hh = None, None
+        if self.config.zncc:
+            zs = self.config.zncc_stride
+            nl = luma_grid(nbrs.flatten(0, 1), zs)
+            nl = nl.reshape(B, N, 1, *nl.shape[-2:])
+            Sz = stride_matrix(zs, dtype=homographies.dtype, device=homographies.device)
+            hh = Sz @ homographies @ torch.linalg.inv(Sz)
         D = self.config.num_planes
         step = D if not plane_chunk else max(1, int(plane_chunk))
         vol = torch.cat(
-            [self.lite_plane_volume(ctx, nf, hom[:, :, p : p + step]) for p in range(0, D, step)], 3
+            [
+                self.lite_plane_volume(
+                    ctx,
+                    nf,
+                    hom[:, :, p : p + step],
+                    nl,
+                    None if hh is None else hh[:, :, p : p + step],
+                )
+                for p in range(0, D, step)
+            ],
+            3,
         )
         vol = vol.flatten(2, 3)  # (B, N, 4D, h', w'), channel = c * D + d
         f = self.lite_unet(vol.flatten(0, 1))

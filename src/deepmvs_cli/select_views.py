@@ -31,15 +31,25 @@ class SelectOptions:
     min_points: int = 10  # fewer points in front of the camera: no disparity estimate
 
 
+def max_disparity_from_depths(
+    z: np.ndarray, quantile: float = 0.99, stretch: float = 1.333333
+) -> float | None:
+    """The range rule on point depths ``z`` in the reference camera: ``quantile`` of 1 / z (points in
+    front) times ``stretch``; None when no point is in front. Training uses the same rule
+    (:mod:`deepmvs_cli.train_data`)."""
+    z = np.asarray(z, np.float64)
+    z = z[z > 1e-9]
+    if len(z) == 0:
+        return None
+    return float(np.quantile(1.0 / z, quantile) * stretch)
+
+
 def max_disparity_from_points(
     view: View, points: np.ndarray, quantile: float = 0.99, stretch: float = 1.333333
 ) -> tuple[float | None, int]:
     """(max disparity or None, number of points used) from the view's sparse points in front of it."""
     z = view.camera.to_cam(points)[:, 2] if len(points) else np.zeros(0)
-    z = z[z > 1e-9]
-    if len(z) == 0:
-        return None, 0
-    return float(np.quantile(1.0 / z, quantile) * stretch), int(len(z))
+    return max_disparity_from_depths(z, quantile, stretch), int((z > 1e-9).sum())
 
 
 def rank_by_shared_points(ref: View, others: list[View]) -> list[tuple[View, int]]:

@@ -40,9 +40,11 @@ from torch import nn
 from . import console
 from .errors import InputError
 from .train_data import (
+    PosedRGBDSource,
     SampleOptions,
     SynthOptions,
     TrainStream,
+    holdout_batches,
     make_source,
     validation_batches,
 )
@@ -64,6 +66,9 @@ LOG_COLUMNS = (
     "val_geo",
     "val_abs_rel",
     "val_a1",
+    "hold_geo",
+    "hold_abs_rel",
+    "hold_a1",
 )
 _CKPT_FORMAT = 1
 
@@ -77,9 +82,15 @@ class TrainConfig:
     # model and initialisation
     model: str = "lite"  # network preset (deepmvs_cli.network.PRESETS)
     init: str | None = None  # weights / checkpoint to initialise from where names match (stage 2)
+    # MobileNetV2 stems: "imagenet" (torchvision's checkpoint, see weights.load_mobilenet_v2), "random",
+    # or the path of a torchvision MobileNetV2 state_dict
+    backbone_init: str = "imagenet"
+    freeze: tuple[str, ...] = ()  # parameter-name prefixes kept fixed (e.g. the first ImageNet blocks)
     # data
     data: tuple[str, ...] = ("synth",)  # synth | mvs-synth:DIR | demon:DIR | colmap:WS:GT_DIR
     data_weights: tuple[float, ...] | None = None
+    holdout: str | None = None  # a posed-rgbd sequence (folder name) kept out of training, validated on
+    holdout_samples: int = 12
     # optimisation
     steps: int = 320_000
     batch_size: int = 1
@@ -111,6 +122,13 @@ class TrainConfig:
     aug_offset: float = 0.04
     aug_noise: float = 0.02
     aug_blur: float = 0.15
+    select_points: int = 1000
+    select_min_overlap: float = 0.3
+    select_min_baseline: float = 0.01
+    select_pool: int = 2
+    fixed_range_prob: float = 0.3
+    fixed_range: tuple[float, float] = (0.5, 4.0)
+    crop_neighbors: bool = False  # lite: crop each neighbour to the region the patch can warp from
     # synthetic generator
     synth_size: tuple[int, int] = (240, 320)
     synth_views: tuple[int, int] = (4, 8)
@@ -176,6 +194,12 @@ class TrainConfig:
             raise InputError("optimizer must be adam|adamw and schedule constant|cosine")
         if self.num_planes < 2 or min(self.patch) < 8:
             raise InputError("num_planes must be >= 2 and the patch at least 8 x 8")
+        if self.data_weights is not None and len(self.data_weights) != len(self.data):
+            raise InputError(
+                f"{self.name}: data_weights {list(self.data_weights)} need one weight per data source, got "
+                f"{len(self.data)} ({', '.join(self.data)}); e.g. --data posed-rgbd:DIR --data synth, or "
+                "--set data_weights=none"
+            )
 
 
 def _coerce(cls: type, name: str, value: Any) -> Any:
@@ -279,6 +303,38 @@ PRESETS["lite-wide"] = replace(
 )
 
 
+# lite2: the lite network on an ImageNet MobileNetV2 stem with the classical ZNCC evidence as input,
+# trained on real posed RGB-D sequences mixed with the synthetic generator (give the data with
+# --data posed-rgbd:DIR --data synth; the held-out sequence validates). Real sensor depth has holes, so
+# crops need only half their pixels with GT; frames are fitted to 240 x 320 (a 96 x 128 patch then sees
+# a sizeable part of the scene; a step costs about 3-4 s on 2 CPU cores) and the neighbours are
+# cropped to what a patch samples; the two full-resolution ImageNet blocks stay fixed.
+PRESETS["lite2"] = replace(
+    PRESETS["lite"],
+    name="lite2",
+    model="lite2",
+    data=("synth",),
+    data_weights=(0.7, 0.3),
+    holdout="sun3d_studyroom_b",
+    freeze=("mobilenet.features.0.", "mobilenet.features.1."),  # the full-resolution ImageNet blocks
+    steps=1400,
+    lr=5e-4,
+    warmup_steps=100,
+    min_valid=0.5,
+    image_size=(240, 320),
+    crop_neighbors=True,
+    max_disp_wide_prob=0.3,
+    synth_plain_prob=0.2,
+    val_scenes=4,
+    holdout_samples=10,
+    val_every=200,
+    checkpoint_every=50,
+)
+# ablations of lite2 (docs/benchmarks.md): without the ZNCC input; the same network from random weights
+PRESETS["lite2-no-zncc"] = replace(PRESETS["lite2"], name="lite2-no-zncc", model="lite2-no-zncc")
+PRESETS["lite2-random"] = replace(PRESETS["lite2"], name="lite2-random", backbone_init="random")
+
+
 # --------------------------------------------------------------------------------------------------
 # Pieces
 # --------------------------------------------------------------------------------------------------
@@ -303,6 +359,12 @@ def build_network(config: TrainConfig) -> nn.Module:
     if config.model not in MODEL_PRESETS:
         raise InputError(f"unknown model preset {config.model!r}; choose one of: {', '.join(MODEL_PRESETS)}")
     model = build_model(config.model, num_planes=config.num_planes)
+    if getattr(model.config, "backbone", "cnn") == "mobilenet_v2" and config.backbone_init != "random":
+        from .weights import load_mobilenet_v2
+
+        src = None if config.backbone_init == "imagenet" else config.backbone_init
+        path = load_mobilenet_v2(model, src)  # a missing file is an error: no silent random start
+        console.info(f"train: MobileNetV2 stem initialised from {path}")
     if getattr(model.config, "uses_vgg", False):
         try:
             from .weights import load_vgg19
@@ -313,9 +375,11 @@ def build_network(config: TrainConfig) -> nn.Module:
     return model
 
 
-def forward(model: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+def forward(model: nn.Module, batch: dict[str, torch.Tensor], crop: bool = False) -> torch.Tensor:
     """(B, D, h, w) logits of a batch. Networks with a VGG branch get the whole reference and the crop
-    offset, one sample at a time (the offset is per call); others get the crops only."""
+    offset, one sample at a time (the offset is per call); others get the crops only. ``crop`` (lite):
+    neighbours cropped to what the patch can sample (:func:`deepmvs_cli.network.crop_neighbors`; the
+    same samples, a fraction of the feature work on large frames)."""
     cfg = getattr(model, "config", None)
     if cfg is not None and getattr(cfg, "uses_vgg", False):
         outs = []
@@ -331,7 +395,12 @@ def forward(model: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
                 )
             )
         return torch.cat(outs)
-    return model(batch["ref"], batch["nbrs"], batch["homographies"])
+    nbrs, hom = batch["nbrs"], batch["homographies"]
+    if crop and cfg is not None and getattr(cfg, "arch", "") == "lite":
+        from .network import crop_neighbors
+
+        nbrs, hom, _ = crop_neighbors(nbrs, hom, tuple(batch["ref"].shape[-2:]), margin=16, align=4)
+    return model(batch["ref"], nbrs, hom)
 
 
 def label_loss(logits: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
@@ -653,6 +722,14 @@ def train(
         console.info(
             f"train: initialised {len(loaded)} tensors from {config.init}; {len(left)} left as initialised"
         )
+    if config.freeze:
+        frozen = [n for n, p in model.named_parameters() if n.startswith(tuple(config.freeze))]
+        if not frozen:
+            raise InputError(f"freeze {list(config.freeze)}: no parameter name starts with these prefixes")
+        for n, p in model.named_parameters():
+            if n in frozen:
+                p.requires_grad_(False)
+        console.info(f"train: {len(frozen)} parameter tensors frozen ({', '.join(config.freeze)})")
     params = [p for p in model.parameters() if p.requires_grad]
     opt_cls = torch.optim.AdamW if config.optimizer == "adamw" else torch.optim.Adam
     opt = opt_cls(params, lr=config.lr, betas=tuple(config.betas), weight_decay=config.weight_decay)
@@ -677,6 +754,7 @@ def train(
         console.info(f"train: building {config.val_scenes} fixed synthetic validation samples")
         validation = validation_batches(sample_opt, synth_opt, config.val_scenes, config.val_patch)
     validation = validation or []
+    holdout = _holdout_batches(config, sample_opt) if config.holdout else []
 
     log = TrainLog(out, step if ck is not None else None)
     best = extra.get("best_validation")
@@ -721,12 +799,17 @@ def train(
 
     def run_validation() -> None:
         nonlocal best, last_val
-        if not validation:
+        if not validation and not holdout:
             return
         last_val = validate(model, validation, device)
+        if holdout:
+            hv = validate(model, holdout, device)
+            last_val.update({f"hold_{k[4:]}": v for k, v in hv.items() if k[4:] in ("geo", "abs_rel", "a1")})
         row = {"step": step, "time_s": round(time.perf_counter() - t_start, 2), **last_val}
         log.write(row)
         key = "val_abs_rel" if math.isfinite(last_val.get("val_abs_rel", float("nan"))) else "val_loss"
+        if math.isfinite(last_val.get("hold_abs_rel", float("nan"))):
+            key = "hold_abs_rel"  # real held-out data decides the best weights when there is some
         if best is None or last_val[key] < best.get(key, float("inf")):
             best = {**last_val, "step": step}
             export_weights(
@@ -735,11 +818,13 @@ def train(
         console.info(
             f"train: step {step} validation loss {last_val['val_loss']:.4f} acc {last_val['val_acc']:.3f} "
             f"geo {last_val['val_geo']:.4f} abs_rel {last_val['val_abs_rel']:.4f}"
+            + (f"; held-out {config.holdout} abs_rel {last_val['hold_abs_rel']:.4f}" if holdout else "")
         )
 
     loader = None
     if step < config.steps:
-        sources = [make_source(s, sample_opt, synth_opt, config.seed) for s in config.data]
+        excl = (config.holdout,) if config.holdout else ()
+        sources = [make_source(s, sample_opt, synth_opt, config.seed, exclude=excl) for s in config.data]
         stream = TrainStream(
             sources,
             sample_opt,
@@ -775,7 +860,7 @@ def train(
                 for g in opt.param_groups:
                     g["lr"] = lr
                 with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
-                    logits = forward(model, batch)
+                    logits = forward(model, batch, crop=config.crop_neighbors)
                 loss = label_loss(logits, batch["label"])
                 if not torch.isfinite(loss):
                     console.warn(f"train: non-finite loss at step {step}; update skipped")
@@ -828,7 +913,7 @@ def train(
             console.info(f"train: interrupted; checkpoint {last_ckpt} (rerun with --resume)")
         log.close()
         raise
-    if validation and (config.val_every <= 0 or step % config.val_every != 0 or not last_val):
+    if (validation or holdout) and (config.val_every <= 0 or step % config.val_every != 0 or not last_val):
         run_validation()
     if last_ckpt is None or not last_ckpt.name.endswith(f"{step:08d}.pt"):
         checkpoint()
@@ -852,6 +937,28 @@ def train(
     )
     write_json(out / "summary.json", asdict(res))
     return res
+
+
+def _holdout_batches(config: TrainConfig, sample_opt: SampleOptions) -> list[dict[str, torch.Tensor]]:
+    """Validation batches cut from the held-out posed-rgbd sequence ``config.holdout``."""
+    for spec in config.data:
+        kind, _, rest = spec.partition(":")
+        if kind != "posed-rgbd" or not rest:
+            continue
+        root = Path(rest)
+        if (root / "K.txt").is_file() and root.name == config.holdout:
+            raise InputError(
+                f"holdout {config.holdout}: it is the only sequence of {spec}; nothing left to train on"
+            )
+        if (root / config.holdout / "K.txt").is_file():
+            src = PosedRGBDSource(
+                root, sample_opt.image_size, sample_opt, only=[config.holdout], seed=config.seed
+            )
+            console.info(f"train: validating on the held-out sequence {root / config.holdout}")
+            return holdout_batches(src, sample_opt, config.holdout_samples, config.val_patch)
+    raise InputError(
+        f"holdout {config.holdout!r}: no posed-rgbd data source holds a sequence folder of that name"
+    )
 
 
 _DATA_FIELDS = {f.name for f in fields(SampleOptions)} | {"seed", "batch_size", "data", "synth_reuse"}

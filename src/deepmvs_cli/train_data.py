@@ -91,6 +91,15 @@ class SampleOptions:
     aug_noise: float = 0.02  # max std of Gaussian noise in [0, 1] units
     aug_blur: float = 0.15  # probability of a Gaussian blur (sigma 0.3 .. 1.0 px)
     max_tries: int = 60
+    # Sources with an inference-like selection (posed-rgbd): neighbours ranked by overlap as ``select``
+    # ranks by shared points, the range by the sparse-point rule on ``select_points`` GT points, or --
+    # with ``fixed_range_prob`` -- a user-fixed max disparity, log-uniform in ``fixed_range`` (1 / m).
+    select_points: int = 1000
+    select_min_overlap: float = 0.3  # share of the reference's points a neighbour must see
+    select_min_baseline: float = 0.01  # camera distance / median depth below which a frame adds nothing
+    select_pool: int = 2  # draw N neighbours from the best N + select_pool
+    fixed_range_prob: float = 0.3
+    fixed_range: tuple[float, float] = (0.5, 4.0)
 
 
 @dataclass(frozen=True)
@@ -153,13 +162,19 @@ class FrameSequence:
     """Cameras of every frame (for neighbour selection) and lazily loaded, cached frames."""
 
     def __init__(
-        self, name: str, cameras: Sequence[Camera], load: Callable[[int], Frame], max_cached: int = 16
+        self,
+        name: str,
+        cameras: Sequence[Camera],
+        load: Callable[[int], Frame],
+        max_cached: int = 16,
+        selector: InferenceSelector | None = None,
     ) -> None:
         self.name = name
         self.cameras = list(cameras)
         self._load = load
         self._cache: OrderedDict[int, Frame] = OrderedDict()
         self._max = max_cached
+        self.selector = selector
 
     def __len__(self) -> int:
         return len(self.cameras)
@@ -173,6 +188,112 @@ class FrameSequence:
         while len(self._cache) > self._max:
             self._cache.popitem(last=False)
         return f
+
+
+class InferenceSelector:
+    """Neighbours and disparity range for a training sample by the rules ``select`` applies at inference.
+
+    * Neighbours: ``select`` ranks views by the sparse points they share with the reference; here
+      ``select_points`` valid GT points of the reference stand in for its sparse points, and a frame
+      "shares" those that project inside it in front of it. Frames seeing less than
+      ``select_min_overlap`` of them, or closer to the reference than ``select_min_baseline`` x the median
+      depth (no parallax), are dropped; the rest are ranked by the share, most first.
+    * Range: with probability ``fixed_range_prob`` a user-fixed ``--max-disparity`` (log-uniform in
+      ``fixed_range``; metric data: 1 / metres); otherwise the sparse-point rule of
+      :func:`deepmvs_cli.select_views.max_disparity_from_depths` on the GT points that project into at
+      least one chosen neighbour (SfM points are seen by two views or more).
+    """
+
+    def __init__(self, cameras: Sequence[Camera], opt: SampleOptions, seed: int = 0) -> None:
+        self.cameras = list(cameras)
+        self.opt = opt
+        self.seed = seed
+        self._points: dict[int, np.ndarray] = {}
+        self._ranked: dict[int, list[int]] = {}
+
+    def points(self, r: int, frame: Frame) -> np.ndarray:
+        """(P, 3) world points of a fixed random subset of the reference's valid GT pixels (finite depth)."""
+        if r not in self._points:
+            ok = frame.valid & (frame.disparity > 0)
+            vy, vx = np.nonzero(ok)
+            rng = np.random.default_rng([self.seed, r, 17])
+            k = min(len(vy), self.opt.select_points)
+            idx = rng.choice(len(vy), size=k, replace=False) if k else np.zeros(0, np.int64)
+            uv = np.stack([vx[idx], vy[idx]], 1).astype(np.float64)
+            z = 1.0 / frame.disparity[vy[idx], vx[idx]].astype(np.float64)
+            self._points[r] = frame.camera.unproject(uv, z) if k else np.zeros((0, 3))
+        return self._points[r]
+
+    def _sees(self, cam: Camera, pts: np.ndarray) -> np.ndarray:
+        uv, z = cam.project(pts)
+        return (
+            (z > 1e-9)
+            & (uv[:, 0] >= 0)
+            & (uv[:, 0] <= cam.width - 1)
+            & (uv[:, 1] >= 0)
+            & (uv[:, 1] <= cam.height - 1)
+        )
+
+    def neighbors(self, r: int, frame: Frame) -> list[int]:
+        if r not in self._ranked:
+            pts = self.points(r, frame)
+            ranked: list[tuple[float, int]] = []
+            if len(pts) >= 10:
+                rc = self.cameras[r]
+                depth = float(np.median(rc.to_cam(pts)[:, 2]))
+                for i, c in enumerate(self.cameras):
+                    if i == r or np.linalg.norm(c.center - rc.center) < self.opt.select_min_baseline * depth:
+                        continue
+                    share = float(self._sees(c, pts).mean())
+                    if share >= self.opt.select_min_overlap:
+                        ranked.append((-share, i))
+            self._ranked[r] = [i for _, i in sorted(ranked)]
+        return self._ranked[r]
+
+    def max_disparity(
+        self, r: int, frame: Frame, nbr_idx: Sequence[int], rng: np.random.Generator
+    ) -> float | None:
+        from .select_views import SelectOptions, max_disparity_from_depths
+
+        o = self.opt
+        if o.fixed_range_prob > 0 and rng.random() < o.fixed_range_prob:
+            lo, hi = np.log(o.fixed_range[0]), np.log(o.fixed_range[1])
+            return float(np.exp(rng.uniform(lo, hi)))
+        pts = self.points(r, frame)
+        seen = np.zeros(len(pts), bool)
+        for i in nbr_idx:
+            seen |= self._sees(self.cameras[i], pts)
+        if seen.sum() < SelectOptions.min_points:
+            return None
+        sel = SelectOptions()
+        return max_disparity_from_depths(frame.camera.to_cam(pts[seen])[:, 2], sel.quantile, sel.stretch)
+
+
+def fit_camera(camera: Camera, size: tuple[int, int]) -> tuple[Camera, tuple[int, int], tuple[int, int]]:
+    """The camera of an image scaled to cover (H, W) (aspect kept) and centre-cropped to it; also the
+    scaled (h, w) and the crop's (x0, y0). Array-index convention."""
+    H, W = size
+    h, w = camera.height, camera.width
+    s = max(H / h, W / w)
+    sw, sh = max(W, round(w * s)), max(H, round(h * s))
+    x0, y0 = (sw - W) // 2, (sh - H) // 2
+    K = camera.resized(sw, sh).K.copy()
+    K[0, 2] -= x0
+    K[1, 2] -= y0
+    return Camera(K, camera.cam_from_world, W, H), (sh, sw), (x0, y0)
+
+
+def fit_frame(frame: Frame, size: tuple[int, int]) -> Frame:
+    """:func:`fit_camera` for a whole frame: the image INTER_AREA (LINEAR when enlarging), the GT nearest."""
+    H, W = size
+    cam, scaled, (x0, y0) = fit_camera(frame.camera, size)
+    f = resize_frame(frame, scaled)
+    return Frame(
+        np.ascontiguousarray(f.image[y0 : y0 + H, x0 : x0 + W]),
+        cam,
+        np.ascontiguousarray(f.disparity[y0 : y0 + H, x0 : x0 + W]),
+        np.ascontiguousarray(f.valid[y0 : y0 + H, x0 : x0 + W]),
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -257,20 +378,31 @@ def draw_sample(
         vy, vx = np.nonzero(vc)
         k = int(rng.integers(len(vy)))
         py, px = int(vy[k]) + y0, int(vx[k]) + x0
-        cands = visible_neighbors(seq.cameras, r, px, py, float(fr.disparity[py, px]))
-        if len(cands) < num_neighbors:
-            continue
-        gt = fr.disparity[fr.valid]
-        top = float(gt.max() if opt.max_disp_quantile >= 1 else np.quantile(gt, opt.max_disp_quantile))
-        if not top > 0:
-            continue  # everything at infinity: no range to learn
-        if opt.max_disp_wide_prob > 0 and rng.random() < opt.max_disp_wide_prob:
-            lo, hi = np.log(opt.max_disp_wide[0]), np.log(opt.max_disp_wide[1])
-            factor = float(np.exp(rng.uniform(lo, hi)))
+        if seq.selector is not None:  # inference's rules: ranked neighbours, sparse-point / fixed range
+            ranked = seq.selector.neighbors(r, fr)
+            if len(ranked) < num_neighbors:
+                continue
+            pool = ranked[: num_neighbors + opt.select_pool]
+            nbr_idx = [int(i) for i in rng.choice(pool, size=num_neighbors, replace=False)]
+            got = seq.selector.max_disparity(r, fr, nbr_idx, rng)
+            if got is None:
+                continue
+            max_disp = got
         else:
-            factor = float(np.clip(rng.normal(opt.max_disp_mean, opt.max_disp_std), *opt.max_disp_clip))
-        max_disp = top * factor
-        nbr_idx = [int(i) for i in rng.choice(cands, size=num_neighbors, replace=False)]
+            cands = visible_neighbors(seq.cameras, r, px, py, float(fr.disparity[py, px]))
+            if len(cands) < num_neighbors:
+                continue
+            gt = fr.disparity[fr.valid]
+            top = float(gt.max() if opt.max_disp_quantile >= 1 else np.quantile(gt, opt.max_disp_quantile))
+            if not top > 0:
+                continue  # everything at infinity: no range to learn
+            if opt.max_disp_wide_prob > 0 and rng.random() < opt.max_disp_wide_prob:
+                lo, hi = np.log(opt.max_disp_wide[0]), np.log(opt.max_disp_wide[1])
+                factor = float(np.exp(rng.uniform(lo, hi)))
+            else:
+                factor = float(np.clip(rng.normal(opt.max_disp_mean, opt.max_disp_std), *opt.max_disp_clip))
+            max_disp = top * factor
+            nbr_idx = [int(i) for i in rng.choice(cands, size=num_neighbors, replace=False)]
         nbr_frames = [seq.frame(i) for i in nbr_idx]
         shapes = {f.image.shape for f in nbr_frames}
         if len(shapes) > 1:
@@ -506,6 +638,88 @@ class ColmapGTSource(_FileSource):
         return FrameSequence(f"{self.name}:{self.ws.root.name}", cams, load)
 
 
+class PosedRGBDSource(_FileSource):
+    """Posed RGB-D sequences in the ``train/`` format of the shared data: ``<seq>/rgb/*.jpg``,
+    ``depth/*.png`` (uint16 millimetres, 0 = invalid, pixel-aligned), ``K.txt`` (one 3x3 for all
+    frames, array-index convention), ``cam_from_world.txt`` (one row-major 3x4 ``[R|t]`` per frame,
+    OpenCV axes, metres). ``root`` is one sequence or a folder of them; ``exclude`` names sequences to
+    leave out (the held-out validation sequence). Frames are fitted to ``size`` (scaled to cover it,
+    centre-cropped) so a batch can mix sequences; neighbours and range follow inference's rules
+    (:class:`InferenceSelector`)."""
+
+    name = "posed-rgbd"
+    cache_size = 4
+
+    def __init__(
+        self,
+        root: Path,
+        size: tuple[int, int] | None = None,
+        options: SampleOptions | None = None,
+        exclude: Sequence[str] = (),
+        only: Sequence[str] | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise InputError(f"posed-rgbd folder {self.root} does not exist")
+        seqs = [self.root] if (self.root / "K.txt").is_file() else sorted(self.root.iterdir())
+        entries = []
+        for q in seqs:
+            if not (q / "K.txt").is_file() or q.name in exclude or (only is not None and q.name not in only):
+                continue
+            n = len(self._frames(q))
+            if n >= 2:
+                entries.append((str(q), n))
+        self.options = options or SampleOptions()
+        self.seed = seed
+        super().__init__(entries, tuple(size) if size else (480, 640))
+
+    @staticmethod
+    def _frames(seq: Path) -> list[str]:
+        rgb = seq / "rgb"
+        if not rgb.is_dir():
+            return []
+        return sorted(p.stem for p in rgb.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+
+    def sequence(self, key: Any) -> FrameSequence:
+        seq = Path(self.entries[key][0])
+        stems = self._frames(seq)
+        try:
+            K = np.loadtxt(seq / "K.txt", dtype=np.float64).reshape(3, 3)
+            poses = np.loadtxt(seq / "cam_from_world.txt", dtype=np.float64, ndmin=2)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{seq}: bad K.txt or cam_from_world.txt ({exc})") from exc
+        if poses.shape != (len(stems), 12):
+            raise InputError(
+                f"{seq / 'cam_from_world.txt'}: {poses.shape[0]} rows of {poses.shape[1]} numbers for "
+                f"{len(stems)} frames; write one row of 12 (row-major [R|t]) per frame"
+            )
+        rgb_files = {p.stem: p for p in (seq / "rgb").iterdir()}
+        first = cv2.imread(str(rgb_files[stems[0]]), cv2.IMREAD_COLOR)
+        if first is None:
+            raise InputError(f"cannot read {rgb_files[stems[0]]}")
+        H0, W0 = first.shape[:2]
+        size = self.size
+        assert size is not None
+        cams = [fit_camera(Camera(K, p.reshape(3, 4), W0, H0), size)[0] for p in poses]
+
+        def load(k: int) -> Frame:
+            f_rgb, f_d = rgb_files[stems[k]], seq / "depth" / f"{stems[k]}.png"
+            bgr = cv2.imread(str(f_rgb), cv2.IMREAD_COLOR)
+            mm = cv2.imread(str(f_d), cv2.IMREAD_UNCHANGED)
+            if bgr is None or mm is None or mm.dtype != np.uint16:
+                raise InputError(f"cannot read {f_rgb} or {f_d} (a uint16 PNG in millimetres)")
+            if bgr.shape[:2] != (H0, W0) or mm.shape != (H0, W0):
+                raise InputError(f"{seq}: frame {stems[k]} is not {W0}x{H0} like the first frame")
+            disp, valid = depth_to_disparity(mm.astype(np.float32) / 1000.0)
+            cam = Camera(K, poses[k].reshape(3, 4), W0, H0)
+            return fit_frame(Frame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), cam, disp, valid), size)
+
+        return FrameSequence(
+            f"{self.name}:{seq.name}", cams, load, selector=InferenceSelector(cams, self.options, self.seed)
+        )
+
+
 def gt_path(gt_dir: Path, name: str) -> Path | None:
     """``<gt>/<image name>.npy``, else ``<gt>/<name without extension>.npy``; None if neither exists."""
     for p in (Path(gt_dir) / f"{name}.npy", (Path(gt_dir) / name).with_suffix(".npy")):
@@ -699,11 +913,16 @@ class SynthSource(Source):
         return synth_sequence(int(key), self.options)
 
 
-def make_source(spec: str, sample: SampleOptions, synth: SynthOptions, seed: int) -> Source:
-    """``synth`` | ``mvs-synth:DIR`` | ``demon:DIR`` | ``colmap:WS:GTDIR`` -> a :class:`Source`."""
+def make_source(
+    spec: str, sample: SampleOptions, synth: SynthOptions, seed: int, exclude: Sequence[str] = ()
+) -> Source:
+    """``synth`` | ``posed-rgbd:DIR`` | ``mvs-synth:DIR`` | ``demon:DIR`` | ``colmap:WS:GTDIR`` -> a
+    :class:`Source`; ``exclude`` (posed-rgbd) names held-out sequences."""
     kind, _, rest = spec.partition(":")
     if kind == "synth":
         return SynthSource(synth, seed)
+    if kind == "posed-rgbd" and rest:
+        return PosedRGBDSource(Path(rest), sample.image_size, sample, exclude=exclude, seed=seed)
     if kind == "mvs-synth" and rest:
         return MVSSynthSource(Path(rest), sample.image_size)
     if kind == "demon" and rest:
@@ -714,7 +933,8 @@ def make_source(spec: str, sample: SampleOptions, synth: SynthOptions, seed: int
             raise InputError(f"data source {spec!r}: write colmap:WORKSPACE:GT_DEPTH_DIR")
         return ColmapGTSource(Path(ws), Path(gt), sample.image_size)
     raise InputError(
-        f"unknown data source {spec!r}; use synth, mvs-synth:DIR, demon:DIR or colmap:WORKSPACE:GT_DIR"
+        f"unknown data source {spec!r}; use synth, posed-rgbd:DIR, mvs-synth:DIR, demon:DIR or "
+        "colmap:WORKSPACE:GT_DIR"
     )
 
 
@@ -798,6 +1018,30 @@ class TrainStream(IterableDataset):
         while True:
             yield self.batch(self.start + i, nw)
             i += nw
+
+
+def holdout_batches(
+    source: PosedRGBDSource, options: SampleOptions, count: int, patch: tuple[int, int] | None = None
+) -> list[dict[str, torch.Tensor]]:
+    """``count`` fixed single-sample batches from a held-out posed-rgbd sequence (never trained on): no
+    photometric augmentation, the sparse-point range rule only, N cycling through the neighbour range."""
+    import dataclasses
+
+    opt = dataclasses.replace(
+        options, patch=tuple(patch) if patch else options.patch, photometric=False, fixed_range_prob=0.0
+    )
+    seq = source.sequence(0)
+    seq.selector.opt = opt  # type: ignore[union-attr]
+    span = options.max_neighbors - options.min_neighbors + 1
+    out = []
+    for i in range(count):
+        rng = np.random.default_rng([VAL_SEED_BASE, 7, i])
+        s = draw_sample(seq, options.min_neighbors + i % span, rng, opt)
+        if s is not None:
+            out.append(collate([s]))
+    if not out:
+        raise InputError(f"{source.root}: no held-out validation sample could be cut (too little valid GT?)")
+    return out
 
 
 def validation_batches(
