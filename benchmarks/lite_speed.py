@@ -3,9 +3,9 @@
 Usage: .venv/bin/python benchmarks/lite_speed.py [--device cpu|cuda] [--repeats 3] [--paper-size 128x128]
 
 Rows:
-  * lite, 640x480 reference, 4 neighbours, D = 100: ``build_sweep`` (resize, homographies; the warps are
-    lazy) + the lite network (features, feature warping, matching, U-Net, max, head, upsampling,
-    log_softmax). Budget: <= 10 s on 2 CPU cores.
+  * lite and lite2 (``--lite-presets``), 640x480 reference, 4 neighbours, D = 100: ``build_sweep``
+    (resize, homographies; the warps are lazy) + the network (features, feature warping, matching --
+    lite2: with the ZNCC evidence --, U-Net, max, head, upsampling, log_softmax).
   * lite training step: forward + backward + Adam on one 4-neighbour sample (64x64 reference patch,
     neighbours cropped with ``crop_neighbors``), and the same with whole 640x480 neighbour images.
   * paper (stage 2) and paper-stage1 on a small input (``--paper-size``, 2 neighbours, D = 100), both
@@ -77,35 +77,41 @@ def main() -> None:
     ap.add_argument("--paper-neighbors", type=int, default=2, help="neighbours of the paper-preset input")
     ap.add_argument("--paper-presets", default="paper,paper-stage1", help="comma list of presets to time")
     ap.add_argument("--skip-paper", action="store_true")
+    ap.add_argument("--lite-presets", default="lite,lite2", help="comma list of lite-family presets to time")
     args = ap.parse_args()
     dev = torch.device(args.device)
     torch.manual_seed(0)
     rows: list[tuple[str, str, float]] = []
     with tempfile.TemporaryDirectory() as tmp:
         tmpd = Path(tmp)
-        # --- lite inference ------------------------------------------------------------------------------
-        lite = build_model("lite")
-        lite_path = W.save_weights(lite, tmpd / "lite.pt", {"note": "random weights"})
-        m = DeepMVSMatcher(str(lite_path), device=dev)
+        # --- lite-family inference -------------------------------------------------------------------------
         ref_rgb, ref_cam, nbr_rgbs, nbr_cams = _scene(640, 480, 4)
         state: dict = {}
 
         def sweep() -> None:
             state["sweep"] = build_sweep(ref_rgb, ref_cam, nbr_rgbs, nbr_cams, 0.5, 100, None, dev)
 
-        def net() -> None:
-            state["lp"] = m(state["sweep"])
-            if dev.type == "cuda":
-                torch.cuda.synchronize()
-
         sweep()
-        net()  # warm-up
-        t_sweep, t_net = _best(sweep, args.repeats), _best(net, args.repeats)
-        rows += [
-            ("lite: sweep set-up", "640x480, N=4, D=100", t_sweep),
-            ("lite: network", "640x480, N=4, D=100", t_net),
-            ("lite: sweep + network", "640x480, N=4, D=100 (budget 10 s)", t_sweep + t_net),
-        ]
+        t_sweep = _best(sweep, args.repeats)
+        params = {}
+        for preset in args.lite_presets.split(","):
+            net_m = build_model(preset)
+            params[preset] = net_m.num_trainable()
+            path = W.save_weights(net_m, tmpd / f"{preset}.pt", {"note": "random weights"})
+            m = DeepMVSMatcher(str(path), device=dev)
+
+            def net(m: DeepMVSMatcher = m) -> None:
+                state["lp"] = m(state["sweep"])
+                if dev.type == "cuda":
+                    torch.cuda.synchronize()
+
+            net()  # warm-up
+            t_net = _best(net, args.repeats)
+            rows += [
+                (f"{preset}: sweep set-up", "640x480, N=4, D=100", t_sweep),
+                (f"{preset}: network", "640x480, N=4, D=100", t_net),
+                (f"{preset}: sweep + network", "640x480, N=4, D=100", t_sweep + t_net),
+            ]
         # --- lite training step ----------------------------------------------------------------------------
         train = build_model("lite").to(dev).train()
         opt = torch.optim.Adam(train.parameters(), lr=1e-4)
@@ -164,7 +170,7 @@ def main() -> None:
     cpu = platform.processor() or platform.machine()
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"{cpu}, {os.cpu_count()} cores"
     print(f"device: {dev} ({name}); torch {torch.__version__}, {torch.get_num_threads()} threads")
-    print(f"lite trainable parameters: {lite.num_trainable():,}")
+    print("trainable parameters: " + ", ".join(f"{k} {v:,}" for k, v in params.items()))
     w1, w2 = max(len(r[0]) for r in rows), max(len(r[1]) for r in rows)
     print(f"{'what':<{w1}}  {'input':<{w2}}  seconds")
     for a, b, t in rows:

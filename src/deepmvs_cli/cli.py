@@ -73,17 +73,45 @@ class DeepMVSCommand(click.Command):
     def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
         if not any(a in ("-h", "--help") for a in args):
             merged: dict[str, Any] = {}
-            sources = [_find_workspace(args) / CONFIG_NAME]
+            ws_root = _find_workspace(args)
+            sources = [ws_root / CONFIG_NAME]
             cfg = (ctx.find_root().obj or {}).get("config")
             if cfg is not None:
                 sources.append(cfg)
-            for src in sources:
+            for i, src in enumerate(sources):
                 if src.is_file():
-                    merged.update(self._section(src, _load_toml(src)))
+                    section = self._section(src, _load_toml(src))
+                    if i == 0:  # the workspace's own config may not point outside the workspace
+                        section = self._inside_workspace(src, ws_root, section)
+                    merged.update(section)
             if merged:
                 ctx.default_map = {**(ctx.default_map or {}), **merged}
                 ctx.meta["deepmvs.config"] = merged
         return super().parse_args(ctx, args)
+
+    def _inside_workspace(self, src: Path, ws_root: Path, section: dict[str, Any]) -> dict[str, Any]:
+        """Path options of ``WS/deepmvs.toml``: relative values are taken inside the workspace, and a
+        value that resolves outside it is refused (a workspace someone else made must not write over
+        the user's files); paths outside are for the command line or ``--config FILE``."""
+        paths = {
+            p.name for p in self.params if isinstance(p, click.Option) and isinstance(p.type, click.Path)
+        }
+        out = dict(section)
+        for name, value in section.items():
+            if name not in paths or not isinstance(value, str):
+                continue
+            p = Path(value).expanduser()
+            p = p if p.is_absolute() else ws_root / p
+            try:
+                p.resolve().relative_to(ws_root.resolve())
+            except ValueError:
+                raise InputError(
+                    f"{src}: [{self.name}] {name} = {value!r} points outside the workspace {ws_root}; a "
+                    "workspace's deepmvs.toml may only name paths inside it (give the path on the command "
+                    "line instead)"
+                ) from None
+            out[name] = str(p)
+        return out
 
     def _section(self, src: Path, doc: dict[str, Any]) -> dict[str, Any]:
         table = doc.get(self.name or "", {})

@@ -13,6 +13,7 @@ metadata; plus a colour-mapped ``.png`` preview beside it.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -114,15 +115,25 @@ def _image_for(ws: Workspace, name: str, camera: Camera) -> np.ndarray:
 
 def _max_disparity(entry: dict[str, Any], options: DepthOptions) -> float:
     if options.max_disparity is not None:
-        if options.max_disparity <= 0:
-            raise InputError("--max-disparity must be positive")
+        if not (math.isfinite(options.max_disparity) and options.max_disparity > 0):
+            raise InputError(f"--max-disparity must be a finite positive number, got {options.max_disparity}")
         return float(options.max_disparity)
     if entry.get("max_disparity") is None:
         raise InputError(
             f"image {entry['name']} (id {entry['id']}) sees too few sparse points to estimate its disparity "
             "range; pass --max-disparity (inverse depth in model units)"
         )
-    return float(entry["max_disparity"])
+    v = entry["max_disparity"]
+    try:
+        ok = math.isfinite(float(v)) and float(v) > 0 and not isinstance(v, bool)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise InputError(
+            f"views.json: image {entry['name']} has max_disparity {v!r}, not a finite positive number; "
+            "rerun `deepmvs select` or pass --max-disparity"
+        )
+    return float(v)
 
 
 def narrowed_range(log_probs: torch.Tensor, max_disparity: float, options: DepthOptions) -> float | None:

@@ -463,6 +463,26 @@ def _done(m: re.Match[str]) -> tuple[float, float | None]:
     return int(m.group(1)), int(m.group(2))
 
 
+def check_input_folder(images_dir: Path, ws: Workspace) -> None:
+    """Inputs are read-only: refuse a photo folder that ``sfm`` would write into (the workspace's
+    ``images/`` holds undistorted re-encodes with the same names) or that holds the workspace (its own
+    outputs would be read back as photos on the next run)."""
+    src, wimg, root = images_dir.resolve(), ws.images_dir.resolve(), ws.root.resolve()
+    if src == wimg or wimg in src.parents:
+        where = "is" if src == wimg else "is inside"
+        raise InputError(
+            f"the photo folder {images_dir} {where} the workspace's images folder {ws.images_dir}, which sfm "
+            "fills with undistorted copies under the same names: your photos would be overwritten. Move the "
+            f"photos elsewhere (e.g. {ws.root / 'photos'}) or choose another workspace with -w"
+        )
+    if src == root or src in root.parents:
+        raise InputError(
+            f"the workspace {ws.root} is inside the photo folder {images_dir} (or is it): sfm would write "
+            "its images/ among your photos and read its own outputs as photos next time; use a workspace "
+            "folder outside the photos"
+        )
+
+
 def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions()) -> SfmResult:  # noqa: B008
     """Photos in ``images_dir`` -> ``ws.database_path``, ``ws.images_dir``, ``ws.sparse_dir``.
 
@@ -476,6 +496,7 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
     timings: dict[str, float] = {}
     images_dir = Path(images_dir)
     options = validate_options(options)
+    check_input_folder(images_dir, ws)
     names = list_images(images_dir)
 
     if ws.has_model() and not options.overwrite:

@@ -32,6 +32,8 @@ def plane_disparities(max_disparity: float, num_planes: int) -> np.ndarray:
     """(D,) disparities of the sweep planes, d_k = k * max / (D - 1)."""
     if num_planes < 2:
         raise ValueError("a sweep needs at least 2 planes")
+    if not (np.isfinite(max_disparity) and max_disparity > 0):
+        raise ValueError(f"the maximum disparity must be finite and positive, got {max_disparity}")
     return np.arange(num_planes, dtype=np.float64) * (max_disparity / (num_planes - 1))
 
 

@@ -81,6 +81,18 @@ def atomic_dir(path: Path) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+def safe_name(name: str) -> str:
+    """``name`` if it is a relative POSIX path with no empty, "." or ".." part (an image name as COLMAP
+    stores it); else WorkspaceError: such a name would lead outside the workspace folders."""
+    parts = str(name).replace("\\", "/").split("/")
+    if not name or str(name).startswith("/") or any(p in ("", ".", "..") for p in parts) or ":" in parts[0]:
+        raise WorkspaceError(
+            f"image name {name!r} in the workspace model is not a plain relative path (it would lead outside "
+            "the workspace); rename the image or rebuild the model with `deepmvs sfm`"
+        )
+    return str(name)
+
+
 def write_json(path: Path, obj: Any) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
@@ -164,20 +176,22 @@ class Workspace:
         return self.root / "scratch"
 
     # --- per-image paths (the full image name, so extensions and subfolders never collide) ---
+    # Image names come from workspace files (the COLMAP model, views.json): each is checked to be a
+    # relative path without "..", so a crafted model cannot make a step read or write outside.
     def image_path(self, name: str) -> Path:
-        return self.images_dir / name
+        return self.images_dir / safe_name(name)
 
     def sweep_path(self, name: str) -> Path:
-        return self.sweep_dir / f"{name}.npz"
+        return self.sweep_dir / f"{safe_name(name)}.npz"
 
     def probs_path(self, name: str) -> Path:
-        return self.probs_dir / f"{name}.npz"
+        return self.probs_dir / f"{safe_name(name)}.npz"
 
     def depth_path(self, name: str) -> Path:
-        return self.depth_dir / f"{name}.npz"
+        return self.depth_dir / f"{safe_name(name)}.npz"
 
     def depth_preview_path(self, name: str) -> Path:
-        return self.depth_dir / f"{name}.png"
+        return self.depth_dir / f"{safe_name(name)}.png"
 
     def log_path(self, step: str) -> Path:
         return self.logs_dir / f"{step}.json"
@@ -271,7 +285,15 @@ class Workspace:
 
     def export_file(self, fmt: str, name: str, suffix: str) -> Path:
         """``export/<fmt>/<image name><suffix>``, e.g. ``export/pfm/IMG_1.jpg.depth.pfm``."""
-        return self.export_format_dir(fmt) / f"{name}{suffix}"
+        return self.export_format_dir(fmt) / f"{safe_name(name)}{suffix}"
+
+    def contains(self, path: str | os.PathLike[str]) -> bool:
+        """Whether ``path`` (resolved, symlinks followed) lies inside the workspace root."""
+        try:
+            Path(path).resolve().relative_to(self.root.resolve())
+        except ValueError:
+            return False
+        return True
 
     def mvsnet_cam_path(self, index: int) -> Path:
         return self.export_format_dir("mvsnet") / "cams" / f"{index:08d}_cam.txt"

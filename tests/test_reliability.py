@@ -1,0 +1,101 @@
+"""Nothing lost, nothing half-written, nothing outside the workspace (issue: reliability findings).
+
+Each test reproduces one finding on a tiny scene and asserts the fixed behaviour."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from deepmvs_cli.cli import cli
+from deepmvs_cli.errors import WorkspaceError
+from deepmvs_cli.workspace import Workspace, safe_name
+
+
+def _run(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args])
+
+
+def _one_error_line(res, code, pattern):
+    assert res.exit_code == code, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), res.stderr
+    assert pattern in lines[0], lines[0]
+
+
+def _md5s(folder):
+    return {p.name: hashlib.md5(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
+
+
+# 1. the user's photos are never overwritten -------------------------------------------------------
+def test_sfm_refuses_to_write_into_the_photo_folder(tmp_path):
+    proj = tmp_path / "proj"
+    (proj / "images").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(proj / "images" / f"{i}.jpg"), (rng.random((60, 80, 3)) * 255).astype(np.uint8))
+    before = _md5s(proj / "images")
+    _one_error_line(_run("sfm", proj / "images", "-w", proj), 2, "would be overwritten")
+    _one_error_line(_run("sfm", proj, "-w", proj), 2, "inside the photo folder")  # photos hold the workspace
+    _one_error_line(_run("sfm", proj, "-w", proj / "ws"), 2, "inside the photo folder")
+    assert _md5s(proj / "images") == before and not (proj / "sparse").exists()
+
+
+# 4. paths from workspace files stay inside the workspace ------------------------------------------
+@pytest.mark.parametrize("name", ["../../esc/x.png", "/etc/x.png", "a/../../x.png", "", "./a.png"])
+def test_image_names_that_leave_the_workspace_are_refused(tmp_path, name):
+    ws = Workspace(tmp_path / "ws")
+    with pytest.raises(WorkspaceError, match="not a plain relative path"):
+        ws.depth_path(name)
+    assert safe_name("sub/dir/a.png") == "sub/dir/a.png"
+
+
+def test_crafted_model_cannot_write_outside(posed_ws, tmp_path):
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(posed_ws.sparse_dir))
+    first = sorted(rec.images)[0]
+    rec.images[first].name = "../../esc/x.png"
+    rec.write(str(posed_ws.sparse_dir))
+    res = _run("select", "-w", posed_ws.root)
+    assert res.exit_code in (0, 2)
+    res = _run("depth", "--all", "--max-disparity", "0.5", "-w", posed_ws.root)
+    assert res.exit_code == 2 and "not a plain relative path" in res.stderr
+    assert not (tmp_path / "esc").exists() and not (posed_ws.root.parent.parent / "esc").exists()
+
+
+def test_workspace_config_cannot_point_outside(posed_ws, tmp_path):
+    victim = tmp_path / "victim.ply"
+    victim.write_text("precious")
+    (posed_ws.root / "deepmvs.toml").write_text(f'[fuse]\noutput = "{victim}"\n')
+    _one_error_line(_run("fuse", "-w", posed_ws.root), 2, "points outside the workspace")
+    assert victim.read_text() == "precious"
+    (posed_ws.root / "deepmvs.toml").write_text('[fuse]\noutput = "../victim.ply"\n')
+    _one_error_line(_run("fuse", "-w", posed_ws.root), 2, "points outside the workspace")
+    assert victim.read_text() == "precious"
+
+
+# 5. NaN / inf / negative ranges are rejected, never stored as finished maps ---------------------
+@pytest.mark.parametrize("value", ["nan", "inf", "-1", "0"])
+def test_bad_max_disparity_option_is_rejected(posed_ws, value):
+    assert _run("select", "-w", posed_ws.root).exit_code == 0
+    res = _run("depth", "--ref", "a.png", "--max-disparity", value, "-w", posed_ws.root)
+    assert res.exit_code == 2 and "max-disparity" in res.stderr
+    assert not posed_ws.depth_path("a.png").exists()
+
+
+@pytest.mark.parametrize("value", [float("nan"), -2.0, "big", True])
+def test_bad_range_in_views_json_is_rejected(posed_ws, value):
+    assert _run("select", "-w", posed_ws.root).exit_code == 0
+    doc = json.loads(posed_ws.views_path.read_text())
+    doc["views"][0]["max_disparity"] = value
+    posed_ws.views_path.write_text(json.dumps(doc))
+    name = doc["views"][0]["name"]
+    res = _run("depth", "--ref", name, "-w", posed_ws.root)
+    assert res.exit_code == 2 and "not a finite positive number" in res.stderr, res.stderr
+    assert not posed_ws.depth_path(name).exists()
