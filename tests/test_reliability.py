@@ -99,3 +99,19 @@ def test_bad_range_in_views_json_is_rejected(posed_ws, value):
     res = _run("depth", "--ref", name, "-w", posed_ws.root)
     assert res.exit_code == 2 and "not a finite positive number" in res.stderr, res.stderr
     assert not posed_ws.depth_path(name).exists()
+
+
+# 8 / 10. config files: unknown tables, floats for integers and non-UTF-8 text are one clear line --
+@pytest.mark.parametrize(
+    ("text", "pattern"),
+    [
+        (b"[deph]\nneighbors = 8\n", "unknown table [deph]"),
+        (b"[depth]\nneighbors = 2.7\n", "must be a whole number"),
+        (b"[depth]\nneighbors = true\n", "must be a whole number"),
+        (b"[depth]\n# caf\xe9\n", "not UTF-8"),
+    ],
+)
+def test_bad_workspace_config_is_one_clear_line(posed_ws, text, pattern):
+    (posed_ws.root / "deepmvs.toml").write_bytes(text)
+    _one_error_line(_run("depth", "--all", "-w", posed_ws.root), 2, pattern)
+    assert not posed_ws.depth_dir.exists() or not any(posed_ws.depth_dir.iterdir())

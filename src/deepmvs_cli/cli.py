@@ -60,7 +60,9 @@ def _load_toml(path: Path) -> dict[str, Any]:
     import tomllib
 
     try:
-        return tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise InputError(f"config file {path} is not UTF-8 text ({exc.reason}); save it as UTF-8") from exc
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise InputError(f"cannot read config file {path}: {exc}") from exc
 
@@ -114,6 +116,12 @@ class DeepMVSCommand(click.Command):
         return out
 
     def _section(self, src: Path, doc: dict[str, Any]) -> dict[str, Any]:
+        known = set(getattr(click.get_current_context().find_root().command, "commands", {}) or ())
+        unknown = sorted(k for k in doc if known and k not in known)
+        if unknown:
+            raise InputError(
+                f"{src}: unknown table [{unknown[0]}]; tables are command names ({', '.join(sorted(known))})"
+            )
         table = doc.get(self.name or "", {})
         if not isinstance(table, dict):
             raise InputError(f"{src}: [{self.name}] must be a table of option = value")
@@ -130,6 +138,11 @@ class DeepMVSCommand(click.Command):
                 raise InputError(
                     f"{src}: [{self.name}] has no option {key!r}; see `deepmvs {self.name} --help`"
                 )
+            param = next(p for p in self.params if p.name == name)
+            if isinstance(param.type, click.types.IntParamType) and not (
+                isinstance(value, int) and not isinstance(value, bool)
+            ):
+                raise InputError(f"{src}: [{self.name}] {key} = {value!r} must be a whole number")
             out[name] = value
         return out
 
