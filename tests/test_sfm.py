@@ -327,3 +327,27 @@ def test_overwrite_removes_outputs_of_the_replaced_model(synth_scene, tmp_path):
     assert res.num_registered == 6
     assert not ws.views_path.exists() and not ws.depth_dir.exists()
     assert ws.has_model()
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("sample", ["demon_test_dev/rgbd_test_00038", "demon_test_dev/mvs_test_00043"])
+def test_known_poses_pair_triangulates_points_and_gets_a_range(sample, tmp_path):
+    """Two posed photos (a DeMoN dev pair): two-view tracks and small angles are kept, so select gives
+    the reference a disparity range (COLMAP's defaults triangulated 0 points here)."""
+    import cv2
+
+    from deepmvs_cli.datasets import load_demon_sample
+    from deepmvs_cli.select_views import run_select
+
+    s = load_demon_sample(_need(DATA / sample))
+    img = tmp_path / "img"
+    img.mkdir()
+    names = [f"{i}.png" for i in range(len(s.images))]
+    for n, im in zip(names, s.images, strict=True):
+        cv2.imwrite(str(img / n), cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
+    write_model(tmp_path / "poses", names, s.cameras)
+    ws = Workspace(tmp_path / "ws")
+    res = run_sfm(img, ws, SfmOptions(known_poses=tmp_path / "poses"))
+    assert res.num_registered == 2 and res.num_points3D >= 20, res
+    doc = run_select(ws)
+    assert all(v["max_disparity"] and v["max_disparity"] > 0 for v in doc["views"])

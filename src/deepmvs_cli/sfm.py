@@ -41,6 +41,9 @@ from .workspace import Workspace
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 MATCHERS = ("exhaustive", "sequential")
+#: Minimum triangulation angle (degrees) with known poses: small-baseline pairs (video frames, DeMoN-style
+#: pairs at 0.5-1 degree) still get points; the range rule's 99th percentile tolerates the noisier ones.
+KNOWN_POSES_MIN_ANGLE = 0.25
 RAW_MODEL_DIRNAME = "raw_sparse"  # under ws.scratch_dir: the distorted model before undistortion
 
 
@@ -641,6 +644,18 @@ def _run_colmap(
     matching.num_threads = nthreads
     mapping = pycolmap.IncrementalPipelineOptions()
     mapping.num_threads = nthreads
+    if known is not None:
+        # Posed few-view input (pairs, short clips, RGB-D rigs): COLMAP's defaults drop every track
+        # seen by only two images and every point under 1.5 degrees of triangulation angle, which
+        # leaves 0 points for two or three frames with small baselines. Poses are trusted here, so
+        # two-view tracks are kept and the angle floor lowered (see KNOWN_POSES_MIN_ANGLE).
+        mapping.triangulation.ignore_two_view_tracks = False
+        mapping.triangulation.min_angle = KNOWN_POSES_MIN_ANGLE
+        mapping.mapper.filter_min_tri_angle = KNOWN_POSES_MIN_ANGLE
+        con.info(
+            f"sfm: known poses: keeping two-view tracks, minimum triangulation angle "
+            f"{KNOWN_POSES_MIN_ANGLE} deg (COLMAP default 1.5)"
+        )
     camera_mode = pycolmap.CameraMode.SINGLE if options.single_camera else pycolmap.CameraMode.AUTO
 
     with colmap_output_to(log_path), con.progress() as bar, _LogProgress(log_path, bar) as logp:
