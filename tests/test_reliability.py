@@ -115,3 +115,50 @@ def test_bad_workspace_config_is_one_clear_line(posed_ws, text, pattern):
     (posed_ws.root / "deepmvs.toml").write_bytes(text)
     _one_error_line(_run("depth", "--all", "-w", posed_ws.root), 2, pattern)
     assert not posed_ws.depth_dir.exists() or not any(posed_ws.depth_dir.iterdir())
+
+
+# 9 / 11. SIGTERM is handled like Ctrl-C; outputs honour the umask ---------------------------------
+def test_sigterm_is_one_line_and_exit_143(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = (
+        "import os, signal, threading, time\n"
+        "from deepmvs_cli import cli as c\n"
+        "signal.signal(signal.SIGTERM, c._on_sigterm)\n"
+        "import click\n"
+        "@c.cli.command('sleepy')\n"
+        "def sleepy():\n"
+        "    print('ready', flush=True); time.sleep(30)\n"
+        "c.cli(['sleepy'], prog_name='deepmvs')\n"
+    )
+    p = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    assert p.stdout.readline().strip() == "ready"
+    time.sleep(0.2)
+    os.kill(p.pid, signal.SIGTERM)
+    _, err = p.communicate(timeout=20)
+    assert p.returncode == 143
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "terminated" in lines[0], err
+
+
+def test_atomic_outputs_honour_the_umask(tmp_path):
+    import os
+
+    from deepmvs_cli.workspace import atomic_dir, atomic_path
+
+    old = os.umask(0o022)
+    try:
+        with atomic_path(tmp_path / "a.txt") as t:
+            t.write_text("x")
+        with atomic_dir(tmp_path / "d") as d:
+            (d / "f").write_text("y")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755

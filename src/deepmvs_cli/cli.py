@@ -34,11 +34,24 @@ class DeepMVSGroup(click.Group):
         except DeepMVSError as exc:
             console.console.print(f"[bold red]error:[/bold red] {escape(str(exc))}")
             ctx.exit(exc.exit_code)
+        except Terminated:
+            console.console.print(
+                "[bold red]terminated[/bold red] (SIGTERM; finished files are complete; rerun to resume)"
+            )
+            ctx.exit(143)
         except KeyboardInterrupt:
             console.console.print(
                 "[bold red]interrupted[/bold red] (finished files are complete; rerun to resume)"
             )
             ctx.exit(130)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, unwound like Ctrl-C (temporary files removed, nothing half-written), exit code 143."""
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise Terminated()
 
 
 CONFIG_NAME = "deepmvs.toml"
@@ -709,6 +722,9 @@ def demo(out: Path, device: str, overwrite: bool) -> None:
 
 
 def main() -> None:
+    import signal
+
+    signal.signal(signal.SIGTERM, _on_sigterm)
     cli(prog_name="deepmvs")
 
 

@@ -37,6 +37,12 @@ DEFAULT_WORKSPACE = "deepmvs-ws"
 TMP_MARK = ".tmp-"
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_path(path: Path, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds.
@@ -52,6 +58,8 @@ def atomic_path(path: Path, suffix: str | None = None) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        if tmp_path.exists():
+            os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600: honour the user's umask
         os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():
@@ -69,6 +77,7 @@ def atomic_dir(path: Path) -> Iterator[Path]:
     tmp = Path(tempfile.mkdtemp(prefix=TMP_MARK + path.name + ".", dir=path.parent))
     try:
         yield tmp
+        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700: honour the user's umask
         old = None
         if path.exists():
             old = Path(tempfile.mkdtemp(prefix=TMP_MARK + path.name + ".old.", dir=path.parent))
