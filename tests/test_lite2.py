@@ -143,3 +143,29 @@ def test_lite2_weights_round_trip_and_match(tmp_path):
         diff = (torch.log_softmax(net(ref, nb, hs)[0], 0) - lp).abs()
         assert diff.max() < 1e-3 * lp.abs().max()
     assert np.isfinite(lp.numpy()).all()
+
+
+def test_zncc_skip_adds_the_neighbour_mean_score_to_the_logits():
+    from deepmvs_cli.network import upsample_to
+
+    torch.manual_seed(0)
+    net = build_model("lite2", num_planes=4).eval()
+    sw = _sweep(64, 48, 4, n=2)
+    ref, nb, hs = _batch(sw)
+    with torch.no_grad():
+        a = net(ref, nb, hs)
+        net.zncc_gain.fill_(0.0)
+        b = net(ref, nb, hs)
+        S = stride_matrix(4)
+        h4 = (S @ hs.double() @ torch.linalg.inv(S)).float()
+        ctx = net.reference_context(ref)
+        z = torch.stack(
+            [plane_zncc(ctx["luma"], luma_grid(nb[:, n], 4), h4[:, n], 5)[:, 0] for n in range(2)], 1
+        )
+        zmean = z.sum(1) / (z != 0).sum(1).clamp_min(1)
+    want = upsample_to(10.0 * zmean, 4, (48, 64))
+    assert want.abs().max() > 1 and torch.allclose(a - b, want, atol=1e-3)
+    # restoring the gain restores the logits (the streaming matcher is checked in the round-trip test)
+    net.zncc_gain.data.fill_(10.0)
+    with torch.no_grad():
+        assert torch.allclose(net(ref, nb, hs), a, atol=1e-4)

@@ -214,13 +214,19 @@ class DeepMVSMatcher:
         agg = None
         fh, fw = net.feature_hw(sweep.hw)
         chunk = self.plane_chunk or max(1, int(2e5 // (fh * fw)))  # ~10 planes at 160 x 120 (cache-sized)
+        zsum = zcnt = None
         for n in range(sweep.num_neighbors):
             nbr = sweep.nbr_images[n].to(dev)[None, None]
             hom = sweep.homographies[n].to(dev)[None, None]  # float64: exact rescaling to the 1/4 grid
-            f = net.neighbor_features(ctx, ref, nbr, hom, plane_chunk=chunk)[:, 0]
+            ev: list[torch.Tensor] = []
+            f = net.neighbor_features(ctx, ref, nbr, hom, plane_chunk=chunk, evidence=ev)[:, 0]
             agg = f if agg is None else torch.maximum(agg, f)
+            if ev:  # running totals of the ZNCC evidence (lite2's skip connection)
+                s_, c_ = net.zncc_totals(ev[0])
+                zsum, zcnt = (s_, c_) if zsum is None else (zsum + s_, zcnt + c_)
         assert agg is not None
-        return net.predict(net.aggregate(agg[:, None]), ctx, sweep.hw)[0]
+        z = (zsum, zcnt) if zsum is not None else None
+        return net.predict(net.aggregate(agg[:, None]), ctx, sweep.hw, z)[0]
 
     # -- paper ---------------------------------------------------------------------------------------------
     def tiles(self, hw: tuple[int, int]) -> list[tuple[int, int, int, int, tuple[int, int, int, int]]]:

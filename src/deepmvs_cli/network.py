@@ -119,6 +119,9 @@ class ModelConfig:
             computed on the luma averaged onto the 1/4 grid (or at half resolution) -- to the per-plane
             matching input and as a volume channel of its own.
         zncc_window: ZNCC window side on its grid (5 on the 1/4 grid = 20 px at full resolution).
+        zncc_skip: add ``gain`` x the neighbour-mean ZNCC of each plane to the logits (a learned scalar
+            starting at 10 = 1 / the classical temperature): the network starts as the classical
+            matcher on the 1/4 grid and learns where to trust, override and fill in.
         zncc_stride: the ZNCC grid: 4 (luma averaged onto the features' 1/4 grid) or 2 (half
             resolution, then 2x2 means onto the 1/4 grid; finer, about 4x the cost).
     """
@@ -148,6 +151,7 @@ class ModelConfig:
     zncc: bool = False
     zncc_window: int = 5
     zncc_stride: int = 4
+    zncc_skip: bool = False
 
     def __post_init__(self) -> None:
         for f in fields(self):  # lists from JSON / weight files -> tuples (hashable, frozen)
@@ -168,6 +172,8 @@ class ModelConfig:
             raise ValueError("ModelConfig.zncc needs the lite architecture and an odd zncc_window >= 1")
         if self.zncc_stride not in (2, 4):
             raise ValueError("ModelConfig.zncc_stride must be 2 or 4")
+        if self.zncc_skip and not self.zncc:
+            raise ValueError("ModelConfig.zncc_skip needs zncc")
         if self.vgg_input not in VGG_INPUTS:
             raise ValueError(f"ModelConfig.vgg_input must be one of {VGG_INPUTS}, got {self.vgg_input!r}")
         if self.num_planes < 2:
@@ -238,8 +244,8 @@ PRESETS: dict[str, ModelConfig] = {
 # lite2: the lite network on an ImageNet MobileNetV2 stem (fine-tuned) with the classical ZNCC evidence
 # as an extra per-plane input; "lite2-no-zncc" is its ablation without the ZNCC input (the other
 # ablation, the same network from random weights, is a training setting: ``backbone_init="random"``).
-PRESETS["lite2"] = replace(PRESETS["lite"], name="lite2", backbone="mobilenet_v2", zncc=True)
-PRESETS["lite2-no-zncc"] = replace(PRESETS["lite2"], name="lite2-no-zncc", zncc=False)
+PRESETS["lite2"] = replace(PRESETS["lite"], name="lite2", backbone="mobilenet_v2", zncc=True, zncc_skip=True)
+PRESETS["lite2-no-zncc"] = replace(PRESETS["lite2"], name="lite2-no-zncc", zncc=False, zncc_skip=False)
 
 
 def get_config(config: str | ModelConfig, **overrides: Any) -> ModelConfig:
@@ -705,6 +711,8 @@ class DeepMVSNet(nn.Module):
         self.head = _seq(
             _conv(c.dec_channels[1] + f4, c.head_channels, 3), _conv(c.head_channels, D, 3, act=False)
         )
+        if c.zncc_skip:
+            self.zncc_gain = nn.Parameter(torch.tensor(10.0))
 
     def reset_parameters(self) -> None:
         """Xavier-normal weights and zero biases for every trainable conv (the authors' ``weights_init``);
@@ -940,6 +948,7 @@ class DeepMVSNet(nn.Module):
         nbrs: Tensor,
         homographies: Tensor,
         plane_chunk: int | None = None,
+        evidence: list[Tensor] | None = None,
     ) -> Tensor:
         """Per-neighbour aggregated features.
 
@@ -949,6 +958,8 @@ class DeepMVSNet(nn.Module):
             nbrs: (B, N, 3, Hn, Wn) neighbour images in [-0.5, 0.5].
             homographies: (B, N, D, 3, 3) reference(-crop) pixel -> neighbour pixel (array-index).
             plane_chunk: lite: build the per-plane matching volume this many planes at a time (memory).
+            evidence: ``zncc_skip`` only: a list that receives the (B, N, D, h', w') ZNCC volume (0 where
+                not scored), for :meth:`predict`.
         Returns:
             (B, N, F, h', w') with (h', w') = :meth:`feature_hw` ((h, w) for the paper arch); for the lite
             a neighbour that sees a pixel at no plane has -inf there when ``mask_invisible``.
@@ -993,6 +1004,9 @@ class DeepMVSNet(nn.Module):
             3,
         )
         vol = vol.flatten(2, 3)  # (B, N, 4D, h', w'), channel = c * D + d
+        if evidence is not None and self.config.zncc_skip:
+            zc = self.config.plane_channels - 1  # channels: evidence..., ZNCC, validity
+            evidence.append(vol[:, :, zc * D : (zc + 1) * D])
         f = self.lite_unet(vol.flatten(0, 1))
         f = f.reshape(B, N, *f.shape[1:])
         if self.config.mask_invisible:
@@ -1010,12 +1024,31 @@ class DeepMVSNet(nn.Module):
         agg = features.amax(dim=1)
         return torch.where(torch.isfinite(agg), agg, torch.zeros_like(agg))
 
-    def predict(self, agg: Tensor, ctx: dict[str, Any], out_hw: tuple[int, int]) -> Tensor:
-        """(B, F, h', w') aggregated features -> (B, D, h, w) logits (lite: head at 1/4, then upsampled)."""
+    def predict(
+        self,
+        agg: Tensor,
+        ctx: dict[str, Any],
+        out_hw: tuple[int, int],
+        zncc: tuple[Tensor, Tensor] | None = None,
+    ) -> Tensor:
+        """(B, F, h', w') aggregated features -> (B, D, h, w) logits (lite: head at 1/4, then upsampled).
+
+        ``zncc`` (``zncc_skip``): (sum over neighbours of the ZNCC volume, number of neighbours that scored
+        each plane), both (B, D, h', w'); their ratio times the learned gain is added to the logits."""
         if self.config.arch == "paper":
             return self.layer_3(agg)
         logits = self.head(torch.cat([agg, ctx["ctx"]], dim=1))
+        if self.config.zncc_skip:
+            if zncc is None:
+                raise ValueError("the lite2 network's predict needs the ZNCC evidence (zncc=(sum, count))")
+            zsum, zcnt = zncc
+            logits = logits + self.zncc_gain * (zsum / zcnt.clamp_min(1.0))
         return upsample_to(logits, self.config.feature_stride, out_hw)
+
+    @staticmethod
+    def zncc_totals(z: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, N, D, h', w') ZNCC volume -> (sum over N, count of scored entries over N)."""
+        return z.sum(1), (z != 0).sum(1).to(z.dtype)
 
     def forward(
         self,
@@ -1043,5 +1076,7 @@ class DeepMVSNet(nn.Module):
         """
         self.check_input(ref, nbrs, homographies)
         ctx = self.reference_context(ref, ref_full, crop_offset)
-        f = self.neighbor_features(ctx, ref, nbrs, homographies)
-        return self.predict(self.aggregate(f), ctx, tuple(ref.shape[-2:]))
+        ev: list[Tensor] = []
+        f = self.neighbor_features(ctx, ref, nbrs, homographies, evidence=ev)
+        z = self.zncc_totals(ev[0]) if ev else None
+        return self.predict(self.aggregate(f), ctx, tuple(ref.shape[-2:]), z)
