@@ -46,3 +46,11 @@ def render_plane(camera: Camera, depth: float, tex: np.ndarray, extent: float = 
     tv = ((X[..., 1] + extent) / (2 * extent) * (n - 1)).astype(np.float32)
     img = cv2.remap(tex.astype(np.float32), tu, tv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
+def one_error_line(res, code: int, pattern: str) -> None:
+    """The CLI result failed with exit ``code`` and one ``error:`` line on stderr containing ``pattern``."""
+    assert res.exit_code == code, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), res.stderr
+    assert pattern in lines[0], lines[0]

@@ -10,17 +10,14 @@ import numpy as np
 from click.testing import CliRunner
 
 from deepmvs_cli.cli import cli
+from helpers import one_error_line
 
 
 def _run(*args, input=None):
     return CliRunner().invoke(cli, list(args), input=input)
 
 
-def _one_error_line(res, code, pattern):
-    assert res.exit_code == code, res.output
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:"), res.stderr
-    assert pattern in lines[0], lines[0]
+_one_error_line = one_error_line
 
 
 def test_missing_workspace(tmp_path):

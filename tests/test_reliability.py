@@ -15,17 +15,14 @@ from click.testing import CliRunner
 from deepmvs_cli.cli import cli
 from deepmvs_cli.errors import WorkspaceError
 from deepmvs_cli.workspace import Workspace, safe_name
+from helpers import one_error_line
 
 
 def _run(*args):
     return CliRunner().invoke(cli, [str(a) for a in args])
 
 
-def _one_error_line(res, code, pattern):
-    assert res.exit_code == code, res.output
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:"), res.stderr
-    assert pattern in lines[0], lines[0]
+_one_error_line = one_error_line
 
 
 def _md5s(folder):

@@ -29,7 +29,7 @@ class Matcher(Protocol):
         ...
 
 
-def _box(x: torch.Tensor, k: int) -> torch.Tensor:
+def box_mean(x: torch.Tensor, k: int) -> torch.Tensor:
     """Mean over a k x k window (zero padded), (P, C, H, W) -> same shape.
 
     On the CPU this uses OpenCV's box filter per plane (about 2x faster than torch's pooling here);
@@ -74,13 +74,13 @@ class ClassicalMatcher:
         """ref (1, 1, H, W), warped (P, 1, H, W), valid (P, 1, H, W) -> (P, H, W), NaN where not scored."""
         k = self.window
         m = valid.to(warped.dtype)
-        sm = _box(m, k)
+        sm = box_mean(m, k)
         ok = sm >= self.min_valid
         den = sm.clamp_min(1e-6)
-        mr, mw = _box(m * ref, k) / den, _box(m * warped, k) / den
-        vr = (_box(m * ref * ref, k) / den - mr * mr).clamp_min(0)
-        vw = (_box(m * warped * warped, k) / den - mw * mw).clamp_min(0)
-        cov = _box(m * ref * warped, k) / den - mr * mw
+        mr, mw = box_mean(m * ref, k) / den, box_mean(m * warped, k) / den
+        vr = (box_mean(m * ref * ref, k) / den - mr * mr).clamp_min(0)
+        vw = (box_mean(m * warped * warped, k) / den - mw * mw).clamp_min(0)
+        cov = box_mean(m * ref * warped, k) / den - mr * mw
         z = cov / torch.sqrt((vr + self.var_floor) * (vw + self.var_floor))
         return torch.where(ok, z, torch.full_like(z, float("nan")))[:, 0]
 

@@ -44,10 +44,11 @@ import warnings
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from .matching import box_mean
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -445,7 +446,7 @@ def plane_zncc(
         r = ref[:, None].expand(M, P, 1, h, w).reshape(M * P, 1, h, w)
         mr, mw = m * r, m * wv
         st = torch.cat([m, mr, mw, mr * r, mw * wv, mr * wv], dim=1)
-        st = box_mean(st, window)
+        st = box_mean(st, window)  # the classical matcher's box filter (OpenCV on the CPU)
         sm, sr, sw, srr, sww, srw = st.unbind(1)
         den = sm.clamp_min(1e-6)
         er, ew = sr / den, sw / den
@@ -454,25 +455,6 @@ def plane_zncc(
         z = (srw / den - er * ew) / torch.sqrt((vr + var_floor) * (vw + var_floor))
         z = torch.where(sm >= min_valid, z.clamp(-1, 1), torch.zeros_like(z))
         return z.reshape(M, P, h, w)[:, None]
-
-
-def box_mean(x: Tensor, k: int) -> Tensor:
-    """Zero-padded k x k mean of every (h, w) slice of a (M, C, h, w) tensor. On the CPU OpenCV's box
-    filter (O(1) per pixel, several times faster than torch's pooling here); elsewhere separable pooling."""
-    if x.device.type == "cpu" and x.dtype == torch.float32:
-        import cv2
-
-        a = x.contiguous().numpy()
-        out = np.empty_like(a)
-        for i in range(a.shape[0]):
-            for c in range(a.shape[1]):
-                cv2.boxFilter(
-                    a[i, c], -1, (k, k), dst=out[i, c], normalize=True, borderType=cv2.BORDER_CONSTANT
-                )
-        return torch.from_numpy(out)
-    p = k // 2
-    x = F.avg_pool2d(x, (k, 1), stride=1, padding=(p, 0), count_include_pad=True)
-    return F.avg_pool2d(x, (1, k), stride=1, padding=(0, p), count_include_pad=True)
 
 
 def quarter_grid(z: Tensor, out_hw: tuple[int, int]) -> Tensor:
