@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -159,3 +160,50 @@ def test_atomic_outputs_honour_the_umask(tmp_path):
         os.umask(old)
     assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
     assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755
+
+
+# 2 / 3 / 8. a short write (full disk) never becomes a final file; ENOSPC is one clear line ----------
+def test_truncated_ply_is_never_renamed_into_place(tmp_path):
+    import open3d as o3d
+
+    from deepmvs_cli.errors import PipelineError
+    from deepmvs_cli.plyfile import expected_size, write_verified
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.default_rng(0).random((500, 3))))
+    out = tmp_path / "cloud.ply"
+    write_verified(out, lambda t: o3d.io.write_point_cloud(t, pcd, write_ascii=False), "cloud")
+    want, got = expected_size(out)
+    assert want == got and len(o3d.io.read_point_cloud(str(out)).points) == 500
+    mesh = o3d.geometry.TriangleMesh.create_sphere(0.5)
+    write_verified(tmp_path / "m.ply", lambda t: o3d.io.write_triangle_mesh(t, mesh), "mesh")
+    assert expected_size(tmp_path / "m.ply")[0] == (tmp_path / "m.ply").stat().st_size
+
+    def short_write(t):  # what open3d does on a full disk: a whole header, part of the body, "success"
+        o3d.io.write_point_cloud(t, pcd, write_ascii=False)
+        data = Path(t).read_bytes()
+        Path(t).write_bytes(data[: len(data) // 2])
+        return True
+
+    bad = tmp_path / "bad.ply"
+    with pytest.raises(PipelineError, match="disk full"):
+        write_verified(bad, short_write, "cloud")
+    assert not bad.exists() and not list(tmp_path.glob(".tmp-*"))
+
+
+def test_disk_full_is_one_line_exit_1(monkeypatch):
+    import errno
+
+    import click
+
+    from deepmvs_cli import cli as c
+
+    @click.command("fill-disk")
+    def fill_disk():
+        raise OSError(errno.ENOSPC, "No space left on device", "/ws/depth/a.png.npz")
+
+    c.cli.add_command(fill_disk)
+    try:
+        res = CliRunner().invoke(c.cli, ["fill-disk"])
+    finally:
+        c.cli.commands.pop("fill-disk")
+    one_error_line(res, 1, "cannot write /ws/depth/a.png.npz: the disk is full")

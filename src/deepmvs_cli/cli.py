@@ -6,6 +6,7 @@ failed, 2 usage or bad input. Library errors (:mod:`deepmvs_cli.errors`) become 
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import sys
@@ -34,6 +35,16 @@ class DeepMVSGroup(click.Group):
         except DeepMVSError as exc:
             console.console.print(f"[bold red]error:[/bold red] {escape(str(exc))}")
             ctx.exit(exc.exit_code)
+        except OSError as exc:
+            if exc.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
+                raise
+            where = exc.filename or "the workspace"
+            why = "the disk is full" if exc.errno != errno.EROFS else "the file system is read-only"
+            console.console.print(
+                f"[bold red]error:[/bold red] {escape(f'cannot write {where}: {why}')} "
+                "(finished files are complete; free space or choose another -w, then rerun)"
+            )
+            ctx.exit(1)
         except Terminated:
             console.console.print(
                 "[bold red]terminated[/bold red] (SIGTERM; finished files are complete; rerun to resume)"

@@ -24,7 +24,8 @@ import numpy as np
 from . import console
 from .camera import Camera
 from .errors import InputError, PipelineError, WorkspaceError
-from .workspace import Workspace, atomic_path
+from .plyfile import write_verified
+from .workspace import Workspace
 
 
 @dataclass(frozen=True)
@@ -247,9 +248,7 @@ def run_fuse(
         raise PipelineError(rep.why_empty())
     pcd = make_point_cloud(P, C, O, options)
     rep.num_points = len(pcd.points)
-    with atomic_path(out, suffix=".ply") as tmp:
-        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
-            raise PipelineError(f"open3d could not write {out}")
+    write_verified(out, lambda t: o3d.io.write_point_cloud(t, pcd, write_ascii=False), "fused cloud")
     t3 = time.perf_counter()
     rep.output = str(out)
     rep.timings = {"load": t1 - t0, "fuse": t2 - t1, "normals_write": t3 - t2}

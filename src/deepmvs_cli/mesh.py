@@ -36,7 +36,8 @@ import numpy as np
 from . import console
 from .errors import InputError, PipelineError
 from .fuse import DepthMap, FuseOptions, load_depth_maps, ply_output
-from .workspace import Workspace, atomic_path
+from .plyfile import write_verified
+from .workspace import Workspace
 
 METHODS = ("tsdf", "poisson")
 
@@ -317,9 +318,7 @@ def run_mesh(ws: Workspace, output: Path | None = None, options: MeshOptions | N
             "--sdf-trunc, a lower --min-confidence or --density-quantile"
         )
     rep.num_vertices, rep.num_triangles = len(mesh.vertices), len(mesh.triangles)
-    with atomic_path(out, suffix=".ply") as tmp:
-        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
-            raise PipelineError(f"open3d could not write {out}")
+    write_verified(out, lambda t: o3d.io.write_triangle_mesh(t, mesh, write_ascii=False), "mesh")
     t3 = time.perf_counter()
     rep.output = str(out)
     rep.timings = {"load": t1 - t0, options.method: t2 - t1, "write": t3 - t2}
