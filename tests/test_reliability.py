@@ -207,3 +207,18 @@ def test_disk_full_is_one_line_exit_1(monkeypatch):
     finally:
         c.cli.commands.pop("fill-disk")
     one_error_line(res, 1, "cannot write /ws/depth/a.png.npz: the disk is full")
+
+
+# 2. a truncated sparse model is never skipped as done ---------------------------------------------
+def test_truncated_model_is_recomputed_not_skipped(synth_scene, tmp_path):
+    from deepmvs_cli.sfm import SfmOptions, run_sfm
+    from deepmvs_cli.sparse import read_model
+
+    ws = Workspace(tmp_path / "ws")
+    opts = SfmOptions(camera_model="PINHOLE", single_camera=True, max_image_size=640)
+    run_sfm(synth_scene / "images", ws, opts)
+    data = (ws.sparse_dir / "images.bin").read_bytes()
+    (ws.sparse_dir / "images.bin").write_bytes(data[:20])  # what a full disk left behind
+    (ws.sparse_dir / "points3D.bin").write_bytes(b"")
+    res = run_sfm(synth_scene / "images", ws, opts)
+    assert res.num_registered == 6 and len(read_model(ws.sparse_dir).views) == 6
