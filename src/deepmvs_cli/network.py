@@ -247,6 +247,7 @@ PRESETS: dict[str, ModelConfig] = {
 # ablation, the same network from random weights, is a training setting: ``backbone_init="random"``).
 PRESETS["lite2"] = replace(PRESETS["lite"], name="lite2", backbone="mobilenet_v2", zncc=True, zncc_skip=True)
 PRESETS["lite2-no-zncc"] = replace(PRESETS["lite2"], name="lite2-no-zncc", zncc=False, zncc_skip=False)
+PRESETS["lite2-no-skip"] = replace(PRESETS["lite2"], name="lite2-no-skip", zncc_skip=False)
 
 
 def get_config(config: str | ModelConfig, **overrides: Any) -> ModelConfig:

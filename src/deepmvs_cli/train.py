@@ -333,6 +333,7 @@ PRESETS["lite2"] = replace(
 # ablations of lite2 (docs/benchmarks.md): without the ZNCC input; the same network from random weights
 PRESETS["lite2-no-zncc"] = replace(PRESETS["lite2"], name="lite2-no-zncc", model="lite2-no-zncc")
 PRESETS["lite2-random"] = replace(PRESETS["lite2"], name="lite2-random", backbone_init="random")
+PRESETS["lite2-no-skip"] = replace(PRESETS["lite2"], name="lite2-no-skip", model="lite2-no-skip")
 
 
 # --------------------------------------------------------------------------------------------------
