@@ -105,7 +105,7 @@ def test_neighbours_follow_the_select_rules(root):
     ranked = sel.neighbors(0, seq.frame(0))
     assert last not in ranked and ranked
     pts = sel.points(0, seq.frame(0))
-    shares = [sel._sees(seq.cameras[i], pts).mean() for i in ranked]
+    shares = [seq.cameras[i].sees(pts).mean() for i in ranked]
     assert shares == sorted(shares, reverse=True) and min(shares) >= OPT.select_min_overlap
 
 
@@ -138,9 +138,8 @@ def test_stream_batches_mix_sequences_of_one_size(root):
 
 
 def test_holdout_batches_are_fixed_and_use_the_sparse_rule(root):
-    src = PosedRGBDSource(root, size=(64, 80), options=OPT, only=["seq_a"])
-    a = holdout_batches(src, OPT, 3, patch=(32, 32))
-    b = holdout_batches(PosedRGBDSource(root, size=(64, 80), options=OPT, only=["seq_a"]), OPT, 3, (32, 32))
+    a = holdout_batches(root, "seq_a", OPT, 3, patch=(32, 32))
+    b = holdout_batches(root, "seq_a", OPT, 3, patch=(32, 32))
     assert len(a) == 3 and all(np.array_equal(x["label"], y["label"]) for x, y in zip(a, b, strict=True))
 
 

@@ -97,6 +97,12 @@ class Camera:
             uv = (pc @ self.K.T)[:, :2] / z[:, None]
         return uv, z
 
+    def sees(self, points_world: np.ndarray) -> np.ndarray:
+        """(N,) bool: the points project inside the image (pixel centres 0 .. W-1, 0 .. H-1) in front."""
+        uv, z = self.project(points_world)
+        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= self.width - 1)
+        return inside & (uv[:, 1] >= 0) & (uv[:, 1] <= self.height - 1)
+
     def unproject(self, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
         """N x 2 pixel coordinates (array-index convention) with N z-depths -> N x 3 world points."""
         uv = np.asarray(uv, dtype=np.float64)

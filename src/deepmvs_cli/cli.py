@@ -128,14 +128,12 @@ class DeepMVSCommand(click.Command):
                 continue
             p = Path(value).expanduser()
             p = p if p.is_absolute() else ws_root / p
-            try:
-                p.resolve().relative_to(ws_root.resolve())
-            except ValueError:
+            if not Workspace(ws_root).contains(p):
                 raise InputError(
                     f"{src}: [{self.name}] {name} = {value!r} points outside the workspace {ws_root}; a "
                     "workspace's deepmvs.toml may only name paths inside it (give the path on the command "
                     "line instead)"
-                ) from None
+                )
             out[name] = str(p)
         return out
 

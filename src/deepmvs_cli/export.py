@@ -47,6 +47,7 @@ from . import console
 from .camera import Camera, K_to_colmap
 from .errors import InputError, PipelineError, WorkspaceError
 from .fuse import DepthMap, FuseOptions
+from .plyfile import check_complete
 from .sparse import add_camera_copy
 from .workspace import Workspace, atomic_path, write_json
 
@@ -792,6 +793,7 @@ def fuse_colmap(
             vis.unlink(missing_ok=True)
         elif vis.is_file():
             os.replace(vis, str(out) + ".vis")
+        check_complete(tmp, out, "fused cloud")
     t2 = time.perf_counter()
     rep = ColmapFuseReport(
         num_views=len(names),

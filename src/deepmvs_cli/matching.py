@@ -18,7 +18,13 @@ import torch.nn.functional as F
 from .errors import InputError
 from .sweep import PlaneSweep
 
-_LUMA = torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)
+LUMA = (0.299, 0.587, 0.114)  # RGB -> luma weights of every ZNCC here
+
+
+def luma(images: torch.Tensor) -> torch.Tensor:
+    """(M, 3, H, W) RGB -> (M, 1, H, W) luma."""
+    w = torch.tensor(LUMA, device=images.device, dtype=images.dtype).view(1, 3, 1, 1)
+    return (images * w).sum(1, keepdim=True)
 
 
 class Matcher(Protocol):
@@ -49,6 +55,30 @@ def box_mean(x: torch.Tensor, k: int) -> torch.Tensor:
     return F.avg_pool2d(x, (1, k), stride=1, padding=(0, p), count_include_pad=True)
 
 
+def masked_zncc(
+    ref: torch.Tensor,
+    warped: torch.Tensor,
+    valid: torch.Tensor,
+    window: int,
+    min_valid: float = 0.5,
+    var_floor: float = 1e-4,
+) -> torch.Tensor:
+    """Windowed ZNCC over the valid samples only: ref (1 or P, 1, H, W), warped and valid (P, 1, H, W)
+    -> (P, H, W), NaN where less than ``min_valid`` of the ``window`` x ``window`` box is valid. The
+    classical matcher's score and lite2's ZNCC evidence."""
+    m = valid.to(warped.dtype)
+    r = ref.expand_as(warped)
+    mr, mw = m * r, m * warped
+    st = box_mean(torch.cat([m, mr, mw, mr * r, mw * warped, mr * warped], dim=1), window)
+    sm, sr, sw, srr, sww, srw = st.unbind(1)
+    den = sm.clamp_min(1e-6)
+    er, ew = sr / den, sw / den
+    vr = (srr / den - er * er).clamp_min(0)
+    vw = (sww / den - ew * ew).clamp_min(0)
+    z = (srw / den - er * ew) / torch.sqrt((vr + var_floor) * (vw + var_floor))
+    return torch.where(sm >= min_valid, z, torch.full_like(z, float("nan")))
+
+
 @dataclass
 class ClassicalMatcher:
     """Windowed ZNCC with visibility masks, aggregated over neighbours by the mean of the top-k scores.
@@ -72,17 +102,7 @@ class ClassicalMatcher:
 
     def zncc(self, ref: torch.Tensor, warped: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """ref (1, 1, H, W), warped (P, 1, H, W), valid (P, 1, H, W) -> (P, H, W), NaN where not scored."""
-        k = self.window
-        m = valid.to(warped.dtype)
-        sm = box_mean(m, k)
-        ok = sm >= self.min_valid
-        den = sm.clamp_min(1e-6)
-        mr, mw = box_mean(m * ref, k) / den, box_mean(m * warped, k) / den
-        vr = (box_mean(m * ref * ref, k) / den - mr * mr).clamp_min(0)
-        vw = (box_mean(m * warped * warped, k) / den - mw * mw).clamp_min(0)
-        cov = box_mean(m * ref * warped, k) / den - mr * mw
-        z = cov / torch.sqrt((vr + self.var_floor) * (vw + self.var_floor))
-        return torch.where(ok, z, torch.full_like(z, float("nan")))[:, 0]
+        return masked_zncc(ref, warped, valid, self.window, self.min_valid, self.var_floor)
 
     @torch.no_grad()
     def scores(self, sweep: PlaneSweep) -> torch.Tensor:
@@ -93,15 +113,14 @@ class ClassicalMatcher:
         if N == 0:
             raise InputError("the classical matcher needs at least one neighbour view")
         dev = sweep.ref_image.device
-        luma = _LUMA.to(dev)
-        ref = (sweep.ref_image[None] * luma).sum(1, keepdim=True)
+        ref = luma(sweep.ref_image[None])
         k = max(1, min(self.top_k, (N + 1) // 2))
         top = torch.full((k, D, H, W), float("-inf"), device=dev)
         for n in range(N):
             for p0 in range(0, D, self.chunk):
                 sl = slice(p0, min(D, p0 + self.chunk))
                 warped, valid = sweep.warp(n, sl)
-                z = self.zncc(ref, (warped * luma).sum(1, keepdim=True), valid)
+                z = self.zncc(ref, luma(warped), valid)
                 z = torch.nan_to_num(z, nan=float("-inf"))
                 for j in range(k):  # insert into the sorted top-k (cheaper than topk for small k)
                     hi = torch.maximum(top[j, sl], z)

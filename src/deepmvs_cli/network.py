@@ -48,7 +48,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .matching import box_mean
+from .matching import luma, masked_zncc
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -415,14 +415,10 @@ def regrid(x: Tensor, out_hw: tuple[int, int], scale: float, offset: float) -> T
     return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=True)
 
 
-_LUMA = (0.299, 0.587, 0.114)
-
-
 def luma_grid(images: Tensor, stride: int) -> Tensor:
     """(M, 3, h, w) RGB -> (M, 1, h // s, w // s) luma, s x s means (pixel j centred on input
     s j + (s - 1) / 2, the :func:`stride_matrix` grid)."""
-    wts = torch.tensor(_LUMA, device=images.device, dtype=images.dtype).view(1, 3, 1, 1)
-    return F.avg_pool2d((images * wts).sum(1, keepdim=True), stride)
+    return F.avg_pool2d(luma(images), stride)
 
 
 def plane_zncc(
@@ -445,16 +441,8 @@ def plane_zncc(
         wv = warped.transpose(1, 2).reshape(M * P, 1, h, w)
         m = valid.transpose(1, 2).reshape(M * P, 1, h, w)
         r = ref[:, None].expand(M, P, 1, h, w).reshape(M * P, 1, h, w)
-        mr, mw = m * r, m * wv
-        st = torch.cat([m, mr, mw, mr * r, mw * wv, mr * wv], dim=1)
-        st = box_mean(st, window)  # the classical matcher's box filter (OpenCV on the CPU)
-        sm, sr, sw, srr, sww, srw = st.unbind(1)
-        den = sm.clamp_min(1e-6)
-        er, ew = sr / den, sw / den
-        vr = (srr / den - er * er).clamp_min(0)
-        vw = (sww / den - ew * ew).clamp_min(0)
-        z = (srw / den - er * ew) / torch.sqrt((vr + var_floor) * (vw + var_floor))
-        z = torch.where(sm >= min_valid, z.clamp(-1, 1), torch.zeros_like(z))
+        z = masked_zncc(r, wv, m, window, min_valid, var_floor)
+        z = torch.nan_to_num(z.clamp(-1, 1), nan=0.0)
         return z.reshape(M, P, h, w)[:, None]
 
 

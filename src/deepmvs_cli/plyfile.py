@@ -47,6 +47,19 @@ def expected_size(path: Path) -> tuple[int, int]:
     return total, len(data)
 
 
+def check_complete(tmp: Path, final: Path, what: str) -> None:
+    """Raise PipelineError (naming ``final``) when the PLY ``tmp`` is shorter than its header says (a
+    full disk), else fsync it: call it last before ``tmp`` is renamed to ``final``."""
+    want, got = expected_size(tmp)
+    if got < want:
+        raise PipelineError(
+            f"writing the {what} {final} stopped after {got} of {want} bytes (disk full?); free "
+            f"{(want - got) / 1e6:.1f} MB or more and rerun"
+        )
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+
+
 def write_verified(path: Path, write: Any, what: str) -> None:
     """``write(tmp) -> bool`` (an open3d writer) to a temporary ``.ply``, then check, fsync and rename.
 
@@ -56,11 +69,4 @@ def write_verified(path: Path, write: Any, what: str) -> None:
     with atomic_path(path, suffix=".ply") as tmp:
         if not write(str(tmp)):
             raise PipelineError(f"open3d could not write the {what} {path}")
-        want, got = expected_size(tmp)
-        if got < want:
-            raise PipelineError(
-                f"writing the {what} {path} stopped after {got} of {want} bytes (disk full?); free "
-                f"{(want - got) / 1e6:.1f} MB or more and rerun"
-            )
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
+        check_complete(tmp, path, what)

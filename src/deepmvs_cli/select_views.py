@@ -87,10 +87,7 @@ def rank_by_viewing_direction(
     out = []
     for v in others:
         cos = float(np.dot(d_ref, v.camera.viewing_direction))
-        uv, z = v.camera.project(targets)
-        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= v.camera.width - 1)
-        inside &= (uv[:, 1] >= 0) & (uv[:, 1] <= v.camera.height - 1)
-        if cos > 0 and inside.any():
+        if cos > 0 and v.camera.sees(targets).any():
             out.append((v, cos))
     out.sort(key=lambda x: (-x[1], x[0].image_id))
     return out

@@ -504,19 +504,18 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
 
     if ws.has_model() and not options.overwrite:
         n_reg, n_pts, err = _existing_model_summary(ws)
-    if ws.has_model() and not options.overwrite and n_reg < 2:
+        if n_reg >= 2:
+            con.info(
+                f"sfm: {ws.sparse_dir} already holds a model ({_plural(n_reg, 'image')}, {n_pts} points); "
+                "skipping (overwrite to recompute)"
+            )
+            return SfmResult(len(names), n_reg, n_pts, [], err, {"total": time.perf_counter() - t_start})
         # a truncated or empty model (a full disk, a killed copy) is not a finished step: redo it
         con.warn(
             f"sfm: {ws.sparse_dir} holds no usable model ({_plural(n_reg, 'registered image')}); "
             "recomputing it"
         )
         options = dataclasses.replace(options, overwrite=True)
-    if ws.has_model() and not options.overwrite:
-        con.info(
-            f"sfm: {ws.sparse_dir} already holds a model ({_plural(n_reg, 'image')}, {n_pts} points); "
-            "skipping (overwrite to recompute)"
-        )
-        return SfmResult(len(names), n_reg, n_pts, [], err, {"total": time.perf_counter() - t_start})
 
     # -- readable images ---------------------------------------------------------------------------
     t0 = time.perf_counter()

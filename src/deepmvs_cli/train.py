@@ -40,7 +40,6 @@ from torch import nn
 from . import console
 from .errors import InputError
 from .train_data import (
-    PosedRGBDSource,
     SampleOptions,
     SynthOptions,
     TrainStream,
@@ -952,11 +951,10 @@ def _holdout_batches(config: TrainConfig, sample_opt: SampleOptions) -> list[dic
                 f"holdout {config.holdout}: it is the only sequence of {spec}; nothing left to train on"
             )
         if (root / config.holdout / "K.txt").is_file():
-            src = PosedRGBDSource(
-                root, sample_opt.image_size, sample_opt, only=[config.holdout], seed=config.seed
-            )
             console.info(f"train: validating on the held-out sequence {root / config.holdout}")
-            return holdout_batches(src, sample_opt, config.holdout_samples, config.val_patch)
+            return holdout_batches(
+                root, config.holdout, sample_opt, config.holdout_samples, config.val_patch, config.seed
+            )
     raise InputError(
         f"holdout {config.holdout!r}: no posed-rgbd data source holds a sequence folder of that name"
     )

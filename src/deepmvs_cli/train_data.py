@@ -54,6 +54,7 @@ from torch.utils.data import IterableDataset, get_worker_info  # noqa: E402
 
 from .camera import Camera, K_from_colmap  # noqa: E402
 from .errors import InputError  # noqa: E402
+from .select_views import SelectOptions, max_disparity_from_depths  # noqa: E402
 from .sweep import disparity_to_label, plane_disparities, sweep_homographies  # noqa: E402
 
 #: Scene seeds of the training stream are below 2**31; validation scenes use 2**31 + i (disjoint).
@@ -224,16 +225,6 @@ class InferenceSelector:
             self._points[r] = frame.camera.unproject(uv, z) if k else np.zeros((0, 3))
         return self._points[r]
 
-    def _sees(self, cam: Camera, pts: np.ndarray) -> np.ndarray:
-        uv, z = cam.project(pts)
-        return (
-            (z > 1e-9)
-            & (uv[:, 0] >= 0)
-            & (uv[:, 0] <= cam.width - 1)
-            & (uv[:, 1] >= 0)
-            & (uv[:, 1] <= cam.height - 1)
-        )
-
     def neighbors(self, r: int, frame: Frame) -> list[int]:
         if r not in self._ranked:
             pts = self.points(r, frame)
@@ -244,7 +235,7 @@ class InferenceSelector:
                 for i, c in enumerate(self.cameras):
                     if i == r or np.linalg.norm(c.center - rc.center) < self.opt.select_min_baseline * depth:
                         continue
-                    share = float(self._sees(c, pts).mean())
+                    share = float(c.sees(pts).mean())
                     if share >= self.opt.select_min_overlap:
                         ranked.append((-share, i))
             self._ranked[r] = [i for _, i in sorted(ranked)]
@@ -253,8 +244,6 @@ class InferenceSelector:
     def max_disparity(
         self, r: int, frame: Frame, nbr_idx: Sequence[int], rng: np.random.Generator
     ) -> float | None:
-        from .select_views import SelectOptions, max_disparity_from_depths
-
         o = self.opt
         if o.fixed_range_prob > 0 and rng.random() < o.fixed_range_prob:
             lo, hi = np.log(o.fixed_range[0]), np.log(o.fixed_range[1])
@@ -262,7 +251,7 @@ class InferenceSelector:
         pts = self.points(r, frame)
         seen = np.zeros(len(pts), bool)
         for i in nbr_idx:
-            seen |= self._sees(self.cameras[i], pts)
+            seen |= self.cameras[i].sees(pts)
         if seen.sum() < SelectOptions.min_points:
             return None
         sel = SelectOptions()
@@ -1021,17 +1010,23 @@ class TrainStream(IterableDataset):
 
 
 def holdout_batches(
-    source: PosedRGBDSource, options: SampleOptions, count: int, patch: tuple[int, int] | None = None
+    root: Path,
+    sequence: str,
+    options: SampleOptions,
+    count: int,
+    patch: tuple[int, int] | None = None,
+    seed: int = 0,
 ) -> list[dict[str, torch.Tensor]]:
-    """``count`` fixed single-sample batches from a held-out posed-rgbd sequence (never trained on): no
-    photometric augmentation, the sparse-point range rule only, N cycling through the neighbour range."""
+    """``count`` fixed single-sample batches from the posed-rgbd ``sequence`` under ``root`` (held out of
+    training): no photometric augmentation, the sparse-point range rule only, N cycling through the
+    neighbour range."""
     import dataclasses
 
     opt = dataclasses.replace(
         options, patch=tuple(patch) if patch else options.patch, photometric=False, fixed_range_prob=0.0
     )
+    source = PosedRGBDSource(root, opt.image_size, opt, only=[sequence], seed=seed)
     seq = source.sequence(0)
-    seq.selector.opt = opt  # type: ignore[union-attr]
     span = options.max_neighbors - options.min_neighbors + 1
     out = []
     for i in range(count):
@@ -1040,7 +1035,7 @@ def holdout_batches(
         if s is not None:
             out.append(collate([s]))
     if not out:
-        raise InputError(f"{source.root}: no held-out validation sample could be cut (too little valid GT?)")
+        raise InputError(f"{root / sequence}: no held-out validation sample could be cut (too little GT?)")
     return out
 
 
