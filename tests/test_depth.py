@@ -1,11 +1,14 @@
-"""The depth stage: the two-pass disparity range (``refine_range``)."""
+"""The depth stage: the two-pass disparity range (``refine_range``), the baseline range fallback,
+cost aggregation."""
 
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from deepmvs_cli.depth import DepthOptions, narrowed_range, run_depth
+from deepmvs_cli.errors import InputError
 from deepmvs_cli.select_views import SelectOptions, run_select
 
 
@@ -53,3 +56,40 @@ def test_refine_range_resweeps_a_wide_range_at_the_finer_step(posed_ws):
         else:
             assert abs(meta["max_disparity"] - 3.0) < 1e-9
     assert errs[True] < errs[False]
+
+
+def test_a_view_without_sparse_points_falls_back_to_the_baseline_range(posed_ws, capsys):
+    ws = posed_ws
+    run_select(ws, SelectOptions())
+    entry = next(e for e in json.loads(ws.views_path.read_text())["views"] if e["name"] == "a.png")
+    assert entry["max_disparity"] is None  # posed input, no points: no range from select
+    opts = DepthOptions(method="classical", num_disparities=48, image_height=0, num_neighbors=2)
+    run_depth(ws, ["a.png"], False, opts)
+    assert "baseline" in capsys.readouterr().err
+    with np.load(ws.depth_path("a.png")) as z:
+        meta = json.loads(str(z["meta"]))
+        disp = z["disparity"]
+    assert abs(meta["max_disparity"] - 1 / 0.3) < 1e-6  # 1 / the median baseline to b and c (0.3)
+    assert np.median(np.abs(disp[20:-20, 20:-20] - 1 / 3.0)) < 0.05  # the plane at depth 3
+
+
+@pytest.mark.parametrize("aggregate", ["sgm", "guided"])
+def test_aggregation_keeps_a_well_textured_plane(posed_ws, aggregate):
+    ws = posed_ws
+    run_select(ws, SelectOptions())
+    opts = DepthOptions(
+        method="classical", max_disparity=1.0, num_disparities=48, image_height=0, aggregate=aggregate
+    )
+    run_depth(ws, ["a.png"], False, opts)
+    with np.load(ws.depth_path("a.png")) as z:
+        meta = json.loads(str(z["meta"]))
+        disp, conf = z["disparity"], z["confidence"]
+    assert meta["aggregate"] == aggregate
+    assert np.median(np.abs(disp[20:-20, 20:-20] - 1 / 3.0)) < 1.0 / 47
+    assert np.isfinite(conf).all() and conf.min() >= 0 and conf.max() <= 1
+
+
+def test_an_unknown_aggregation_is_an_input_error(posed_ws):
+    run_select(posed_ws, SelectOptions())
+    with pytest.raises(InputError, match="aggregation"):
+        run_depth(posed_ws, ["a.png"], False, DepthOptions(max_disparity=1.0, aggregate="median"))

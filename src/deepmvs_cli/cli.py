@@ -317,6 +317,13 @@ def dense_options(f: Callable) -> Callable:
 
 def refine_options(f: Callable) -> Callable:
     f = click.option("--no-crf", is_flag=True, help="Skip DenseCRF: take the argmax of the posterior.")(f)
+    f = click.option(
+        "--aggregate",
+        type=click.Choice(["none", "sgm", "guided"]),
+        default="none",
+        show_default=True,
+        help="Cost aggregation before the CRF/argmax: semi-global (8 paths) or guided cost filtering.",
+    )(f)
     return click.option("--no-subplane", is_flag=True, help="Keep plane-quantised disparities only.")(f)
 
 
@@ -407,6 +414,7 @@ def _depth_options(kw: dict[str, Any], overwrite: bool):  # noqa: ANN202
         max_disparity=kw["max_disparity"],
         num_neighbors=kw["num_neighbors"],
         use_crf=not kw.get("no_crf", False),
+        aggregate=kw.get("aggregate", "none"),
         subplane=not kw.get("no_subplane", False),
         device=kw["device"],
         overwrite=overwrite,

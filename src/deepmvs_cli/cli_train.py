@@ -287,6 +287,7 @@ def eval_cmd(
         max_disparity=kw["max_disparity"],
         num_neighbors=kw["num_neighbors"],
         use_crf=not kw["no_crf"],
+        aggregate=kw["aggregate"],
         subplane=not kw["no_subplane"],
         device=kw["device"],
         refine_range=kw["refine_range"],

@@ -23,11 +23,13 @@ import numpy as np
 import torch
 
 from . import console
+from .aggregate import AGGREGATIONS, aggregate_log_probs
 from .camera import Camera
 from .constants import DEFAULT_METHOD
 from .crf import CRFOptions, refine
 from .errors import DeepMVSError, InputError, PipelineError, WorkspaceError
 from .matching import get_matcher
+from .select_views import max_disparity_from_baseline
 from .sparse import SparseModel, read_model
 from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, normalize_image
 from .workspace import Workspace, atomic_path, write_npz
@@ -45,6 +47,8 @@ class DepthOptions:
     num_neighbors: int = 4
     use_crf: bool = True
     subplane: bool = True
+    # cost aggregation before the refinement: none, sgm (semi-global, 8 paths) or guided (cost filter)
+    aggregate: str = "none"
     device: str = "auto"
     overwrite: bool = False
     crf: CRFOptions = field(default_factory=CRFOptions)
@@ -113,16 +117,30 @@ def _image_for(ws: Workspace, name: str, camera: Camera) -> np.ndarray:
     return img
 
 
-def _max_disparity(entry: dict[str, Any], options: DepthOptions) -> float:
+def _max_disparity(
+    entry: dict[str, Any], options: DepthOptions, ref: Camera | None = None, nbrs: list[Camera] | None = None
+) -> float:
+    """The sweep's maximum disparity: ``--max-disparity``, else views.json's (the sparse-point rule),
+    else (no points) the baseline rule of :func:`select_views.max_disparity_from_baseline`, with a
+    warning."""
     if options.max_disparity is not None:
         if not (math.isfinite(options.max_disparity) and options.max_disparity > 0):
             raise InputError(f"--max-disparity must be a finite positive number, got {options.max_disparity}")
         return float(options.max_disparity)
     if entry.get("max_disparity") is None:
-        raise InputError(
-            f"image {entry['name']} (id {entry['id']}) sees too few sparse points to estimate its disparity "
-            "range; pass --max-disparity (inverse depth in model units)"
+        fallback = max_disparity_from_baseline(ref, nbrs or []) if ref is not None else None
+        if fallback is None:
+            raise InputError(
+                f"image {entry['name']} (id {entry['id']}) sees too few sparse points to estimate its "
+                "disparity range and shares its camera centre with its neighbours; pass --max-disparity "
+                "(inverse depth in model units)"
+            )
+        console.warn(
+            f"image {entry['name']} (id {entry['id']}) sees too few sparse points for its disparity range; "
+            f"using {fallback:.4g} from the neighbours' baseline (nothing nearer than "
+            f"{1 / fallback:.4g} model units); pass --max-disparity to set it, or --refine-range to narrow it"
         )
+        return fallback
     v = entry["max_disparity"]
     try:
         ok = math.isfinite(float(v)) and float(v) > 0 and not isinstance(v, bool)
@@ -169,7 +187,7 @@ def prepare_sweep(
         ref.camera,
         [_image_for(ws, v.name, v.camera) for v in nviews],
         [v.camera for v in nviews],
-        _max_disparity(entry, options),
+        _max_disparity(entry, options, ref.camera, [v.camera for v in nviews]),
         options.num_disparities,
         options.image_height,
         resolve_device(options.device),
@@ -215,6 +233,8 @@ def _run_per_ref(
     ws: Workspace, step: str, refs: list[str], all_views: bool, options: DepthOptions, out_path, work
 ) -> StageReport:  # noqa: ANN001
     """Shared loop: resolve refs, skip finished outputs, run ``work`` per reference, log the step."""
+    if options.aggregate not in AGGREGATIONS:
+        raise InputError(f"unknown aggregation {options.aggregate!r}; choose one of: {', '.join(AGGREGATIONS)}")
     views = load_views(ws)
     entries = resolve_refs(views, refs, all_views)
     model = read_model(ws.sparse_dir)
@@ -264,6 +284,7 @@ def _meta(entry: dict[str, Any], sweep: PlaneSweep, options: DepthOptions, metho
         "neighbors": [n["name"] for n in entry["neighbors"][: options.num_neighbors]],
         "crf": options.use_crf,
         "subplane": options.subplane,
+        "aggregate": options.aggregate,
     }
 
 
@@ -287,6 +308,7 @@ def run_depth(
                 sweep = sweep.with_max_disparity(narrow)
                 lp = matcher(sweep)
         t2 = time.perf_counter()
+        lp = aggregate_log_probs(lp, sweep.ref_rgb, options.aggregate)
         res = refine(lp, sweep.ref_rgb, sweep.max_disparity, options.use_crf, options.subplane, options.crf)
         t3 = time.perf_counter()
         meta = {**_meta(entry, sweep, options, matcher.name), **meta_extra}
@@ -391,8 +413,9 @@ def run_refine(
             lp = torch.from_numpy(z["log_probs"].astype(np.float32))
             rgb, disp, K, pose = z["reference"], z["disparities"], z["K"], z["cam_from_world"]
             meta = json.loads(str(z["meta"]))
+        lp = aggregate_log_probs(lp, rgb, options.aggregate)
         res = refine(lp, rgb, float(disp[-1]), options.use_crf, options.subplane, options.crf)
-        meta.update(crf=options.use_crf, subplane=options.subplane)
+        meta.update(crf=options.use_crf, subplane=options.subplane, aggregate=options.aggregate)
         write_depth(ws, entry, Camera(K, pose, rgb.shape[1], rgb.shape[0]), res, meta)
         rep.add_time("refine", time.perf_counter() - t0)
 

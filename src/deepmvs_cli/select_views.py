@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from .camera import Camera
 from .errors import InputError, WorkspaceError
 from .sparse import SparseModel, View, read_model
 from .workspace import Workspace, write_json
@@ -42,6 +43,23 @@ def max_disparity_from_depths(
     if len(z) == 0:
         return None
     return float(np.quantile(1.0 / z, quantile) * stretch)
+
+
+# Fallback range when a view has too few sparse points: nothing nearer than this many baselines (median
+# distance to the neighbours used). On the DeMoN dev pairs the 5th-percentile GT depth is 1.5 to 33
+# baselines, so 1 covers them all (at the cost of planes when the scene is far; --refine-range narrows).
+FALLBACK_MIN_DEPTH_BASELINES = 1.0
+
+
+def max_disparity_from_baseline(ref: Camera, neighbors: list[Camera]) -> float | None:
+    """The pose rule's range: 1 / (FALLBACK_MIN_DEPTH_BASELINES x the median distance from the
+    reference's centre to the neighbours' centres); None when all centres coincide."""
+    if not neighbors:
+        return None
+    b = float(np.median([np.linalg.norm(c.center - ref.center) for c in neighbors]))
+    if not np.isfinite(b) or b <= 1e-12:
+        return None
+    return 1.0 / (FALLBACK_MIN_DEPTH_BASELINES * b)
 
 
 def max_disparity_from_points(

@@ -1,0 +1,168 @@
+"""Cost aggregation over the plane-sweep volume: semi-global matching and guided cost filtering.
+
+Both take a (D, H, W) matching cost (low = good) on the reference grid and return an aggregated
+(D, H, W) cost, so any matcher's output can be refined by them (``--refine sgm|guided``), as by the
+DenseCRF (``--refine crf``).
+
+- :func:`semi_global` is Hirschmueller's SGM (PAMI 2008) on the D planes: for each of 8 (or 16)
+  directions r, L_r(p, d) = C(p, d) + min(L_r(p-r, d), L_r(p-r, d+-1) + P1, min_k L_r(p-r, k) + P2)
+  - min_k L_r(p-r, k), summed over r. P2 shrinks across image edges (edge-aware), so textureless
+  regions fill from their borders without bleeding over object boundaries.
+- :func:`guided_filter_cost` is cost-volume filtering (Hosni et al., PAMI 2013): each plane's cost is
+  smoothed by a guided filter (He et al.) with the reference image as guide.
+
+Written by hand: OpenCV's StereoSGBM computes its own cost from a rectified pair (it cannot take a
+plane-sweep volume), and the guided filter is only in opencv-contrib (``ximgproc``), not in the
+headless wheel this project uses. Both are a few vectorised torch operations per scan line / plane.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .matching import box_mean
+
+@dataclass(frozen=True)
+class SGMOptions:
+    """Penalties are in cost units (the classical cost is 1 - ZNCC, in [0, 2]).
+
+    Attributes:
+        p1: penalty of a one-plane step between neighbouring pixels (slanted surfaces).
+        p2: penalty of a larger jump, inside uniform regions.
+        p2_min: the jump penalty across a strong image edge (``p2`` fades to it as the colour
+            difference grows past ``edge_sigma``, on 0-255 intensities).
+        paths: 8 or 16 directions.
+    """
+
+    p1: float = 0.05
+    p2: float = 0.6
+    p2_min: float = 0.1
+    edge_sigma: float = 8.0
+    paths: int = 8
+
+
+def _scan(x: torch.Tensor, g: torch.Tensor, step: int, shift: int, options: SGMOptions) -> None:
+    """In place: x (B, n, D, M) costs -> L_r for the direction "``step`` lines forward, ``shift``
+    along the line", scanning the n lines in order; g (B, n, M) the guide intensities.
+
+    The predecessor of (line i, position m) is (i - step, m - shift); pixels without one (the first
+    ``step`` lines, the first ``shift`` positions) keep L = C, a fresh start.
+    """
+    M = x.shape[-1]
+    s = shift
+    for i in range(step, x.shape[1]):
+        prev = x[:, i - step, :, : M - s]  # (B, D, M - s), already L
+        cur = x[:, i, :, s:]  # the cost, overwritten by L
+        mn = prev.amin(1, keepdim=True)
+        diff = (g[:, i, s:] - g[:, i - step, : M - s]).abs()[:, None]
+        p2 = options.p2_min + (options.p2 - options.p2_min) * torch.exp(-diff / options.edge_sigma)
+        nb = prev.clone()
+        torch.minimum(nb[:, :-1], prev[:, 1:], out=nb[:, :-1])
+        torch.minimum(nb[:, 1:], prev[:, :-1], out=nb[:, 1:])
+        best = torch.minimum(torch.minimum(prev, nb + options.p1), mn + p2)
+        cur += best - mn
+
+
+def _group(
+    cost: torch.Tensor, guide: torch.Tensor, flips: list[tuple[int, ...]], step: int, shift: int,
+    options: SGMOptions, out: torch.Tensor,
+) -> None:
+    """Scan ``cost`` (n, D, M: lines first) flipped each way in ``flips`` (dims of (n, M) to reverse,
+    as 0 and 2) as one batch and add the L's, flipped back, to ``out`` (n, D, M)."""
+    x = torch.stack([cost.flip(f) if f else cost for f in flips]).contiguous()
+    g = torch.stack([guide.flip([d if d == 0 else 1 for d in f]) if f else guide for f in flips]).contiguous()
+    _scan(x, g, step, shift, options)
+    for b, f in enumerate(flips):
+        out += x[b].flip(f) if f else x[b]
+
+
+@torch.no_grad()
+def semi_global(
+    cost: torch.Tensor, image: np.ndarray | torch.Tensor, options: SGMOptions = SGMOptions()
+) -> torch.Tensor:
+    """Semi-global aggregation of a (D, H, W) cost; ``image`` (H, W, 3) uint8 RGB or (H, W) guide.
+
+    Returns the (D, H, W) sum over the paths of L_r (float32, on ``cost``'s device). Each group of
+    directions is one batched scan: the four diagonal (and the 16-path knight) directions are the
+    down-right scan of the volume flipped in rows and/or columns, the vertical and horizontal ones
+    the down scan of the volume and of its transpose, flipped.
+    """
+    if options.paths not in (8, 16):
+        raise ValueError(f"SGM paths must be 8 or 16, got {options.paths}")
+    g = image if isinstance(image, torch.Tensor) else torch.from_numpy(np.asarray(image))
+    g = g.float()
+    if g.ndim == 3:
+        g = g @ torch.tensor([0.299, 0.587, 0.114])
+    g = g.to(cost.device)
+    rows = cost.float().permute(1, 0, 2)  # (H, D, W): a row is one contiguous line
+    out = torch.zeros_like(rows)
+    four = [(), (2,), (0,), (0, 2)]
+    _group(rows, g, [(), (0,)], 1, 0, options, out)  # down, up
+    _group(rows, g, four, 1, 1, options, out)  # the four diagonals
+    if options.paths == 16:
+        _group(rows, g, four, 2, 1, options, out)
+        _group(rows, g, four, 1, 2, options, out)
+    cols = cost.float().permute(2, 0, 1)  # (W, D, H)
+    out_c = torch.zeros_like(cols)
+    _group(cols, g.t(), [(), (0,)], 1, 0, options, out_c)  # right, left
+    out += out_c.permute(2, 1, 0)
+    return out.permute(1, 0, 2).contiguous()
+
+
+@dataclass(frozen=True)
+class GuidedOptions:
+    radius: int = 9
+    eps: float = 1e-3  # on [0, 1] intensities
+
+
+@torch.no_grad()
+def guided_filter_cost(
+    cost: torch.Tensor, image: np.ndarray, options: GuidedOptions = GuidedOptions()
+) -> torch.Tensor:
+    """Filter each plane of a (D, H, W) cost with a grey-level guided filter (guide: the reference)."""
+    k = 2 * options.radius + 1
+    rgb = np.asarray(image, dtype=np.float32)
+    g = torch.from_numpy(rgb @ np.array([0.299, 0.587, 0.114], np.float32) / 255.0).to(cost.device)[None, None]
+    area = box_mean(torch.ones_like(g), k)  # box_mean pads with zeros: normalise by the window's valid area
+
+    def mean(x: torch.Tensor) -> torch.Tensor:
+        return box_mean(x, k) / area
+
+    mg = mean(g)
+    vg = mean(g * g) - mg * mg
+    p = cost.float()[:, None]
+    mp = mean(p)
+    a = (mean(p * g) - mp * mg) / (vg + options.eps)
+    b = mp - a * mg
+    return (mean(a) * g + mean(b))[:, 0]
+
+
+AGGREGATIONS = ("none", "sgm", "guided")
+# SGM penalties for log-probability costs (nats): the classical matcher's log-probs are ZNCC / 0.1, so
+# these are SGMOptions' ZNCC-unit defaults x 10 (p1 = 0.1, p2 = 1.5, p2_min = 0.3 in 1 - ZNCC units).
+SGM_LOGPROB = SGMOptions(p1=1.0, p2=15.0, p2_min=3.0, edge_sigma=8.0, paths=8)
+
+
+def aggregate_log_probs(
+    log_probs: torch.Tensor,
+    image: np.ndarray,
+    method: str,
+    sgm: SGMOptions = SGM_LOGPROB,
+    guided: GuidedOptions = GuidedOptions(),
+) -> torch.Tensor:
+    """Aggregate a matcher's (D, H, W) log-probabilities; returns log-probabilities again.
+
+    ``sgm``: the cost is -log p, the result log_softmax(-sum_r L_r / paths) (the mean path cost);
+    ``guided``: each plane of log p guided-filtered, then renormalised. ``none`` returns the input.
+    """
+    if method == "none":
+        return log_probs
+    if method == "sgm":
+        s = semi_global(-log_probs.float(), image, sgm)
+        return torch.log_softmax(-s / sgm.paths, dim=0)
+    if method == "guided":
+        return torch.log_softmax(guided_filter_cost(log_probs.float(), image, guided), dim=0)
+    raise ValueError(f"unknown aggregation {method!r}; choose one of: {', '.join(AGGREGATIONS)}")
