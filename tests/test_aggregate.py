@@ -3,7 +3,6 @@ fill-from-borders behaviour on a textureless region."""
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import torch
@@ -22,10 +21,8 @@ def naive_sgm(cost: np.ndarray, guide: np.ndarray, o: SGMOptions, dirs) -> np.nd
         L = np.full((D, H, W), np.nan)
         ys = range(H) if dy > 0 or (dy == 0) else range(H - 1, -1, -1)
         xs = range(W) if dx > 0 or (dx == 0) else range(W - 1, -1, -1)
-        if dy == 0:  # horizontal: any row order, columns in scan order
-            order = [(y, x) for x in xs for y in range(H)]
-        else:
-            order = [(y, x) for y in ys for x in range(W)]
+        # horizontal paths: columns in scan order; the others: rows in scan order
+        order = [(y, x) for x in xs for y in range(H)] if dy == 0 else [(y, x) for y in ys for x in range(W)]
         for y, x in order:
             py, px = y - dy, x - dx
             c = cost[:, y, x].astype(np.float64)
@@ -109,5 +106,3 @@ def test_sgm_is_independent_of_a_per_pixel_constant() -> None:
     a = semi_global(cost, guide).argmin(0)
     b = semi_global(cost + offset, guide).argmin(0)
     assert torch.equal(a, b)
-
-

@@ -25,6 +25,7 @@ import torch
 
 from .matching import box_mean
 
+
 @dataclass(frozen=True)
 class SGMOptions:
     """Penalties are in cost units (the classical cost is 1 - ZNCC, in [0, 2]).
@@ -67,8 +68,13 @@ def _scan(x: torch.Tensor, g: torch.Tensor, step: int, shift: int, options: SGMO
 
 
 def _group(
-    cost: torch.Tensor, guide: torch.Tensor, flips: list[tuple[int, ...]], step: int, shift: int,
-    options: SGMOptions, out: torch.Tensor,
+    cost: torch.Tensor,
+    guide: torch.Tensor,
+    flips: list[tuple[int, ...]],
+    step: int,
+    shift: int,
+    options: SGMOptions,
+    out: torch.Tensor,
 ) -> None:
     """Scan ``cost`` (n, D, M: lines first) flipped each way in ``flips`` (dims of (n, M) to reverse,
     as 0 and 2) as one batch and add the L's, flipped back, to ``out`` (n, D, M)."""
@@ -125,7 +131,8 @@ def guided_filter_cost(
     """Filter each plane of a (D, H, W) cost with a grey-level guided filter (guide: the reference)."""
     k = 2 * options.radius + 1
     rgb = np.asarray(image, dtype=np.float32)
-    g = torch.from_numpy(rgb @ np.array([0.299, 0.587, 0.114], np.float32) / 255.0).to(cost.device)[None, None]
+    grey = rgb @ np.array([0.299, 0.587, 0.114], np.float32) / 255.0
+    g = torch.from_numpy(grey).to(cost.device)[None, None]
     area = box_mean(torch.ones_like(g), k)  # box_mean pads with zeros: normalise by the window's valid area
 
     def mean(x: torch.Tensor) -> torch.Tensor:

@@ -234,7 +234,8 @@ def _run_per_ref(
 ) -> StageReport:  # noqa: ANN001
     """Shared loop: resolve refs, skip finished outputs, run ``work`` per reference, log the step."""
     if options.aggregate not in AGGREGATIONS:
-        raise InputError(f"unknown aggregation {options.aggregate!r}; choose one of: {', '.join(AGGREGATIONS)}")
+        choices = ", ".join(AGGREGATIONS)
+        raise InputError(f"unknown aggregation {options.aggregate!r}; choose one of: {choices}")
     views = load_views(ws)
     entries = resolve_refs(views, refs, all_views)
     model = read_model(ws.sparse_dir)
