@@ -127,6 +127,25 @@ def test_rephotography_needs_the_right_disparity():
     assert n0 == 0 and np.isnan(none)
 
 
+def test_sparsification_ranks_pixels_by_confidence():
+    from deepmvs_cli.evaluate import sparsification
+
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(1.0, 5.0, (40, 50))
+    err = rng.uniform(0.0, 0.4, gt.shape)
+    pred = gt * (1 + err)  # abs_rel per pixel = err
+    honest = sparsification(pred, gt, -err, max_depth=10.0)  # confidence falls as the error grows
+    assert honest[-1] == pytest.approx(err.mean())
+    assert all(b >= a for a, b in zip(honest, honest[1:], strict=False))
+    assert honest[0] < 0.25 * honest[-1]  # the most confident 10 % carry the smallest errors
+    liar = sparsification(pred, gt, err, max_depth=10.0)
+    assert liar[0] > 1.5 * liar[-1]
+    unmasked = sparsification(
+        pred, np.where(gt > 4.5, 0.0, gt), -err, max_depth=10.0
+    )  # GT-less pixels are not scored
+    assert unmasked[-1] == pytest.approx(err[gt <= 4.5].mean())
+
+
 def test_groups_summary_and_plot(tmp_path):
     assert [group_of(n) for n in ("mvs_test_00043", "sun3d_00004", "rgbd_1", "scenes11_x", "view_0")] == [
         "mvs",
@@ -175,9 +194,13 @@ def test_eval_cli_on_demon_format_samples(tmp_path):
     curve = s["completeness"]["classical"]
     assert len(curve) == len(s["thresholds"]) and all(b >= a for a, b in zip(curve, curve[1:], strict=False))
     assert (tmp_path / "out" / "completeness.png").exists() and (tmp_path / "out" / "results.json").exists()
+    sp = s["sparsification"]["classical"]  # the maps carry a confidence: a curve, its plot, the 50 % point
+    assert len(sp) == len(s["sparsification_fractions"]) == 10 and sp[-1] == pytest.approx(mean["abs_rel"])
+    assert mean["abs_rel@conf50"] == pytest.approx(sp[4])
+    assert (tmp_path / "out" / "sparsification.png").exists()
     table = CliRunner().invoke(cli, [*args, "--limit", "1", "--no-rephoto"])
     assert table.exit_code == 0, table.output
-    assert "classical" in table.stdout and "abs_rel" in table.stdout
+    assert "classical" in table.stdout and "abs_rel" in table.stdout and "sparsification" in table.stdout
 
 
 def test_eval_cli_on_a_workspace_with_gt(tmp_path):

@@ -319,7 +319,8 @@ def eval_cmd(
         click.echo(json.dumps(clean({"summary": summary, "images": rows, **files}), indent=2))
         return
     _print_tables(summary)
-    console.info(f"eval: {files['results']}, plot {files['plot']}")
+    plots = ", ".join(v for k, v in files.items() if k != "results")
+    console.info(f"eval: {files['results']}, plots {plots}")
 
 
 def _print_tables(summary: dict[str, Any]) -> None:
@@ -334,9 +335,18 @@ def _print_tables(summary: dict[str, Any]) -> None:
     t.add_column("metric")
     for m in methods:
         t.add_column(m, justify="right")
-    for k in [*METRIC_KEYS, *[f"compl@{x:g}" for x in HEADLINE_THRESHOLDS], "images"]:
+    for k in [*METRIC_KEYS, *[f"compl@{x:g}" for x in HEADLINE_THRESHOLDS], "abs_rel@conf50", "images"]:
         t.add_row(k, *[_f(summary["mean"][m].get(k)) for m in methods])
     out.print(t)
+    if summary.get("sparsification"):
+        fr = summary["sparsification_fractions"]
+        s_t = Table(title="sparsification: abs_rel of the most confident fraction of pixels")
+        s_t.add_column("method")
+        for f in fr:
+            s_t.add_column(f"{f:.0%}", justify="right")
+        for m, ys in summary["sparsification"].items():
+            s_t.add_row(m, *[_f(y) for y in ys])
+        out.print(s_t)
     groups = [g for g in summary["groups"] if g != "all"]
     if len(groups) > 1 or (groups and groups[0] != "other"):
         g_t = Table(title="per group (abs_rel / geo / photo)")

@@ -37,6 +37,7 @@ from . import console
 from .camera import Camera
 from .depth import DepthOptions
 from .errors import InputError
+from .evaluate import SPARSIFICATION_FRACTIONS
 from .workspace import Workspace, atomic_path, write_json
 
 DEFAULT_THRESHOLDS = tuple(float(x) for x in np.round(np.linspace(0.005, 0.2, 40), 4))
@@ -161,11 +162,13 @@ def image_metrics(
     nbr_images: list[np.ndarray] | None = None,
     nbr_cameras: list[Camera] | None = None,
     border: int = 0,
+    confidence: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Every metric of one reference image. ``disparity`` is resized (nearest) to the GT resolution;
     the rephotography runs at that resolution when a reference image, camera and neighbours are given
-    (``ref_camera`` at the resolution of ``disparity``)."""
-    from .evaluate import depth_metrics
+    (``ref_camera`` at the resolution of ``disparity``). With ``confidence`` (same grid as
+    ``disparity``) also the sparsification curve (abs_rel of the most confident 10 % ... 100 %)."""
+    from .evaluate import depth_metrics, sparsification
 
     gt = np.asarray(depth_gt, np.float32)
     Hg, Wg = gt.shape
@@ -177,6 +180,13 @@ def image_metrics(
         disp_gt = np.where(mask, 1.0 / gt.astype(np.float64), 0.0)
         pred_depth = np.where(np.isfinite(disp) & (disp > 0), 1.0 / np.maximum(disp, 1e-12), 0.0)
     m: dict[str, Any] = depth_metrics(pred_depth, gt, min_depth if min_depth > 0 else 1e-6, max_depth)
+    if confidence is not None:
+        conf = np.asarray(confidence, np.float32)
+        if conf.shape != gt.shape:
+            conf = cv2.resize(conf, (Wg, Hg), interpolation=cv2.INTER_NEAREST)
+        curve_s = sparsification(pred_depth, gt, conf, min_depth if min_depth > 0 else 1e-6, max_depth)
+        m["sparsification"] = curve_s
+        m["abs_rel@conf50"] = curve_s[4]  # the most confident half
     m["geo"] = geometric_error(disp, disp_gt, mask)
     curve = completeness_curve(disp, disp_gt, mask, thresholds)
     m["completeness"] = [float(x) for x in curve]
@@ -209,13 +219,23 @@ def _mean(xs: list[float]) -> float:
 def summarise(rows: list[dict[str, Any]], thresholds: tuple[float, ...]) -> dict[str, Any]:
     """Means over images per method, and per (group, method); mean completeness curves per method."""
     methods = list(dict.fromkeys(r["method"] for r in rows))
-    keys = [*METRIC_KEYS, *[f"compl@{t:g}" for t in HEADLINE_THRESHOLDS]]
-    out: dict[str, Any] = {"methods": methods, "mean": {}, "groups": {}, "completeness": {}}
+    keys = [*METRIC_KEYS, *[f"compl@{t:g}" for t in HEADLINE_THRESHOLDS], "abs_rel@conf50"]
+    out: dict[str, Any] = {
+        "methods": methods,
+        "mean": {},
+        "groups": {},
+        "completeness": {},
+        "sparsification": {},
+        "sparsification_fractions": list(SPARSIFICATION_FRACTIONS),
+    }
     for meth in methods:
         rs = [r for r in rows if r["method"] == meth]
         out["mean"][meth] = {k: _mean([r["metrics"].get(k) for r in rs]) for k in keys} | {"images": len(rs)}
         curves = np.array([r["metrics"]["completeness"] for r in rs], np.float64)
         out["completeness"][meth] = [float(x) for x in np.nanmean(curves, 0)] if len(rs) else []
+        sp = np.array([r["metrics"]["sparsification"] for r in rs if "sparsification" in r["metrics"]])
+        if len(sp):
+            out["sparsification"][meth] = [float(x) for x in np.nanmean(sp, 0)]
     groups = list(dict.fromkeys(r["group"] for r in rows))
     for g in groups:
         out["groups"][g] = {}
@@ -236,29 +256,59 @@ def plot_completeness(
     curves: dict[str, list[float]], thresholds: tuple[float, ...] | list[float], path: Path, title: str = ""
 ) -> Path:
     """Draw completeness-vs-threshold curves (one per method) into a PNG with OpenCV."""
+    return plot_lines(curves, thresholds, path, title, "disparity error threshold", "completeness", 1.0)
+
+
+def plot_sparsification(
+    curves: dict[str, list[float]], fractions: tuple[float, ...] | list[float], path: Path, title: str = ""
+) -> Path:
+    """abs_rel of the most confident fraction of pixels (one curve per method) into a PNG."""
+    top = max([y for ys in curves.values() for y in ys if np.isfinite(y)], default=1.0)
+    return plot_lines(
+        curves,
+        fractions,
+        path,
+        title,
+        "fraction of pixels, most confident first",
+        "abs_rel",
+        1.1 * top,
+        legend_low=False,
+    )
+
+
+def plot_lines(
+    curves: dict[str, list[float]],
+    xs: tuple[float, ...] | list[float],
+    path: Path,
+    title: str,
+    xlabel: str,
+    ylabel: str,
+    y_max: float,
+    legend_low: bool = True,
+) -> Path:
+    """Line plot of one curve per method over ``xs`` (y from 0 to ``y_max``) into a PNG with OpenCV."""
     W, H = 720, 480
     L, R, T, B = 70, 20, 40, 60
     img = np.full((H, W, 3), 255, np.uint8)
-    t = np.asarray(thresholds, np.float64)
+    t = np.asarray(xs, np.float64)
     x_max = float(t.max()) if len(t) else 1.0
+    y_max = y_max if np.isfinite(y_max) and y_max > 0 else 1.0
 
     def px(xv: float, yv: float) -> tuple[int, int]:
-        return int(round(L + xv / x_max * (W - L - R))), int(round(H - B - yv * (H - T - B)))
+        return int(round(L + xv / x_max * (W - L - R))), int(round(H - B - yv / y_max * (H - T - B)))
 
     font = cv2.FONT_HERSHEY_SIMPLEX
-    for k in range(6):  # y grid 0 .. 1
-        y = k / 5
+    for k in range(6):  # y grid
+        y = y_max * k / 5
         cv2.line(img, px(0, y), px(x_max, y), (225, 225, 225), 1)
-        cv2.putText(img, f"{y:.1f}", (L - 40, px(0, y)[1] + 5), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{y:.2g}", (L - 45, px(0, y)[1] + 5), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
     for k in range(6):
         x = x_max * k / 5
-        cv2.line(img, px(x, 0), px(x, 1), (225, 225, 225), 1)
+        cv2.line(img, px(x, 0), px(x, y_max), (225, 225, 225), 1)
         cv2.putText(img, f"{x:.3g}", (px(x, 0)[0] - 14, H - B + 20), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
-    cv2.rectangle(img, px(0, 1), px(x_max, 0), (0, 0, 0), 1)
-    cv2.putText(
-        img, "disparity error threshold", (W // 2 - 110, H - 15), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA
-    )
-    cv2.putText(img, "completeness", (5, T - 15), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.rectangle(img, px(0, y_max), px(x_max, 0), (0, 0, 0), 1)
+    cv2.putText(img, xlabel, (W // 2 - 4 * len(xlabel), H - 15), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, ylabel, (5, T - 15), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     if title:
         cv2.putText(img, title, (W // 2 - 8 * len(title) // 2, T - 15), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     for i, ys in enumerate(curves.values()):
@@ -266,11 +316,14 @@ def plot_completeness(
         if len(pts) >= 2:
             cv2.polylines(img, [np.array(pts, np.int32)], False, _COLOURS[i % len(_COLOURS)], 2, cv2.LINE_AA)
     n = len(curves)
-    if n:  # legend in the lower right (completeness curves rise towards the top)
+    if n:  # legend in the lower right (or upper left), away from the curves' usual end
         lw = 50 + 9 * max(len(k) for k in curves)
-        x0, y1 = W - R - 10 - lw, H - B - 10
-        cv2.rectangle(img, (x0, y1 - 22 * n - 6), (W - R - 10, y1), (255, 255, 255), -1)
-        cv2.rectangle(img, (x0, y1 - 22 * n - 6), (W - R - 10, y1), (160, 160, 160), 1)
+        if legend_low:
+            x0, y1 = W - R - 10 - lw, H - B - 10
+        else:
+            x0, y1 = L + 10, T + 10 + 22 * n + 6
+        cv2.rectangle(img, (x0, y1 - 22 * n - 6), (x0 + lw, y1), (255, 255, 255), -1)
+        cv2.rectangle(img, (x0, y1 - 22 * n - 6), (x0 + lw, y1), (160, 160, 160), 1)
         for i, name in enumerate(curves):
             ly = y1 - 22 * (n - i) + 8
             cv2.line(img, (x0 + 8, ly), (x0 + 38, ly), _COLOURS[i % len(_COLOURS)], 2, cv2.LINE_AA)
@@ -334,14 +387,16 @@ def demon_samples(root: Path) -> list[Path]:
     return out
 
 
-def _read_prediction(ws: Workspace, name: str) -> tuple[np.ndarray, Camera]:
+def _read_prediction(ws: Workspace, name: str) -> tuple[np.ndarray, Camera, np.ndarray | None]:
+    """(disparity, camera, confidence or None when the map has none)."""
     path = ws.depth_path(name)
     if not path.exists():
         raise InputError(f"{path} is missing: no depth map for {name}")
     with np.load(path) as z:
         disp = z["disparity"].astype(np.float32)
         K, pose = z["K"], z["cam_from_world"]
-    return disp, Camera(K, pose, disp.shape[1], disp.shape[0])
+        conf = z["confidence"].astype(np.float32) if "confidence" in z.files else None
+    return disp, Camera(K, pose, disp.shape[1], disp.shape[0]), conf
 
 
 def evaluate_demon(root: Path, work: Path, options: EvalOptions) -> list[dict[str, Any]]:
@@ -376,7 +431,7 @@ def evaluate_demon(root: Path, work: Path, options: EvalOptions) -> list[dict[st
                 t0 = time.perf_counter()
                 run_depth(ws, [sample.names[0]], False, dopt)
                 secs = time.perf_counter() - t0
-                disp, cam = _read_prediction(ws, sample.names[0])
+                disp, cam, conf = _read_prediction(ws, sample.names[0])
                 m = image_metrics(
                     disp,
                     sample.depths[0],
@@ -388,6 +443,7 @@ def evaluate_demon(root: Path, work: Path, options: EvalOptions) -> list[dict[st
                     nbr_images=sample.images[1:],
                     nbr_cameras=sample.cameras[1:],
                     border=options.border,
+                    confidence=conf,
                 )
                 m["seconds"] = secs
                 rows.append({"name": sdir.name, "group": group_of(sdir.name), "method": label, "metrics": m})
@@ -466,7 +522,7 @@ def evaluate_workspace(
 
     for label, w in runs:
         for name in names:
-            disp, cam = _read_prediction(w, name)
+            disp, cam, conf = _read_prediction(w, name)
             gt = np.load(gt_path(gt_dir, name)).astype(np.float32)
             nb = nbrs_of.get(name, [])[: options.depth.num_neighbors] if options.rephoto else []
             nviews = [model.by_name(n) for n in nb]
@@ -482,6 +538,7 @@ def evaluate_workspace(
                 nbr_images=[image(v.name, v.camera) for v in nviews],
                 nbr_cameras=[v.camera for v in nviews],
                 border=options.border,
+                confidence=conf,
             )
             rows.append({"name": name, "group": "all", "method": label, "metrics": m})
     return rows
@@ -490,13 +547,24 @@ def evaluate_workspace(
 def write_results(
     out: Path, rows: list[dict[str, Any]], summary: dict[str, Any], title: str
 ) -> dict[str, str]:
-    """``out/results.json`` (per image + summary) and ``out/completeness.png``."""
+    """``out/results.json`` (per image + summary), ``out/completeness.png`` and, when the maps have a
+    confidence, ``out/sparsification.png``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     plot = plot_completeness(summary["completeness"], summary["thresholds"], out / "completeness.png", title)
+    files = {"plot": str(plot)}
+    if summary.get("sparsification"):
+        files["sparsification_plot"] = str(
+            plot_sparsification(
+                summary["sparsification"],
+                summary["sparsification_fractions"],
+                out / "sparsification.png",
+                title,
+            )
+        )
     res = out / "results.json"
     write_json(res, clean({"summary": summary, "images": rows}))
-    return {"results": str(res), "plot": str(plot)}
+    return {"results": str(res), **files}
 
 
 def clean(obj: Any) -> Any:

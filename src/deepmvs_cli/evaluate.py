@@ -40,6 +40,41 @@ def depth_metrics(
     }
 
 
+SPARSIFICATION_FRACTIONS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+
+
+def sparsification(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    confidence: np.ndarray,
+    min_depth: float = 1e-6,
+    max_depth: float = np.inf,
+    fractions: tuple[float, ...] = SPARSIFICATION_FRACTIONS,
+) -> list[float]:
+    """Sparsification curve: abs_rel of the most confident ``f`` of the GT pixels, for each ``f``.
+
+    Pixels are those :func:`depth_metrics` scores (GT in range; an unanswered pixel counts at the far
+    end); ties in confidence are broken by pixel order, so a constant confidence gives a flat curve up
+    to sampling. An honest confidence gives a curve that rises towards f = 1 (the full abs_rel).
+    """
+    mask = (gt > min_depth) & (gt < max_depth) & np.isfinite(gt)
+    g = gt[mask].astype(np.float64)
+    if len(g) == 0:
+        return [float("nan")] * len(fractions)
+    p = pred[mask].astype(np.float64)
+    far = max_depth if np.isfinite(max_depth) else float(g.max())
+    p = np.clip(np.where((p > 0) & np.isfinite(p), p, far), min_depth, far)
+    err = np.abs(p - g) / g
+    c = np.nan_to_num(confidence[mask].astype(np.float64), nan=-1.0)
+    order = np.argsort(-c, kind="stable")
+    cum = np.cumsum(err[order])
+    out = []
+    for f in fractions:
+        n = max(1, int(round(f * len(g))))
+        out.append(float(cum[n - 1] / n))
+    return out
+
+
 def sim3_from_centers(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """Similarity (s, R, t) with dst ~ s R src + t, from corresponding camera centres (N >= 3).
 
