@@ -109,3 +109,16 @@ def test_classical_is_order_invariant():
         build_sweep(imgs[0], ref, [imgs[1 + i] for i in order], [cams[i] for i in order], 1.0, 32, None)
     )
     assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_image_height_shrinks_but_never_enlarges():
+    rng = np.random.default_rng(4)
+    ref, nbr = _pair()  # 160 x 120
+    imgs = [render_plane(c, 2.0, texture(rng)) for c in (ref, nbr)]
+    big = build_sweep(imgs[0], ref, imgs[1:], [nbr], 1.0, 8, image_height=540)
+    assert big.hw == (120, 160) and big.ref_camera.height == 120  # not enlarged to 720 x 540
+    small = build_sweep(imgs[0], ref, imgs[1:], [nbr], 1.0, 8, image_height=60)
+    assert small.hw == (60, 80) and small.nbr_cameras[0].height == 60
+    K = small.ref_camera.K  # array-index pixel centres: c' + 0.5 = (c + 0.5) / 2
+    np.testing.assert_allclose([K[0, 0], K[1, 1]], [ref.K[0, 0] / 2, ref.K[1, 1] / 2], rtol=1e-6)
+    np.testing.assert_allclose(K[:2, 2] + 0.5, (ref.K[:2, 2] + 0.5) / 2, rtol=1e-6)

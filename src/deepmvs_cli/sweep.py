@@ -187,16 +187,18 @@ def build_sweep(
     image_height: int | None = 540,
     device: torch.device | str = "cpu",
 ) -> PlaneSweep:
-    """Resize the images to ``image_height`` (intrinsics scaled) and set up the homographies.
+    """Shrink the images to at most ``image_height`` rows (intrinsics scaled; smaller images are never
+    enlarged: that adds work and no information) and set up the homographies.
 
     Args:
         ref_rgb, nbr_rgbs: (H, W, 3) uint8 RGB images at the resolution of their cameras.
         max_disparity: the largest plane's inverse depth (model units); planes span [0, max].
     """
     if image_height:
-        ref_rgb, ref_camera = resize_to_height(ref_rgb, ref_camera, image_height)
+        ref_rgb, ref_camera = resize_to_height(ref_rgb, ref_camera, min(image_height, ref_rgb.shape[0]))
         resized = [
-            resize_to_height(im, cam, image_height) for im, cam in zip(nbr_rgbs, nbr_cameras, strict=True)
+            resize_to_height(im, cam, min(image_height, im.shape[0]))
+            for im, cam in zip(nbr_rgbs, nbr_cameras, strict=True)
         ]
         nbr_rgbs = [r[0] for r in resized]
         nbr_cameras = [r[1] for r in resized]
