@@ -290,7 +290,7 @@ def dense_options(f: Callable) -> Callable:
                 type=click.IntRange(min=0),
                 default=540,
                 show_default=True,
-                help="Shrink taller images to this height (never enlarges; 0 keeps the size); intrinsics scaled.",
+                help="Shrink taller images to this height (never enlarges; 0: keep), intrinsics scaled.",
             ),
             click.option(
                 "--max-disparity",
