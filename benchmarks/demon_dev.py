@@ -1,6 +1,7 @@
 """abs_rel etc. on ../shared/data/demon_test_dev with the given poses (view 0 = reference).
 
 Usage: .venv/bin/python benchmarks/demon_dev.py [--method classical] [--image-height 480] [--no-crf]
+       [--aggregate none|sgm|guided]
 Prints one row per sample and the per-group means (GT masked to [0.5, 10] m, max disparity 2).
 """
 
@@ -26,6 +27,7 @@ def main() -> None:
     ap.add_argument("--image-height", type=int, default=480)
     ap.add_argument("--no-crf", action="store_true")
     ap.add_argument("--no-subplane", action="store_true")
+    ap.add_argument("--aggregate", default="none", choices=["none", "sgm", "guided"])
     args = ap.parse_args()
     if not DATA.is_dir():
         sys.exit(f"skipped: {DATA} not found")
@@ -34,6 +36,7 @@ def main() -> None:
         image_height=args.image_height,
         use_crf=not args.no_crf,
         subplane=not args.no_subplane,
+        aggregate=args.aggregate,
         device="auto",
     )
     rows = []
@@ -50,10 +53,18 @@ def main() -> None:
                 f"{m['rmse_log']:8.3f} {m['a1']:6.3f} {m['a2']:6.3f} {m['a3']:6.3f} {m['seconds']:6.1f}",
                 flush=True,
             )
-    print("\ngroup means (abs_rel):")
+    print("\ngroup means (abs_rel; abs_rel of the most confident 50 %):")
     for g in ("mvs", "sun3d", "rgbd", "scenes11"):
         vals = [m["abs_rel"] for n, m in rows if n.startswith(g + "_")]
-        print(f"  {g:9s} {np.mean(vals):.3f}  (n={len(vals)})")
+        half = [m["abs_rel@conf50"] for n, m in rows if n.startswith(g + "_")]
+        print(f"  {g:9s} {np.mean(vals):.3f}  conf50 {np.mean(half):.3f}  (n={len(vals)})")
+    real = [
+        np.mean([m["abs_rel"] for n, m in rows if n.startswith(g + "_")]) for g in ("mvs", "sun3d", "rgbd")
+    ]
+    print(f"  mean of mvs, sun3d, rgbd: {np.mean(real):.3f}")
+    allm = np.mean([m["abs_rel"] for _, m in rows])
+    allh = np.mean([m["abs_rel@conf50"] for _, m in rows])
+    print(f"  all: abs_rel {allm:.3f}, most confident 50 %: {allh:.3f} (ratio {allh / allm:.2f})")
 
 
 if __name__ == "__main__":

@@ -93,3 +93,35 @@ def test_an_unknown_aggregation_is_an_input_error(posed_ws):
     run_select(posed_ws, SelectOptions())
     with pytest.raises(InputError, match="aggregation"):
         run_depth(posed_ws, ["a.png"], False, DepthOptions(max_disparity=1.0, aggregate="median"))
+
+
+def test_a_map_that_cannot_fit_in_memory_is_refused_before_any_work(posed_ws, monkeypatch):
+    from deepmvs_cli import depth as depth_mod
+
+    run_select(posed_ws, SelectOptions())
+    opts = DepthOptions(max_disparity=1.0, num_disparities=48, image_height=0)
+    need = depth_mod.estimated_bytes(120, 160, 48, opts)
+    monkeypatch.setattr(depth_mod, "available_memory", lambda: need // 4)
+    with pytest.raises(InputError, match=r"--image-height (\d+)") as info:
+        run_depth(posed_ws, ["a.png"], False, opts)
+    assert not posed_ws.depth_path("a.png").exists()
+    suggested = int(info.value.args[0].split("--image-height ")[1].split()[0])
+    assert 0 < suggested <= 60  # a quarter of the memory: at most half the height
+    monkeypatch.setattr(depth_mod, "available_memory", lambda: need * 2)
+    run_depth(posed_ws, ["a.png"], False, opts)
+    assert posed_ws.depth_path("a.png").exists()
+
+
+def test_an_allocation_failure_is_one_clear_line(posed_ws, monkeypatch):
+    from deepmvs_cli import depth as depth_mod
+    from deepmvs_cli.errors import PipelineError
+
+    run_select(posed_ws, SelectOptions())
+
+    def boom(*a, **k):
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:117] DefaultCPUAllocator: not enough memory")
+
+    monkeypatch.setattr(depth_mod, "refine", boom)
+    with pytest.raises(PipelineError, match="out of memory.*--image-height"):
+        run_depth(posed_ws, ["a.png"], False, DepthOptions(max_disparity=1.0, num_disparities=16))
+    assert not posed_ws.depth_path("a.png").exists()

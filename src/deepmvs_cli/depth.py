@@ -58,6 +58,7 @@ class DepthOptions:
     refine_range: bool = False
     refine_range_quantile: float = 0.98
     refine_range_margin: float = 1.25
+    memory_guard: bool = True  # refuse maps estimated not to fit in the available memory
 
 
 def resolve_device(name: str) -> torch.device:
@@ -152,6 +153,42 @@ def _max_disparity(
             "rerun `deepmvs select` or pass --max-disparity"
         )
     return float(v)
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (Linux MemAvailable), None where unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def estimated_bytes(height: int, width: int, num_planes: int, options: DepthOptions) -> int:
+    """A rough peak of one reference's dense stages: float32 (D, H, W) volumes held at once (the
+    matcher's top-k and log-probabilities, the CRF's unary and marginals, the aggregation's scans)."""
+    volumes = 8 + (6 if options.aggregate == "sgm" else 2 if options.aggregate == "guided" else 0)
+    return 4 * volumes * num_planes * height * width
+
+
+def check_memory(name: str, hw: tuple[int, int], options: DepthOptions) -> None:
+    """Refuse (one clear line, before any work) a map that cannot fit in the available memory."""
+    avail = available_memory()
+    if avail is None or not options.memory_guard:
+        return
+    H, W = hw
+    need = estimated_bytes(H, W, options.num_disparities, options)
+    if need <= 0.9 * avail:
+        return
+    fit = int(H * math.sqrt(0.9 * avail / need)) // 8 * 8
+    raise InputError(
+        f"{name}: a {W} x {H} map with {options.num_disparities} planes needs about {need / 2**30:.1f} GiB, "
+        f"more than the {avail / 2**30:.1f} GiB available; use --image-height {max(fit, 8)} "
+        "(or fewer --num-disparities)"
+    )
 
 
 def narrowed_range(log_probs: torch.Tensor, max_disparity: float, options: DepthOptions) -> float | None:
@@ -249,7 +286,16 @@ def _run_per_ref(
                 prog.advance(task)
                 continue
             try:
-                work(model, entry, rep)
+                try:
+                    work(model, entry, rep)
+                except (MemoryError, RuntimeError) as exc:  # torch / numpy allocation failures
+                    if not isinstance(exc, MemoryError) and "memory" not in str(exc).lower():
+                        raise
+                    first = (str(exc).splitlines() or ["MemoryError"])[0][:120]
+                    raise PipelineError(
+                        f"{entry['name']}: out of memory ({first}); "
+                        "use a smaller --image-height or fewer --num-disparities / --neighbors"
+                    ) from exc
                 rep.done.append(entry["name"])
             except DeepMVSError as exc:
                 if len(entries) == 1:
@@ -298,6 +344,7 @@ def run_depth(
     def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:
         t0 = time.perf_counter()
         sweep = prepare_sweep(ws, model, entry, options)
+        check_memory(entry["name"], sweep.hw, options)
         t1 = time.perf_counter()
         lp = matcher(sweep)
         meta_extra: dict[str, Any] = {}
