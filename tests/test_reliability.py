@@ -222,3 +222,43 @@ def test_truncated_model_is_recomputed_not_skipped(synth_scene, tmp_path):
     (ws.sparse_dir / "points3D.bin").write_bytes(b"")
     res = run_sfm(synth_scene / "images", ws, opts)
     assert res.num_registered == 6 and len(read_model(ws.sparse_dir).views) == 6
+
+
+# --- one writer per workspace ------------------------------------------------------------------
+def test_a_second_writer_of_a_workspace_gets_one_clear_line(posed_ws):
+    import subprocess
+    import sys
+    import textwrap
+
+    from deepmvs_cli.depth import DepthOptions, run_depth
+    from deepmvs_cli.errors import WorkspaceError
+    from deepmvs_cli.select_views import run_select
+
+    run_select(posed_ws)
+    # another process holds the workspace (as a running `depth --all` would)
+    code = textwrap.dedent(f"""
+        import sys, time
+        from deepmvs_cli.workspace import workspace_lock
+        with workspace_lock({str(posed_ws.root)!r}, "depth"):
+            print("held", flush=True)
+            sys.stdin.read()
+    """)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(WorkspaceError, match=r"in use \(deepmvs pid \d+ running depth\)"):
+            run_depth(posed_ws, ["a.png"], False, DepthOptions(max_disparity=1.0, num_disparities=8))
+        with pytest.raises(WorkspaceError, match="in use"):
+            run_select(posed_ws)
+        assert not posed_ws.depth_path("a.png").exists()
+    finally:
+        holder.communicate("")
+    # released when the holder exits; re-entrant within one process (run chains the steps)
+    from deepmvs_cli.workspace import workspace_lock
+
+    with workspace_lock(posed_ws.root, "run"):
+        run_select(posed_ws)
+        run_depth(posed_ws, ["a.png"], False, DepthOptions(max_disparity=1.0, num_disparities=8))
+    assert posed_ws.depth_path("a.png").exists()

@@ -32,7 +32,7 @@ from .matching import get_matcher
 from .select_views import max_disparity_from_baseline
 from .sparse import SparseModel, read_model
 from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, normalize_image
-from .workspace import Workspace, atomic_path, write_npz
+from .workspace import Workspace, atomic_path, locked, write_npz
 
 SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
 
@@ -335,6 +335,7 @@ def _meta(entry: dict[str, Any], sweep: PlaneSweep, options: DepthOptions, metho
     }
 
 
+@locked("depth")
 def run_depth(
     ws: Workspace, refs: list[str], all_views: bool = False, options: DepthOptions = DepthOptions()
 ) -> StageReport:
@@ -368,6 +369,7 @@ def run_depth(
     return _run_per_ref(ws, "depth", refs, all_views, options, ws.depth_path, work)
 
 
+@locked("sweep")
 def run_sweep(
     ws: Workspace, refs: list[str], all_views: bool = False, options: DepthOptions = DepthOptions()
 ) -> StageReport:
@@ -414,6 +416,7 @@ def load_stored_sweep(ws: Workspace, name: str, device: torch.device) -> PlaneSw
     )
 
 
+@locked("infer")
 def run_infer(
     ws: Workspace, refs: list[str], all_views: bool = False, options: DepthOptions = DepthOptions()
 ) -> StageReport:
@@ -445,6 +448,7 @@ def run_infer(
     return _run_per_ref(ws, "infer", refs, all_views, options, ws.probs_path, work)
 
 
+@locked("refine")
 def run_refine(
     ws: Workspace, refs: list[str], all_views: bool = False, options: DepthOptions = DepthOptions()
 ) -> StageReport:

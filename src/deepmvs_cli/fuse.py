@@ -25,7 +25,7 @@ from . import console
 from .camera import Camera
 from .errors import InputError, PipelineError, WorkspaceError
 from .plyfile import write_verified
-from .workspace import Workspace
+from .workspace import Workspace, locked
 
 
 @dataclass(frozen=True)
@@ -232,6 +232,7 @@ def load_depth_maps(ws: Workspace) -> list[DepthMap]:
     return [DepthMap.load(ws.depth_path(n)) for n in names]
 
 
+@locked("fuse")
 def run_fuse(
     ws: Workspace, output: Path | None = None, options: FuseOptions = FuseOptions(), overwrite: bool = True
 ) -> FuseReport:

@@ -18,7 +18,7 @@ import numpy as np
 from .camera import Camera
 from .errors import InputError, WorkspaceError
 from .sparse import SparseModel, View, read_model
-from .workspace import Workspace, write_json
+from .workspace import Workspace, locked, write_json
 
 VIEWS_FORMAT = 1
 
@@ -156,6 +156,7 @@ def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -
     return {"format": VIEWS_FORMAT, "options": asdict(options), "views": entries}
 
 
+@locked("select")
 def run_select(
     ws: Workspace, options: SelectOptions = SelectOptions(), overwrite: bool = True
 ) -> dict[str, Any]:

@@ -37,7 +37,7 @@ from typing import Any
 from . import console as con
 from .errors import InputError, PipelineError
 from .sparse import add_camera_copy
-from .workspace import Workspace
+from .workspace import Workspace, locked
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 MATCHERS = ("exhaustive", "sequential")
@@ -486,6 +486,7 @@ def check_input_folder(images_dir: Path, ws: Workspace) -> None:
         )
 
 
+@locked("sfm")
 def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions()) -> SfmResult:  # noqa: B008
     """Photos in ``images_dir`` -> ``ws.database_path``, ``ws.images_dir``, ``ws.sparse_dir``.
 

@@ -133,6 +133,78 @@ def versions() -> dict[str, str]:
     return out
 
 
+LOCK_NAME = ".deepmvs.lock"
+_HELD: dict[str, list[Any]] = {}  # resolved lock path -> [fd, depth]: re-entrant within a process
+
+
+@contextlib.contextmanager
+def workspace_lock(root: Path, step: str) -> Iterator[None]:
+    """Exclusive advisory lock (``flock``) on ``root/.deepmvs.lock`` while ``step`` writes the workspace.
+
+    A second deepmvs writing the same workspace (two ``depth --all`` with different options, ``fuse``
+    while ``depth`` runs) gets one clear error naming the holder instead of mixing results. Re-entrant
+    in one process (``run`` chains the steps); the lock dies with its process (kill -9 included), so
+    it never needs cleaning. Where ``fcntl`` is missing (Windows) no lock is taken.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / LOCK_NAME
+    key = str(path.resolve())
+    if key in _HELD:
+        _HELD[key][1] += 1
+        try:
+            yield
+        finally:
+            _HELD[key][1] -= 1
+        return
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        try:
+            holder = os.read(fd, 200).decode("utf-8", "replace").strip() or "another process"
+        finally:
+            os.close(fd)
+        raise WorkspaceError(
+            f"{root} is in use ({holder}); wait for it to finish or use another workspace"
+        ) from None
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"deepmvs pid {os.getpid()} running {step}".encode())
+    except OSError:
+        pass  # the lock holds even if its note cannot be written (full disk)
+    _HELD[key] = [fd, 1]
+    try:
+        yield
+    finally:
+        del _HELD[key]
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
+def locked(step: str):  # noqa: ANN201 - decorator
+    """Decorator: run a stage function under :func:`workspace_lock` of its :class:`Workspace` argument."""
+    import functools
+
+    def wrap(fn):  # noqa: ANN001, ANN202
+        @functools.wraps(fn)
+        def inner(*args: Any, **kwargs: Any) -> Any:
+            ws = next((a for a in (*args, *kwargs.values()) if isinstance(a, Workspace)), None)
+            if ws is None:
+                return fn(*args, **kwargs)
+            with workspace_lock(ws.root, step):
+                return fn(*args, **kwargs)
+
+        return inner
+
+    return wrap
+
+
 class Workspace:
     """Paths of one workspace folder. Nothing else in the package joins workspace paths."""
 
