@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import time
 from pathlib import Path
 
 import cv2
@@ -262,3 +264,32 @@ def test_a_second_writer_of_a_workspace_gets_one_clear_line(posed_ws):
         run_select(posed_ws)
         run_depth(posed_ws, ["a.png"], False, DepthOptions(max_disparity=1.0, num_disparities=8))
     assert posed_ws.depth_path("a.png").exists()
+
+
+def test_leftovers_of_a_killed_writer_are_cleaned_by_the_next_one(posed_ws):
+    from deepmvs_cli.select_views import run_select
+
+    stale_file = posed_ws.depth_dir / ".tmp-a.png.npz.x1y2.npz"  # as atomic_path names them
+    stale_file.parent.mkdir(parents=True, exist_ok=True)
+    stale_file.write_bytes(b"\0" * 1000)
+    stale_dir = posed_ws.scratch_dir / "sfm-abc123"
+    (stale_dir / "raw").mkdir(parents=True)
+    keep = posed_ws.depth_dir / "notes.txt"
+    keep.write_text("mine")
+    fresh = posed_ws.depth_dir / ".tmp-b.png.npz.q.npz"  # being written right now (e.g. by a reader)
+    fresh.write_bytes(b"\0")
+    old = time.time() - 3600
+    for p in (stale_file, stale_dir):
+        os.utime(p, (old, old))
+    run_select(posed_ws)
+    assert not stale_file.exists() and not stale_dir.exists() and keep.exists() and fresh.exists()
+
+
+def test_a_failed_first_step_leaves_no_workspace_folder(tmp_path):
+    from deepmvs_cli.errors import WorkspaceError
+    from deepmvs_cli.select_views import run_select
+
+    ws = Workspace(tmp_path / "new")
+    with pytest.raises(WorkspaceError):
+        run_select(ws)  # no model: fails inside the lock
+    assert not ws.root.exists()

@@ -152,6 +152,7 @@ def workspace_lock(root: Path, step: str) -> Iterator[None]:
         yield
         return
     root = Path(root)
+    made = not root.exists()
     root.mkdir(parents=True, exist_ok=True)
     path = root / LOCK_NAME
     key = str(path.resolve())
@@ -180,11 +181,41 @@ def workspace_lock(root: Path, step: str) -> Iterator[None]:
         pass  # the lock holds even if its note cannot be written (full disk)
     _HELD[key] = [fd, 1]
     try:
+        clean_stale(root)
         yield
     finally:
         del _HELD[key]
+        if made and {p.name for p in root.iterdir()} <= {LOCK_NAME}:  # the step left nothing: no folder
+            path.unlink(missing_ok=True)
+            with contextlib.suppress(OSError):
+                root.rmdir()
         fcntl.flock(fd, fcntl.LOCK_UN)
         os.close(fd)
+
+
+def clean_stale(root: Path, min_age: float = 120.0) -> list[Path]:
+    """Remove what killed writers left behind: temporary files and folders of :func:`atomic_path` /
+    :func:`atomic_dir` (``.tmp-*``, two levels deep) and ``scratch/sfm-*`` work folders, untouched for
+    ``min_age`` seconds. Only called under the workspace lock, when no other writer can own them (the
+    age spares a temporary file that a reader such as ``report`` is writing right now). Returns what
+    was removed."""
+    import shutil
+
+    gone: list[Path] = []
+    candidates = [*root.glob(TMP_MARK + "*"), *root.glob("*/" + TMP_MARK + "*"), *root.glob("scratch/sfm-*")]
+    now = time.time()
+    for p in candidates:
+        try:
+            if now - p.lstat().st_mtime < min_age:
+                continue
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+            gone.append(p)
+        except OSError:
+            continue
+    return gone
 
 
 def locked(step: str):  # noqa: ANN201 - decorator
