@@ -52,7 +52,14 @@ def _sentinel_workspace(root: Path) -> tuple[Workspace, dict[str, bytes]]:
 
 
 def _snapshot(root: Path) -> dict[str, bytes]:
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    """Every file's bytes, except the writer lock (it holds the last holder's pid, not data)."""
+    from deepmvs_cli.workspace import LOCK_NAME
+
+    return {
+        p.relative_to(root).as_posix(): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.name != LOCK_NAME
+    }
 
 
 def _poses(model_dir: Path) -> dict[str, np.ndarray]:
@@ -128,6 +135,31 @@ def test_one_good_plus_corrupt(tmp_path):
     ws = Workspace(tmp_path / "ws")
     with pytest.raises(InputError, match=r"only 1 of 2 images.*bad\.jpg"):
         run_sfm(img, ws)
+    assert not ws.root.exists()
+
+
+def test_known_poses_with_a_zero_quaternion_are_refused(tmp_path):
+    from deepmvs_cli.sfm import raw_quaternions
+
+    img = tmp_path / "img"
+    _noise_image(img / "a.png")
+    _noise_image(img / "b.png", seed=1)
+    K = np.array([[50.0, 0, 31.5], [0, 50.0, 31.5], [0, 0, 1]])
+    cams = [Camera(K, np.c_[np.eye(3), [i, 0.0, 0.0]], 64, 64) for i in range(2)]
+    write_model(tmp_path / "bin", ["a.png", "b.png"], cams)
+    write_model(tmp_path / "txt", ["a.png", "b.png"], cams, text=True)
+    for d in ("bin", "txt"):  # both layouts parse to the stored quaternions
+        q = raw_quaternions(tmp_path / d)
+        assert sorted(q) == ["a.png", "b.png"] and np.allclose(q["b.png"], [1, 0, 0, 0])
+    txt = tmp_path / "txt" / "images.txt"
+    lines = txt.read_text().splitlines()
+    i = next(k for k, ln in enumerate(lines) if ln.endswith(" b.png"))
+    f = lines[i].split()
+    lines[i] = " ".join([f[0], "0", "0", "0", "0", *f[5:]])
+    txt.write_text("\n".join(lines) + "\n")
+    ws = Workspace(tmp_path / "ws")
+    with pytest.raises(InputError, match=r"zero or non-finite rotation quaternion \(b\.png\)"):
+        run_sfm(img, ws, SfmOptions(known_poses=tmp_path / "txt"))
     assert not ws.root.exists()
 
 

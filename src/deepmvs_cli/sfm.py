@@ -32,6 +32,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from struct import error as struct_error
 from typing import Any
 
 from . import console as con
@@ -372,6 +373,42 @@ def _colmap_call(what: str, log_path: Path) -> Iterator[None]:
 # ------------------------------------------------------------------------------------------------
 # Known poses
 # ------------------------------------------------------------------------------------------------
+def raw_quaternions(path: Path) -> dict[str, tuple[float, float, float, float]]:
+    """The stored (unnormalised) rotation quaternion of each image of a COLMAP model folder.
+
+    Read by hand because pycolmap normalises quaternions on load, so a zero (or NaN) quaternion would
+    silently become a rotation; COLMAP's images.txt / images.bin layouts are documented and stable.
+    """
+    import struct
+
+    path = Path(path)
+    out: dict[str, tuple[float, float, float, float]] = {}
+    if (path / "images.txt").is_file():
+        # two lines per image (the second, its 2D points, may be empty): keep empty lines for pairing
+        lines = (path / "images.txt").read_text(errors="replace").splitlines()
+        data = [ln for ln in lines if not ln.lstrip().startswith("#")]
+        for ln in data[0::2]:
+            f = ln.split()
+            if len(f) >= 10:
+                try:
+                    out[" ".join(f[9:])] = tuple(float(x) for x in f[1:5])  # type: ignore[assignment]
+                except ValueError:
+                    continue
+        return out
+    raw = (path / "images.bin").read_bytes()
+    (n,), o = struct.unpack_from("<Q", raw, 0), 8
+    for _ in range(n):
+        q = struct.unpack_from("<4d", raw, o + 4)
+        o += 4 + 56 + 4  # image_id, qvec + tvec, camera_id
+        end = raw.index(b"\0", o)
+        name = raw[o:end].decode("utf-8", "replace")
+        o = end + 1
+        (npts,) = struct.unpack_from("<Q", raw, o)
+        o += 8 + 24 * npts
+        out[name] = q
+    return out
+
+
 def _load_known_poses(path: Path, names: Sequence[str], sizes: dict[str, tuple[int, int]], images_dir: Path):
     """Read the trusted model; returns a clean reconstruction (posed images, trivial rigs, no points).
 
@@ -392,6 +429,18 @@ def _load_known_poses(path: Path, names: Sequence[str], sizes: dict[str, tuple[i
     posed = sorted((im for im in model.images.values() if im.has_pose), key=lambda im: im.name)
     if len(posed) < 2:
         raise InputError(f"known-poses model {path} has {len(posed)} posed images; it needs at least 2")
+    import numpy as np
+
+    try:
+        quats = raw_quaternions(path)
+    except (OSError, ValueError, struct_error) as exc:
+        raise InputError(f"cannot read the known-poses model {path}: {_first_line(exc)}") from exc
+    bad = [n for n, q in quats.items() if not (np.all(np.isfinite(q)) and np.linalg.norm(q) > 1e-6)]
+    if bad:
+        raise InputError(
+            f"known-poses model {path}: {_plural(len(bad), 'image')} with a zero or non-finite rotation "
+            f"quaternion ({_name_list(bad)}); write QW QX QY QZ of a unit quaternion (identity: 1 0 0 0)"
+        )
     listed = set(names)
     missing = [im.name for im in posed if im.name not in listed]
     if missing:
