@@ -293,3 +293,70 @@ def test_a_failed_first_step_leaves_no_workspace_folder(tmp_path):
     with pytest.raises(WorkspaceError):
         run_select(ws)  # no model: fails inside the lock
     assert not ws.root.exists()
+
+
+# --- crafted files are one clear line --------------------------------------------------------
+@pytest.mark.parametrize(
+    "doc, pattern",
+    [
+        ([1, 2], 'an object with a "views" list'),
+        ({"views": [{"id": "x", "name": "a.png"}]}, 'integer "id"'),
+        ({"views": [{"id": 1, "name": "a.png", "neighbors": [3]}]}, '"neighbors" must be a list'),
+        ({"views": [{"id": 1, "name": "a.png", "neighbors": [], "max_disparity": "far"}]}, "max_disparity"),
+    ],
+)
+def test_a_malformed_views_json_is_one_line(posed_ws, doc, pattern):
+    from deepmvs_cli.select_views import run_select
+
+    run_select(posed_ws)
+    posed_ws.views_path.write_text(json.dumps(doc))
+    res = CliRunner().invoke(cli, ["depth", "--all", "-w", str(posed_ws.root)])
+    one_error_line(res, 2, pattern)
+    assert "views.json" in res.stderr and "deepmvs select" in res.stderr
+
+
+def test_an_object_array_gt_is_one_line(posed_ws, tmp_path):
+    from deepmvs_cli.select_views import run_select
+    from deepmvs_cli.workspace import write_npz
+
+    run_select(posed_ws)
+    write_npz(
+        posed_ws.depth_path("a.png"),
+        disparity=np.full((120, 160), 1 / 3, np.float32),
+        K=np.eye(3),
+        cam_from_world=np.c_[np.eye(3), np.zeros(3)],
+    )
+    gt = tmp_path / "gt"
+    gt.mkdir()
+    np.save(gt / "a.png.npy", np.array([{"evil": 1}], dtype=object), allow_pickle=True)
+    res = CliRunner().invoke(
+        cli, ["eval", "-w", str(posed_ws.root), "--gt", str(gt), "-o", str(tmp_path / "o")]
+    )
+    one_error_line(res, 2, "a.png.npy: not a numeric depth array")
+    np.save(gt / "a.png.npy", np.ones((120, 160, 3), np.float32))
+    res = CliRunner().invoke(
+        cli, ["eval", "-w", str(posed_ws.root), "--gt", str(gt), "-o", str(tmp_path / "o")]
+    )
+    one_error_line(res, 2, "must be an H x W numeric array")
+    np.save(gt / "a.png.npy", np.ones((100, 100), np.float32))
+    res = CliRunner().invoke(
+        cli, ["eval", "-w", str(posed_ws.root), "--gt", str(gt), "-o", str(tmp_path / "o")]
+    )
+    one_error_line(res, 2, "another aspect ratio")
+
+
+def test_report_refuses_a_folder_that_is_not_a_workspace(tmp_path):
+    other = tmp_path / "photos"
+    other.mkdir()
+    (other / "holiday.jpg").write_bytes(b"x")
+    res = CliRunner().invoke(cli, ["report", "-w", str(other)])
+    one_error_line(res, 2, "is not a deepmvs workspace")
+    assert sorted(p.name for p in other.iterdir()) == ["holiday.jpg"]
+
+
+def test_select_writes_its_step_log(posed_ws):
+    from deepmvs_cli.select_views import run_select
+
+    run_select(posed_ws)
+    log = json.loads(posed_ws.log_path("select").read_text())
+    assert log["views"] == 3 and sorted(log["without_range"]) == ["a.png", "b.png", "c.png"]

@@ -29,7 +29,7 @@ from .constants import DEFAULT_METHOD
 from .crf import CRFOptions, refine
 from .errors import DeepMVSError, InputError, PipelineError, WorkspaceError
 from .matching import get_matcher
-from .select_views import max_disparity_from_baseline
+from .select_views import load_views, max_disparity_from_baseline
 from .sparse import SparseModel, read_model
 from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, normalize_image
 from .workspace import Workspace, atomic_path, locked, write_npz
@@ -72,16 +72,6 @@ def resolve_device(name: str) -> torch.device:
     if name not in ("cpu", "cuda"):
         raise InputError(f"unknown device {name!r}; choose auto, cpu or cuda")
     return torch.device(name)
-
-
-def load_views(ws: Workspace) -> dict[str, Any]:
-    ws.require_views()
-    try:
-        return json.loads(ws.views_path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise WorkspaceError(
-            f"{ws.views_path} is unreadable ({exc}); rerun `deepmvs select -w {ws.root}`"
-        ) from exc
 
 
 def resolve_refs(views: dict[str, Any], refs: list[str], all_views: bool) -> list[dict[str, Any]]:

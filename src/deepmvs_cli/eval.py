@@ -478,10 +478,10 @@ def evaluate_workspace(
     ``work/<method>``, which shares the workspace's images and model) for the images that have GT.
     Rephotography uses each reference's first ``depth.num_neighbors`` neighbours of ``views.json``.
     """
-    from .depth import load_views, read_rgb, run_depth
-    from .select_views import run_select
+    from .depth import read_rgb, run_depth
+    from .select_views import load_views, run_select
     from .sparse import read_model
-    from .train_data import gt_path
+    from .train_data import gt_path, load_gt_depth
 
     ws.require_model()
     model = read_model(ws.sparse_dir)
@@ -523,7 +523,16 @@ def evaluate_workspace(
     for label, w in runs:
         for name in names:
             disp, cam, conf = _read_prediction(w, name)
-            gt = np.load(gt_path(gt_dir, name)).astype(np.float32)
+            gt = load_gt_depth(gt_path(gt_dir, name))
+            if (
+                abs(gt.shape[0] / gt.shape[1] - disp.shape[0] / disp.shape[1])
+                > 0.02 * gt.shape[0] / gt.shape[1]
+            ):
+                raise InputError(
+                    f"{gt_path(gt_dir, name)}: GT is {gt.shape[1]} x {gt.shape[0]} but the depth map of "
+                    f"{name} is {disp.shape[1]} x {disp.shape[0]} (another aspect ratio): the GT must be "
+                    "of the same image"
+                )
             nb = nbrs_of.get(name, [])[: options.depth.num_neighbors] if options.rephoto else []
             nviews = [model.by_name(n) for n in nb]
             ref_view = model.by_name(name)

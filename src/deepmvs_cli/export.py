@@ -327,9 +327,9 @@ def _load_maps(ws: Workspace) -> list[DepthMap]:
 
 
 def _views_doc(ws: Workspace) -> dict | None:
-    if not ws.views_path.is_file():
-        return None
-    return json.loads(ws.views_path.read_text())
+    from .select_views import load_views
+
+    return load_views(ws) if ws.views_path.is_file() else None
 
 
 def _neighbor_names(doc: dict | None, names: Sequence[str]) -> dict[str, list[str]]:

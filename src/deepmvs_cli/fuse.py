@@ -13,7 +13,6 @@ Memory: all depth maps (N x H x W) plus the output points; nothing grows with N^
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -25,6 +24,7 @@ from . import console
 from .camera import Camera
 from .errors import InputError, PipelineError, WorkspaceError
 from .plyfile import write_verified
+from .select_views import load_views
 from .workspace import Workspace, locked
 
 
@@ -134,7 +134,7 @@ def _check_view(
 def _neighbor_ids(ws: Workspace, maps: list[DepthMap]) -> dict[int, list[int]]:
     ids = [m.image_id for m in maps]
     if ws.views_path.is_file():
-        doc = json.loads(ws.views_path.read_text())
+        doc = load_views(ws)
         have = set(ids)
         out = {e["id"]: [n["id"] for n in e["neighbors"] if n["id"] in have] for e in doc["views"]}
         return {i: out.get(i, [j for j in ids if j != i]) for i in ids}

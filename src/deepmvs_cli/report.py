@@ -354,7 +354,7 @@ def _stat(value: str, key: str) -> str:
 # --------------------------------------------------------------------------------------------------
 def build_report(ws: Workspace, options: ReportOptions = ReportOptions()) -> ReportResult:
     """Write ``WS/report/index.html`` and its assets. Returns where it is and what went in."""
-    ws.require_exists()
+    ws.require_workspace()
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     views_doc = _read_json(ws.views_path) if ws.views_path.is_file() else None

@@ -10,6 +10,7 @@ in front of the camera) times ``stretch``; the minimum is always 0.
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -156,11 +157,52 @@ def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -
     return {"format": VIEWS_FORMAT, "options": asdict(options), "views": entries}
 
 
+def load_views(ws: Workspace) -> dict[str, Any]:
+    """``views.json``, checked: every entry has an integer ``id``, a string ``name``, a list of
+    ``neighbors`` (each with ``id`` and ``name``) and a ``max_disparity`` that is a number or null."""
+    ws.require_views()
+    fix = f"rerun `deepmvs select -w {ws.root}`"
+    try:
+        doc = json.loads(ws.views_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise WorkspaceError(f"{ws.views_path} is unreadable ({exc}); {fix}") from exc
+
+    def bad(what: str) -> WorkspaceError:
+        return WorkspaceError(f"{ws.views_path}: {what}; {fix}")
+
+    if not isinstance(doc, dict) or not isinstance(doc.get("views"), list):
+        raise bad('expected an object with a "views" list')
+    for i, e in enumerate(doc["views"]):
+        if not isinstance(e, dict):
+            raise bad(f"views[{i}] is not an object")
+        if (
+            not isinstance(e.get("id"), int)
+            or isinstance(e.get("id"), bool)
+            or not isinstance(e.get("name"), str)
+        ):
+            raise bad(f'views[{i}] needs an integer "id" and a string "name"')
+        nb = e.get("neighbors", [])
+        if not isinstance(nb, list) or not all(
+            isinstance(n, dict) and isinstance(n.get("id"), int) and isinstance(n.get("name"), str)
+            for n in nb
+        ):
+            raise bad(f'views[{i}] ({e["name"]}): "neighbors" must be a list of objects with "id" and "name"')
+        md = e.get("max_disparity")
+        if md is not None and (isinstance(md, bool) or not isinstance(md, (int, float))):
+            raise bad(
+                f'views[{i}] ({e["name"]}): "max_disparity" is {md!r}, not a finite positive number (or null)'
+            )
+    return doc
+
+
 @locked("select")
 def run_select(
     ws: Workspace, options: SelectOptions = SelectOptions(), overwrite: bool = True
 ) -> dict[str, Any]:
     """Read the workspace model, select neighbours and ranges, write ``views.json``; returns its content."""
+    import time
+
+    t0 = time.perf_counter()
     ws.require_model()
     model = read_model(ws.sparse_dir)
     if len(model.views) < 2:
@@ -169,4 +211,13 @@ def run_select(
         )
     doc = select_views(model, options)
     write_json(ws.views_path, doc)
+    entries = doc["views"]
+    ws.write_log(
+        "select",
+        asdict(options),
+        {"select": time.perf_counter() - t0},
+        views=len(entries),
+        without_range=[e["name"] for e in entries if e["max_disparity"] is None],
+        pose_rule=[e["name"] for e in entries if e["neighbor_rule"] != "shared_points"],
+    )
     return doc

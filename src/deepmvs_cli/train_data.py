@@ -618,7 +618,7 @@ class ColmapGTSource(_FileSource):
             c = v.camera
             if bgr.shape[:2] != (c.height, c.width):
                 bgr = cv2.resize(bgr, (c.width, c.height), interpolation=cv2.INTER_AREA)
-            depth = np.load(gt_path(self.gt_dir, v.name)).astype(np.float32)
+            depth = load_gt_depth(gt_path(self.gt_dir, v.name))
             if depth.shape != (c.height, c.width):
                 depth = cv2.resize(depth, (c.width, c.height), interpolation=cv2.INTER_NEAREST)
             disp, valid = depth_to_disparity(depth)
@@ -715,6 +715,25 @@ def gt_path(gt_dir: Path, name: str) -> Path | None:
         if p.is_file():
             return p
     return None
+
+
+def load_gt_depth(path: Path) -> np.ndarray:
+    """A GT depth map ``.npy`` as (H, W) float32; InputError naming the file for anything else
+    (pickled / object arrays are never loaded, a trailing channel of 1 is accepted)."""
+    try:
+        a = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise InputError(
+            f"{path}: not a numeric depth array ({str(exc).splitlines()[0][:100]}); "
+            "save an H x W float array with numpy.save"
+        ) from exc
+    if a.ndim == 3 and a.shape[-1] == 1:
+        a = a[..., 0]
+    if a.ndim != 2 or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        raise InputError(
+            f"{path}: a GT depth map must be an H x W numeric array, got shape {a.shape} dtype {a.dtype}"
+        )
+    return a.astype(np.float32)
 
 
 # --- synthetic ------------------------------------------------------------------------------------

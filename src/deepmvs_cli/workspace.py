@@ -330,6 +330,17 @@ class Workspace:
                 "(or pass -w to point at an existing workspace)"
             )
 
+    def require_workspace(self) -> None:
+        """The folder exists and holds something a deepmvs step wrote (a model, views.json, depth maps
+        or step logs): commands that write reports into a workspace refuse any other folder."""
+        self.require_exists()
+        marks = (self.sparse_dir, self.views_path, self.depth_dir, self.logs_dir, self.database_path)
+        if not any(p.exists() for p in marks):
+            raise WorkspaceError(
+                f"{self.root} is not a deepmvs workspace (no sparse/, views.json, depth/ or logs/): "
+                "pass the -w folder that `deepmvs sfm` created"
+            )
+
     def has_model(self) -> bool:
         return (self.sparse_dir / "images.bin").is_file() or (self.sparse_dir / "images.txt").is_file()
 
