@@ -106,3 +106,16 @@ def test_sgm_is_independent_of_a_per_pixel_constant() -> None:
     a = semi_global(cost, guide).argmin(0)
     b = semi_global(cost + offset, guide).argmin(0)
     assert torch.equal(a, b)
+
+
+def test_guided_filter_device_path_matches_the_opencv_path() -> None:
+    from deepmvs_cli.aggregate import _guided_torch
+
+    rng = np.random.default_rng(5)
+    image = rng.integers(0, 256, size=(30, 40, 3), dtype=np.uint8)
+    cost = torch.from_numpy(rng.standard_normal((4, 30, 40)).astype(np.float32))
+    o = GuidedOptions(radius=3, eps=1e-3)
+    grey = image.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32) / 255.0
+    np.testing.assert_allclose(
+        _guided_torch(cost, grey, o).numpy(), guided_filter_cost(cost, image, o).numpy(), atol=2e-4
+    )
