@@ -1,6 +1,7 @@
 """Does error get worse from N = 1 to more neighbours? Multi-view sets with GT depth, given poses.
 
 Usage: .venv/bin/python benchmarks/multiview.py [--method classical] [--model PATH] [--image-height 480]
+       [--aggregate none|sgm|guided]
 Sets: ../shared/data/mvs2d_scannet_scene0708 (3 frames: N = 1, 2), slambook2_rgbd5/kinect_ch5 (5 frames:
 N = 1, 2, 4; first frame = reference), and a synthetic scene (seed 11, 6 views at 320 x 240: N = 1, 2, 4;
 every view a reference). Max disparity 2 (min depth 0.5) for the real sets, the sparse-point rule
@@ -59,8 +60,9 @@ def main() -> None:
     ap.add_argument("--method", default="classical")
     ap.add_argument("--model", default=None)
     ap.add_argument("--image-height", type=int, default=480)
+    ap.add_argument("--aggregate", default="none", choices=["none", "sgm", "guided"])
     args = ap.parse_args()
-    print(f"method {args.method} {args.model or ''}")
+    print(f"method {args.method} {args.model or ''} aggregate {args.aggregate}")
     print(f"{'set':12s} {'N':>3s} {'abs_rel':>8s} {'geo':>8s} {'a1':>6s} {'images':>6s}")
     with tempfile.TemporaryDirectory() as tmp:
         for name, sample, ns, rng in _sets(Path(tmp)):
@@ -77,6 +79,7 @@ def main() -> None:
                     image_height=min(args.image_height, sample.images[0].shape[0]),
                     num_neighbors=N,
                     max_disparity=rng["max_disparity"],
+                    aggregate=args.aggregate,
                 )
                 if args.model:
                     depth = dataclasses.replace(depth, method_options={"model": args.model})
