@@ -50,10 +50,12 @@ def test_sfm_corrupt_images(tmp_path):
 def test_bad_ref_and_range_error(posed_ws):
     assert _run("select", "-w", str(posed_ws.root)).exit_code == 0
     _one_error_line(_run("depth", "--ref", "42", "-w", str(posed_ws.root)), 2, "--ref '42'")
-    # the posed workspace has no sparse points: a clear error unless --max-disparity is given
-    _one_error_line(_run("depth", "--ref", "a.png", "-w", str(posed_ws.root)), 2, "--max-disparity")
-    assert not posed_ws.depth_path("a.png").exists()
     _one_error_line(_run("depth", "-w", str(posed_ws.root)), 2, "--ref")
+    # the posed workspace has no sparse points: the range comes from the baseline, with a warning
+    res = _run("depth", "--ref", "a.png", "-w", str(posed_ws.root), "--num-disparities", "16")
+    assert res.exit_code == 0, res.output
+    assert "neighbours' baseline" in res.stderr and "--max-disparity" in res.stderr
+    assert posed_ws.depth_path("a.png").exists()
 
 
 def test_pose_fallback_then_depth_with_override_and_stdin_refs(posed_ws):

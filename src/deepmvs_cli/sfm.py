@@ -535,7 +535,7 @@ def check_input_folder(images_dir: Path, ws: Workspace) -> None:
         )
 
 
-@locked("sfm")
+@locked("sfm", create=True)
 def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions()) -> SfmResult:  # noqa: B008
     """Photos in ``images_dir`` -> ``ws.database_path``, ``ws.images_dir``, ``ws.sparse_dir``.
 

@@ -138,13 +138,14 @@ _HELD: dict[str, list[Any]] = {}  # resolved lock path -> [fd, depth]: re-entran
 
 
 @contextlib.contextmanager
-def workspace_lock(root: Path, step: str) -> Iterator[None]:
+def workspace_lock(root: Path, step: str, create: bool = True) -> Iterator[None]:
     """Exclusive advisory lock (``flock``) on ``root/.deepmvs.lock`` while ``step`` writes the workspace.
 
     A second deepmvs writing the same workspace (two ``depth --all`` with different options, ``fuse``
     while ``depth`` runs) gets one clear error naming the holder instead of mixing results. Re-entrant
     in one process (``run`` chains the steps); the lock dies with its process (kill -9 included), so
-    it never needs cleaning. Where ``fcntl`` is missing (Windows) no lock is taken.
+    it never needs cleaning. Where ``fcntl`` is missing (Windows) no lock is taken, nor where ``root``
+    does not exist and ``create`` is false (the step then reports the missing workspace itself).
     """
     try:
         import fcntl
@@ -153,6 +154,9 @@ def workspace_lock(root: Path, step: str) -> Iterator[None]:
         return
     root = Path(root)
     made = not root.exists()
+    if made and not create:
+        yield
+        return
     root.mkdir(parents=True, exist_ok=True)
     path = root / LOCK_NAME
     key = str(path.resolve())
@@ -218,8 +222,9 @@ def clean_stale(root: Path, min_age: float = 120.0) -> list[Path]:
     return gone
 
 
-def locked(step: str):  # noqa: ANN201 - decorator
-    """Decorator: run a stage function under :func:`workspace_lock` of its :class:`Workspace` argument."""
+def locked(step: str, create: bool = False):  # noqa: ANN201 - decorator
+    """Decorator: run a stage function under :func:`workspace_lock` of its :class:`Workspace` argument
+    (``create``: the step makes the workspace folder, as ``sfm`` does)."""
     import functools
 
     def wrap(fn):  # noqa: ANN001, ANN202
@@ -228,7 +233,7 @@ def locked(step: str):  # noqa: ANN201 - decorator
             ws = next((a for a in (*args, *kwargs.values()) if isinstance(a, Workspace)), None)
             if ws is None:
                 return fn(*args, **kwargs)
-            with workspace_lock(ws.root, step):
+            with workspace_lock(ws.root, step, create):
                 return fn(*args, **kwargs)
 
         return inner
