@@ -27,7 +27,7 @@ def main() -> None:
     ap.add_argument("--image-height", type=int, default=480)
     ap.add_argument("--no-crf", action="store_true")
     ap.add_argument("--no-subplane", action="store_true")
-    ap.add_argument("--aggregate", default="none", choices=["none", "sgm", "guided"])
+    ap.add_argument("--aggregate", default="guided", choices=["none", "sgm", "guided"])
     args = ap.parse_args()
     if not DATA.is_dir():
         sys.exit(f"skipped: {DATA} not found")

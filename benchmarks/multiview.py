@@ -60,7 +60,7 @@ def main() -> None:
     ap.add_argument("--method", default="classical")
     ap.add_argument("--model", default=None)
     ap.add_argument("--image-height", type=int, default=480)
-    ap.add_argument("--aggregate", default="none", choices=["none", "sgm", "guided"])
+    ap.add_argument("--aggregate", default="guided", choices=["none", "sgm", "guided"])
     args = ap.parse_args()
     print(f"method {args.method} {args.model or ''} aggregate {args.aggregate}")
     print(f"{'set':12s} {'N':>3s} {'abs_rel':>8s} {'geo':>8s} {'a1':>6s} {'images':>6s}")

@@ -320,9 +320,9 @@ def refine_options(f: Callable) -> Callable:
     f = click.option(
         "--aggregate",
         type=click.Choice(["none", "sgm", "guided"]),
-        default="none",
+        default="guided",
         show_default=True,
-        help="Cost aggregation before the CRF/argmax: semi-global (8 paths) or guided cost filtering.",
+        help="Cost aggregation before the CRF/argmax: guided cost filtering, semi-global (8 paths) or none.",
     )(f)
     return click.option("--no-subplane", is_flag=True, help="Keep plane-quantised disparities only.")(f)
 
@@ -414,7 +414,7 @@ def _depth_options(kw: dict[str, Any], overwrite: bool):  # noqa: ANN202
         max_disparity=kw["max_disparity"],
         num_neighbors=kw["num_neighbors"],
         use_crf=not kw.get("no_crf", False),
-        aggregate=kw.get("aggregate", "none"),
+        aggregate=kw.get("aggregate", "guided"),
         subplane=not kw.get("no_subplane", False),
         device=kw["device"],
         overwrite=overwrite,

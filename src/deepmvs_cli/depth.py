@@ -47,8 +47,9 @@ class DepthOptions:
     num_neighbors: int = 4
     use_crf: bool = True
     subplane: bool = True
-    # cost aggregation before the refinement: none, sgm (semi-global, 8 paths) or guided (cost filter)
-    aggregate: str = "none"
+    # cost aggregation before the refinement: guided (cost filter, the default: it wins on every
+    # measured set, docs/benchmarks.md), sgm (semi-global, 8 paths) or none
+    aggregate: str = "guided"
     device: str = "auto"
     overwrite: bool = False
     crf: CRFOptions = field(default_factory=CRFOptions)
