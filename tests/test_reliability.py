@@ -360,3 +360,21 @@ def test_select_writes_its_step_log(posed_ws):
     run_select(posed_ws)
     log = json.loads(posed_ws.log_path("select").read_text())
     assert log["views"] == 3 and sorted(log["without_range"]) == ["a.png", "b.png", "c.png"]
+
+
+def test_a_depth_map_whose_size_does_not_match_its_camera_is_one_line(posed_ws):
+    from deepmvs_cli.depth import DepthOptions, run_depth
+    from deepmvs_cli.select_views import run_select
+    from deepmvs_cli.workspace import write_npz
+
+    run_select(posed_ws)
+    run_depth(posed_ws, [], True, DepthOptions(max_disparity=1.0, num_disparities=16))
+    with np.load(posed_ws.depth_path("b.png")) as z:
+        arrays = dict(z)
+    arrays["disparity"] = np.full((10, 10), 0.3, np.float32)  # a 10 x 10 map with the 160 x 120 K
+    arrays["confidence"] = np.ones((10, 10), np.float32)
+    arrays["disparity_label"] = arrays["disparity"]
+    write_npz(posed_ws.depth_path("b.png"), **arrays)
+    res = CliRunner().invoke(cli, ["fuse", "-w", str(posed_ws.root)])
+    one_error_line(res, 2, "does not describe a 10 x 10 map")
+    assert not posed_ws.fused_path.exists()

@@ -50,20 +50,27 @@ class DepthMap:
 
     @classmethod
     def load(cls, path: Path) -> DepthMap:
+        fix = "rerun `deepmvs depth --overwrite`"
         try:
-            with np.load(path) as z:
+            with np.load(path, allow_pickle=False) as z:
                 disp = z["disparity"].astype(np.float32)
-                return cls(
-                    int(z["image_id"]),
-                    str(z["image_name"]),
-                    disp,
-                    z["confidence"].astype(np.float32),
-                    Camera(z["K"], z["cam_from_world"], disp.shape[1], disp.shape[0]),
-                )
-        except (OSError, KeyError, ValueError) as exc:
+                conf = z["confidence"].astype(np.float32)
+                K, pose = np.asarray(z["K"], np.float64), np.asarray(z["cam_from_world"], np.float64)
+                image_id, name = int(z["image_id"]), str(z["image_name"])
+        except (OSError, KeyError, ValueError, TypeError) as exc:
+            raise WorkspaceError(f"{path} is not a deepmvs depth map ({exc}); {fix}") from exc
+        if disp.ndim != 2 or conf.shape != disp.shape or K.shape != (3, 3) or pose.shape != (3, 4):
             raise WorkspaceError(
-                f"{path} is not a deepmvs depth map ({exc}); rerun `deepmvs depth --overwrite`"
-            ) from exc
+                f"{path}: disparity {disp.shape}, confidence {conf.shape}, K {K.shape} and cam_from_world "
+                f"{pose.shape} do not fit together (H x W, H x W, 3 x 3, 3 x 4); {fix}"
+            )
+        H, W = disp.shape
+        cx, cy = K[0, 2], K[1, 2]
+        if not (np.isfinite(K).all() and np.isfinite(pose).all() and -1 <= cx <= W and -1 <= cy <= H):
+            raise WorkspaceError(
+                f"{path}: its K (principal point {cx:.4g}, {cy:.4g}) does not describe a {W} x {H} map; {fix}"
+            )
+        return cls(image_id, name, disp, conf, Camera(K, pose, W, H))
 
 
 @dataclass
