@@ -378,3 +378,14 @@ def test_a_depth_map_whose_size_does_not_match_its_camera_is_one_line(posed_ws):
     res = CliRunner().invoke(cli, ["fuse", "-w", str(posed_ws.root)])
     one_error_line(res, 2, "does not describe a 10 x 10 map")
     assert not posed_ws.fused_path.exists()
+
+
+def test_fuse_warns_about_views_without_a_map(posed_ws):
+    from deepmvs_cli.depth import DepthOptions, run_depth
+    from deepmvs_cli.select_views import run_select
+
+    run_select(posed_ws)
+    run_depth(posed_ws, ["a.png", "b.png"], False, DepthOptions(max_disparity=1.0, num_disparities=16))
+    res = CliRunner().invoke(cli, ["fuse", "-w", str(posed_ws.root), "--min-views", "1"])
+    assert res.exit_code == 0, res.output
+    assert "fusing 2 of 3 views: no depth map for c.png" in res.stderr

@@ -249,6 +249,15 @@ def run_fuse(
     out = ply_output(ws, output, ws.fused_path)
     t0 = time.perf_counter()
     maps = load_depth_maps(ws)
+    if ws.views_path.is_file():
+        have = {m.name for m in maps}
+        missing = [e["name"] for e in load_views(ws)["views"] if e["name"] not in have]
+        if missing:
+            shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+            console.warn(
+                f"fusing {len(maps)} of {len(maps) + len(missing)} views: no depth map for {shown} "
+                f"(`deepmvs depth --all -w {ws.root}` computes the missing ones)"
+            )
     t1 = time.perf_counter()
     P, C, O, rep = fuse_maps(ws, maps, options)
     t2 = time.perf_counter()
