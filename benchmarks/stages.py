@@ -2,7 +2,8 @@
 
 Usage: .venv/bin/python benchmarks/stages.py [--device cpu|cuda] [--repeats 2]
 Stages: sfm (pycolmap on the 5 images), sweep (warping all N x D planes), infer (the classical
-matcher on the materialised volumes), refine (DenseCRF, D = 100), fuse (the 5 views' depth maps).
+matcher on the materialised volumes), aggregate (guided cost filter), refine (DenseCRF, D = 100),
+fuse (the 5 views' depth maps).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from deepmvs_cli.aggregate import aggregate_log_probs
 from deepmvs_cli.crf import refine
 from deepmvs_cli.depth import DepthOptions, prepare_sweep, run_depth
 from deepmvs_cli.fuse import FuseOptions, run_fuse
@@ -59,11 +61,16 @@ def main() -> None:
             if dev.type == "cuda":
                 torch.cuda.synchronize()
             t2 = time.perf_counter()
-            refine(lp, sweep.ref_rgb, sweep.max_disparity)
+            lpa = aggregate_log_probs(lp, sweep.ref_rgb, "guided")
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            ta = time.perf_counter()
+            refine(lpa, sweep.ref_rgb, sweep.max_disparity)
             t3 = time.perf_counter()
             t.setdefault("sweep (4 nbrs x 100 planes)", []).append(t1 - t0)
             t.setdefault("infer (classical)", []).append(t2 - t1)
-            t.setdefault("refine (DenseCRF)", []).append(t3 - t2)
+            t.setdefault("aggregate (guided filter)", []).append(ta - t2)
+            t.setdefault("refine (DenseCRF)", []).append(t3 - ta)
             del sweep
         run_depth(ws, [], True, opts)
         t0 = time.perf_counter()
