@@ -389,3 +389,24 @@ def test_fuse_warns_about_views_without_a_map(posed_ws):
     res = CliRunner().invoke(cli, ["fuse", "-w", str(posed_ws.root), "--min-views", "1"])
     assert res.exit_code == 0, res.output
     assert "fusing 2 of 3 views: no depth map for c.png" in res.stderr
+
+
+class _RunsCode:  # a pickle that would run code if loaded with weights_only=False
+    def __reduce__(self):
+        return (print, ("this must never run",))
+
+
+def test_a_pickled_code_checkpoint_is_refused_without_advice_to_trust_it(tmp_path, capsys):
+    import torch
+
+    from deepmvs_cli.errors import InputError
+    from deepmvs_cli.weights import read_weights
+
+    bad = tmp_path / "evil.pt"
+    torch.save({"model": _RunsCode()}, bad)
+    with pytest.raises(InputError) as info:
+        read_weights(bad)
+    msg = str(info.value)
+    assert "weights-only" in msg and "evil.pt" in msg
+    assert "weights_only=False" not in msg and "weights_only set to False" not in msg and "\n" not in msg
+    assert "this must never run" not in capsys.readouterr().out

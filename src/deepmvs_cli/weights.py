@@ -90,10 +90,14 @@ def _torch_load(path: Path) -> Any:
     except FileNotFoundError:
         raise
     except Exception as e:  # noqa: BLE001 - any unpickling failure is the file's fault
+        # torch's message goes on to suggest weights_only=False (running the file's pickled code):
+        # keep only what it found, never that advice
+        first = (str(e).splitlines() or [""])[0]
+        why = first.split(". ")[0].split("Re-running")[0].split("In PyTorch")[0].strip()[:160]
         raise InputError(
-            f"{path}: cannot read it as a weights-only torch file ({type(e).__name__}: {e}). "
-            "Only plain state_dicts / deepmvs weight files are loaded (no pickled code); re-save an old "
-            "file in a trusted environment with torch.save(torch.load(f, weights_only=False), g)"
+            f"{path}: cannot read it as a weights-only torch file ({type(e).__name__}: {why}). "
+            "Only plain state_dicts / deepmvs weight files are loaded, never pickled code; save the "
+            "model's state_dict (torch.save(model.state_dict(), path)) where the file was made"
         ) from e
 
 
