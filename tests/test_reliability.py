@@ -410,3 +410,23 @@ def test_a_pickled_code_checkpoint_is_refused_without_advice_to_trust_it(tmp_pat
     assert "weights-only" in msg and "evil.pt" in msg
     assert "weights_only=False" not in msg and "weights_only set to False" not in msg and "\n" not in msg
     assert "this must never run" not in capsys.readouterr().out
+
+
+def test_a_colmap_failure_on_a_full_disk_says_so(tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    from deepmvs_cli import sfm
+    from deepmvs_cli.errors import PipelineError
+
+    usage = namedtuple("usage", "total used free")
+    log = tmp_path / "logs" / "colmap.log"
+    log.parent.mkdir()
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 2**20, 2**20))
+    full = r"the disk holding .* is full \(1 MiB free\).*std::bad_alloc"
+    with pytest.raises(PipelineError, match=full), sfm._colmap_call("feature extraction", log):
+        raise RuntimeError("std::bad_alloc")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**12, 0, 10**12))
+    plain = r"feature extraction failed: std::bad_alloc \(COLMAP log"
+    with pytest.raises(PipelineError, match=plain), sfm._colmap_call("feature extraction", log):
+        raise RuntimeError("std::bad_alloc")

@@ -354,6 +354,9 @@ def _existing_model_summary(ws: Workspace) -> tuple[int, int, float]:
         return 0, 0, float("nan")
 
 
+LOW_DISK_BYTES = 64 * 2**20  # below this much free space a COLMAP failure is reported as a full disk
+
+
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return text[-1].strip() if text else type(exc).__name__
@@ -367,6 +370,17 @@ def _colmap_call(what: str, log_path: Path) -> Iterator[None]:
     except (InputError, PipelineError):
         raise
     except Exception as exc:
+        # COLMAP reports a full disk as "std::bad_alloc", "No registered database factory" and the
+        # like: say what happened when the workspace's file system is (nearly) full
+        try:
+            free = shutil.disk_usage(Path(log_path).parent).free
+        except OSError:
+            free = None
+        if free is not None and free < LOW_DISK_BYTES:
+            raise PipelineError(
+                f"{what} failed: the disk holding {Path(log_path).parent} is full ({free / 2**20:.0f} MiB "
+                f"free); free space or choose another -w, then rerun (COLMAP said: {_first_line(exc)})"
+            ) from exc
         raise PipelineError(f"{what} failed: {_first_line(exc)} (COLMAP log: {log_path})") from exc
 
 
