@@ -430,3 +430,12 @@ def test_a_colmap_failure_on_a_full_disk_says_so(tmp_path, monkeypatch):
     plain = r"feature extraction failed: std::bad_alloc \(COLMAP log"
     with pytest.raises(PipelineError, match=plain), sfm._colmap_call("feature extraction", log):
         raise RuntimeError("std::bad_alloc")
+
+
+def test_a_single_readable_photo_is_named_as_too_few_not_as_corrupt(tmp_path):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    cv2.imwrite(str(photos / "only.png"), np.full((32, 32, 3), 128, np.uint8))
+    res = CliRunner().invoke(cli, ["sfm", str(photos), "-w", str(tmp_path / "ws")])
+    one_error_line(res, 2, "holds 1 image; SfM needs at least 2")
+    assert "corrupt" not in res.stderr and not (tmp_path / "ws").exists()

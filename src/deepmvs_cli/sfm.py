@@ -586,6 +586,10 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
     sizes = check_images(images_dir, names, options.num_threads)
     skipped = [n for n in names if n not in sizes]
     if len(sizes) < 2:
+        if not skipped:  # every image reads: there are just too few
+            raise InputError(
+                f"{images_dir} holds {_plural(len(names), 'image')}; SfM needs at least 2 overlapping photos"
+            )
         what = f"only {len(sizes)} of {_plural(len(names), 'image')}" if sizes else "none of the images"
         raise InputError(
             f"{what} in {images_dir} can be read; unreadable or corrupt: {_name_list(skipped)} "
