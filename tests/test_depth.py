@@ -125,3 +125,14 @@ def test_an_allocation_failure_is_one_clear_line(posed_ws, monkeypatch):
     with pytest.raises(PipelineError, match="out of memory.*--image-height"):
         run_depth(posed_ws, ["a.png"], False, DepthOptions(max_disparity=1.0, num_disparities=16))
     assert not posed_ws.depth_path("a.png").exists()
+
+
+def test_a_missing_preview_is_restored_when_the_map_is_skipped(posed_ws):
+    run_select(posed_ws, SelectOptions())
+    opts = DepthOptions(max_disparity=1.0, num_disparities=16, image_height=0)
+    run_depth(posed_ws, ["a.png"], False, opts)
+    png = posed_ws.depth_preview_path("a.png")
+    first = png.read_bytes()
+    png.unlink()  # as after a kill between the map and its preview
+    rep = run_depth(posed_ws, ["a.png"], False, opts)
+    assert rep.skipped == ["a.png"] and png.read_bytes() == first

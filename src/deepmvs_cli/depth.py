@@ -246,6 +246,24 @@ def write_depth(ws: Workspace, entry: dict[str, Any], camera: Camera, result, me
         cv2.imwrite(str(tmp), disparity_preview(result.disparity, meta["max_disparity"]))
 
 
+def restore_preview(ws: Workspace, name: str) -> bool:
+    """Write the ``.png`` preview of a finished depth map when it is missing (a run killed between the
+    map and its preview); True if one was written. An unreadable map is left to the steps that read it."""
+    png = ws.depth_preview_path(name)
+    if png.exists():
+        return False
+    try:
+        with np.load(ws.depth_path(name), allow_pickle=False) as z:
+            disp = z["disparity"].astype(np.float32)
+            meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
+    except (OSError, KeyError, ValueError):
+        return False
+    top = float(meta.get("max_disparity") or (disp.max() if disp.size else 1.0) or 1.0)
+    with atomic_path(png, suffix=".png") as tmp:
+        cv2.imwrite(str(tmp), disparity_preview(disp, top))
+    return True
+
+
 @dataclass
 class StageReport:
     done: list[str] = field(default_factory=list)
@@ -274,6 +292,8 @@ def _run_per_ref(
         for entry in entries:
             if out_path(entry["name"]).exists() and not options.overwrite:
                 rep.skipped.append(entry["name"])
+                if out_path == ws.depth_path:
+                    restore_preview(ws, entry["name"])
                 prog.advance(task)
                 continue
             try:
