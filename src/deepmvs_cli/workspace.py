@@ -103,14 +103,21 @@ def safe_name(name: str) -> str:
 
 
 def write_json(path: Path, obj: Any) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
+    """Write JSON atomically; flushed to disk before the rename (a failed write raises, so nothing
+    short is ever renamed into place)."""
+    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
+        f.write(json.dumps(obj, indent=2, default=_json_default) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def write_npz(path: Path, compress: bool = True, **arrays: np.ndarray) -> None:
-    """Write an .npz atomically (``np.savez`` would append '.npz' to a name without it)."""
+    """Write an .npz atomically (``np.savez`` would append '.npz' to a name without it), flushed to
+    disk before the rename."""
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         (np.savez_compressed if compress else np.savez)(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def _json_default(o: Any) -> Any:
