@@ -1,6 +1,7 @@
 """The depth stage: the two-pass disparity range (``refine_range``), the baseline range fallback,
 cost aggregation."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -136,3 +137,32 @@ def test_a_missing_preview_is_restored_when_the_map_is_skipped(posed_ws):
     png.unlink()  # as after a kill between the map and its preview
     rep = run_depth(posed_ws, ["a.png"], False, opts)
     assert rep.skipped == ["a.png"] and png.read_bytes() == first
+
+
+def test_multi_view_consistency_lowers_the_confidence_where_views_disagree(posed_ws):
+    from deepmvs_cli.fuse import DepthMap, depth_disagreement
+    from deepmvs_cli.workspace import write_npz
+
+    run_select(posed_ws, SelectOptions())
+    opts = DepthOptions(max_disparity=1.0, num_disparities=32, image_height=0)
+    run_depth(posed_ws, [], True, opts)  # all three views: each map is checked against the others
+    with np.load(posed_ws.depth_path("a.png")) as z:
+        meta = json.loads(str(z["meta"]))
+        conf, photo, dis = z["confidence"], z["confidence_photometric"], z["disagreement"]
+    assert sorted(meta["consistency_with"]) == ["b.png", "c.png"]
+    inner = (slice(20, -20), slice(20, -20))
+    assert np.median(dis[inner]) < 0.02  # the plane is found in every view: they agree
+    assert np.allclose(conf, photo * np.exp(-dis / 0.05), atol=1e-6)
+    # corrupt b's map: a's disagreement with b alone becomes large, so its confidence drops
+    b = DepthMap.load(posed_ws.depth_path("b.png"))
+    a = DepthMap.load(posed_ws.depth_path("a.png"))
+    wrong = DepthMap(b.image_id, b.name, b.disparity * 2.0, b.confidence, b.camera)
+    assert np.median(depth_disagreement(a, [wrong])[inner]) > 0.5
+    with np.load(posed_ws.depth_path("b.png")) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["disparity"] = (arrays["disparity"] * 2.0).astype(np.float32)
+    write_npz(posed_ws.depth_path("b.png"), **arrays)
+    run_depth(posed_ws, ["c.png"], False, dataclasses.replace(opts, overwrite=True))  # refresh a's check
+    with np.load(posed_ws.depth_path("a.png")) as z:
+        assert np.allclose(z["confidence_photometric"], photo)  # idempotent: the photometric part is kept
+        assert np.median(z["disagreement"][inner]) < 0.02  # c still agrees with a

@@ -101,6 +101,33 @@ def backproject(dm: DepthMap, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return dm.camera.unproject(uv, 1.0 / dm.disparity[v, u].astype(np.float64)), uv
 
 
+def depth_disagreement(dm: DepthMap, others: list[DepthMap]) -> np.ndarray:
+    """Per pixel of ``dm``: the smallest relative depth difference |z - z_other| / z_other over the
+    ``others`` that see it (the pixel's 3D point projected into each other map, nearest pixel); inf
+    where no other map sees it or none answers there. A left-right / multi-view consistency measure:
+    matching errors rarely agree across views."""
+    H, W = dm.disparity.shape
+    best = np.full(H * W, np.inf)
+    valid = np.isfinite(dm.disparity) & (dm.disparity > 0)
+    if not valid.any():
+        return best.reshape(H, W)
+    Xw, _ = backproject(dm, valid)
+    flat = np.flatnonzero(valid)
+    for other in others:
+        uv, z = other.camera.project(Xw)
+        h, w = other.disparity.shape
+        with np.errstate(invalid="ignore"):
+            uj, vj = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+        ok = (z > 0) & (uj >= 0) & (uj < w) & (vj >= 0) & (vj < h)
+        idx = np.nonzero(ok)[0]
+        d_other = other.disparity[vj[idx].astype(np.int64), uj[idx].astype(np.int64)].astype(np.float64)
+        answered = np.isfinite(d_other) & (d_other > 0)
+        idx, d_other = idx[answered], d_other[answered]
+        rel = np.abs(z[idx] * d_other - 1.0)  # |z - 1/d| / (1/d)
+        best[flat[idx]] = np.minimum(best[flat[idx]], rel)
+    return best.reshape(H, W)
+
+
 def _check_view(
     Xw: np.ndarray,
     uv_i: np.ndarray,

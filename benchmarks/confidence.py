@@ -1,0 +1,69 @@
+"""How honest is the confidence? Sparsification on ../shared/data/demon_test_dev (given poses).
+
+Usage: .venv/bin/python benchmarks/confidence.py [--aggregate guided|sgm|none]
+Every view of each sample gets a depth map (so each has its neighbour's map for the multi-view
+consistency check); view 0 is scored. Prints, per sample and on average, abs_rel of the most confident
+50 % of pixels and of all pixels, for the stored confidence (photometric x consistency) and for the
+photometric confidence alone (the CRF marginal). Height 480, max disparity 2, GT in [0.5, 10] m.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from deepmvs_cli.datasets import load_demon_sample, write_posed_workspace
+from deepmvs_cli.depth import DepthOptions, run_depth
+from deepmvs_cli.evaluate import sparsification
+from deepmvs_cli.select_views import SelectOptions, run_select
+from deepmvs_cli.workspace import Workspace
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demon_test_dev"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--aggregate", default="guided", choices=["none", "sgm", "guided"])
+    args = ap.parse_args()
+    if not DATA.is_dir():
+        sys.exit(f"skipped: {DATA} not found")
+    opts = DepthOptions(image_height=480, max_disparity=2.0, aggregate=args.aggregate, overwrite=True)
+    rows = []
+    print(f"{'sample':24s} {'all':>7s} {'conf50':>7s} {'photo50':>8s}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in (DATA / "samples.txt").read_text().split():
+            s = load_demon_sample(DATA / name)
+            ws = Workspace(Path(tmp) / name)
+            write_posed_workspace(ws, s, overwrite=True)
+            run_select(ws, SelectOptions())
+            run_depth(ws, [], True, opts)
+            gt = s.depths[0]
+            with np.load(ws.depth_path(s.names[0])) as z:
+                disp, conf, photo = z["disparity"], z["confidence"], z["confidence_photometric"]
+
+            def up(a: np.ndarray) -> np.ndarray:
+                return cv2.resize(
+                    a.astype(np.float32), (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_NEAREST
+                )
+
+            d = up(disp)
+            pred = np.where(d > 0, 1.0 / np.maximum(d, 1e-12), 0.0)
+            sc = sparsification(pred, gt, up(conf), 0.5, 10.0)
+            sp = sparsification(pred, gt, up(photo), 0.5, 10.0)
+            rows.append((sc[-1], sc[4], sp[4]))
+            print(f"{name:24s} {sc[-1]:7.3f} {sc[4]:7.3f} {sp[4]:8.3f}", flush=True)
+    a = np.array(rows)
+    m = a.mean(0)
+    print(
+        f"\nmean: all {m[0]:.3f}; most confident 50 %: {m[1]:.3f} (ratio {m[1] / m[0]:.2f}) with consistency, "
+        f"{m[2]:.3f} (ratio {m[2] / m[0]:.2f}) photometric only"
+    )
+
+
+if __name__ == "__main__":
+    main()
