@@ -26,6 +26,10 @@ from deepmvs_cli.workspace import Workspace
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demon_test_dev"
 
 
+def _up(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    return cv2.resize(a.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--aggregate", default="guided", choices=["none", "sgm", "guided"])
@@ -46,22 +50,17 @@ def main() -> None:
             with np.load(ws.depth_path(s.names[0])) as z:
                 disp, conf, photo = z["disparity"], z["confidence"], z["confidence_photometric"]
 
-            def up(a: np.ndarray) -> np.ndarray:
-                return cv2.resize(
-                    a.astype(np.float32), (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_NEAREST
-                )
-
-            d = up(disp)
+            d = _up(disp, gt.shape)
             pred = np.where(d > 0, 1.0 / np.maximum(d, 1e-12), 0.0)
-            sc = sparsification(pred, gt, up(conf), 0.5, 10.0)
-            sp = sparsification(pred, gt, up(photo), 0.5, 10.0)
+            sc = sparsification(pred, gt, _up(conf, gt.shape), 0.5, 10.0)
+            sp = sparsification(pred, gt, _up(photo, gt.shape), 0.5, 10.0)
             rows.append((sc[-1], sc[4], sp[4]))
             print(f"{name:24s} {sc[-1]:7.3f} {sc[4]:7.3f} {sp[4]:8.3f}", flush=True)
     a = np.array(rows)
     m = a.mean(0)
     print(
-        f"\nmean: all {m[0]:.3f}; most confident 50 %: {m[1]:.3f} (ratio {m[1] / m[0]:.2f}) with consistency, "
-        f"{m[2]:.3f} (ratio {m[2] / m[0]:.2f}) photometric only"
+        f"\nmean: all {m[0]:.3f}; most confident 50 %: {m[1]:.3f} (ratio {m[1] / m[0]:.2f}) with "
+        f"consistency, {m[2]:.3f} (ratio {m[2] / m[0]:.2f}) photometric only"
     )
 
 
