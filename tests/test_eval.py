@@ -257,3 +257,12 @@ def test_eval_cli_puts_methods_and_models_side_by_side(tmp_path):
     s = json.loads(res.stdout)["summary"]
     assert s["methods"] == ["classical", "deepmvs:m0", "deepmvs:m1"]
     assert all(s["mean"][m]["images"] == 1 for m in s["methods"])
+
+
+def test_models_with_the_same_file_name_get_distinct_columns():
+    from deepmvs_cli.eval import method_runs
+
+    runs = method_runs(("classical", "deepmvs"), ("runs/a/best.pt", "runs/b/best.pt", "runs/a/final.pt"))
+    labels = [r[0] for r in runs]
+    assert labels == ["classical", "deepmvs:a/best", "deepmvs:b/best", "deepmvs:final"]
+    assert len({r[0] for r in runs}) == len(runs)

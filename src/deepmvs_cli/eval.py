@@ -357,9 +357,12 @@ def method_runs(methods: tuple[str, ...], models: tuple[str, ...]) -> list[tuple
     out: list[tuple[str, str, str | None]] = []
     for meth in dict.fromkeys(methods):
         if meth == "deepmvs" and len(models) > 1:
-            for m in models:
-                p = Path(m)
-                out.append((f"deepmvs:{p.stem if p.suffix else m}", meth, m))
+            models = tuple(dict.fromkeys(models))
+            names = [Path(m).stem if Path(m).suffix else m for m in models]
+            for m, name in zip(models, names, strict=True):
+                if names.count(name) > 1:  # runs/a/best.pt and runs/b/best.pt: name them by folder too
+                    name = f"{Path(m).parent.name}/{name}"
+                out.append((f"deepmvs:{name}", meth, m))
         else:
             out.append((meth, meth, models[0] if meth == "deepmvs" and models else None))
     return out
