@@ -138,14 +138,19 @@ def test_one_good_plus_corrupt(tmp_path):
     assert not ws.root.exists()
 
 
-def test_known_poses_with_a_zero_quaternion_are_refused(tmp_path):
-    from deepmvs_cli.sfm import raw_quaternions
-
+def _two_photos_and_cameras(tmp_path: Path, num_cameras: int):
+    """img/a.png and img/b.png (64 x 64 noise) and ``num_cameras`` posed cameras 1 unit apart."""
     img = tmp_path / "img"
     _noise_image(img / "a.png")
     _noise_image(img / "b.png", seed=1)
     K = np.array([[50.0, 0, 31.5], [0, 50.0, 31.5], [0, 0, 1]])
-    cams = [Camera(K, np.c_[np.eye(3), [i, 0.0, 0.0]], 64, 64) for i in range(2)]
+    return img, K, [Camera(K, np.c_[np.eye(3), [i, 0.0, 0.0]], 64, 64) for i in range(num_cameras)]
+
+
+def test_known_poses_with_a_zero_quaternion_are_refused(tmp_path):
+    from deepmvs_cli.sfm import raw_quaternions
+
+    img, K, cams = _two_photos_and_cameras(tmp_path, 2)
     write_model(tmp_path / "bin", ["a.png", "b.png"], cams)
     write_model(tmp_path / "txt", ["a.png", "b.png"], cams, text=True)
     for d in ("bin", "txt"):  # both layouts parse to the stored quaternions
@@ -164,11 +169,7 @@ def test_known_poses_with_a_zero_quaternion_are_refused(tmp_path):
 
 
 def test_known_poses_naming_missing_image(tmp_path):
-    img = tmp_path / "img"
-    _noise_image(img / "a.png")
-    _noise_image(img / "b.png", seed=1)
-    K = np.array([[50.0, 0, 31.5], [0, 50.0, 31.5], [0, 0, 1]])
-    cams = [Camera(K, np.c_[np.eye(3), [i, 0.0, 0.0]], 64, 64) for i in range(3)]
+    img, K, cams = _two_photos_and_cameras(tmp_path, 3)
     write_model(tmp_path / "poses", ["a.png", "b.png", "gone/missing.png"], cams, text=True)
     ws, before = _sentinel_workspace(tmp_path / "ws")
     with pytest.raises(InputError, match=r"1 image of the known-poses model .* not found .*gone/missing"):

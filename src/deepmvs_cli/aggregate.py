@@ -1,8 +1,8 @@
 """Cost aggregation over the plane-sweep volume: semi-global matching and guided cost filtering.
 
 Both take a (D, H, W) matching cost (low = good) on the reference grid and return an aggregated
-(D, H, W) cost, so any matcher's output can be refined by them (``--refine sgm|guided``), as by the
-DenseCRF (``--refine crf``).
+(D, H, W) cost, so any matcher's output can be aggregated by them (``--aggregate sgm|guided``) before
+the DenseCRF or argmax.
 
 - :func:`semi_global` is Hirschmueller's SGM (PAMI 2008) on the D planes: for each of 8 (or 16)
   directions r, L_r(p, d) = C(p, d) + min(L_r(p-r, d), L_r(p-r, d+-1) + P1, min_k L_r(p-r, k) + P2)
@@ -13,7 +13,8 @@ DenseCRF (``--refine crf``).
 
 Written by hand: OpenCV's StereoSGBM computes its own cost from a rectified pair (it cannot take a
 plane-sweep volume), and the guided filter is only in opencv-contrib (``ximgproc``), not in the
-headless wheel this project uses. Both are a few vectorised torch operations per scan line / plane.
+headless wheel this project uses. SGM is a few vectorised torch operations per scan line, the guided
+filter a few OpenCV box filters per plane.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from .matching import LUMA
 
 
 @dataclass(frozen=True)
@@ -101,7 +104,7 @@ def semi_global(
     g = image if isinstance(image, torch.Tensor) else torch.from_numpy(np.asarray(image))
     g = g.float()
     if g.ndim == 3:
-        g = g @ torch.tensor([0.299, 0.587, 0.114])
+        g = g @ torch.tensor(LUMA)
     g = g.to(cost.device)
     rows = cost.float().permute(1, 0, 2)  # (H, D, W): a row is one contiguous line
     out = torch.zeros_like(rows)
@@ -136,7 +139,7 @@ def guided_filter_cost(
     """
     k = 2 * options.radius + 1
     rgb = np.asarray(image, dtype=np.float32)
-    grey = np.ascontiguousarray(rgb @ np.array([0.299, 0.587, 0.114], np.float32) / 255.0)
+    grey = np.ascontiguousarray(rgb @ np.array(LUMA, np.float32) / 255.0)
     if cost.device.type == "cpu":
 
         def mean(x: np.ndarray) -> np.ndarray:

@@ -110,9 +110,7 @@ def _image_for(ws: Workspace, name: str, camera: Camera) -> np.ndarray:
     return img
 
 
-def _max_disparity(
-    entry: dict[str, Any], options: DepthOptions, ref: Camera | None = None, nbrs: list[Camera] | None = None
-) -> float:
+def _max_disparity(entry: dict[str, Any], options: DepthOptions, ref: Camera, nbrs: list[Camera]) -> float:
     """The sweep's maximum disparity: ``--max-disparity``, else views.json's (the sparse-point rule),
     else (no points) the baseline rule of :func:`select_views.max_disparity_from_baseline`, with a
     warning."""
@@ -121,7 +119,7 @@ def _max_disparity(
             raise InputError(f"--max-disparity must be a finite positive number, got {options.max_disparity}")
         return float(options.max_disparity)
     if entry.get("max_disparity") is None:
-        fallback = max_disparity_from_baseline(ref, nbrs or []) if ref is not None else None
+        fallback = max_disparity_from_baseline(ref, nbrs)
         if fallback is None:
             raise InputError(
                 f"image {entry['name']} (id {entry['id']}) sees too few sparse points to estimate its "
@@ -266,20 +264,26 @@ def update_consistency(ws: Workspace, names: list[str], num_neighbors: int) -> l
     views = load_views(ws)
     nbrs = {e["name"]: [n["name"] for n in e["neighbors"][:num_neighbors]] for e in views["views"]}
     touched = set(names) | {n for n, nb in nbrs.items() if set(nb) & set(names)}
+    maps: dict[str, DepthMap] = {}  # each map read once, however many views it is a neighbour of
+
+    def load(n: str) -> DepthMap:
+        if n not in maps:
+            maps[n] = DepthMap.load(ws.depth_path(n))
+        return maps[n]
+
     done = []
     for name in sorted(touched):
         path = ws.depth_path(name)
         others = [n for n in nbrs.get(name, []) if ws.depth_path(n).exists()]
         if not path.exists() or not others:
             continue
-        dm = DepthMap.load(path)
-        rel = depth_disagreement(dm, [DepthMap.load(ws.depth_path(n)) for n in others])
+        rel = depth_disagreement(load(name), [load(n) for n in others])
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
         photo = arrays.get("confidence_photometric", arrays["confidence"]).astype(np.float32)
         arrays["confidence_photometric"] = photo
         arrays["confidence"] = (photo * np.exp(-rel / CONSISTENCY_SCALE)).astype(np.float32)
-        arrays["disagreement"] = np.where(np.isfinite(rel), rel, np.inf).astype(np.float32)
+        arrays["disagreement"] = rel.astype(np.float32)
         meta = json.loads(str(arrays["meta"])) if "meta" in arrays else {}
         meta["consistency_with"] = others
         arrays["meta"] = np.str_(json.dumps(meta))
@@ -318,9 +322,17 @@ class StageReport:
 
 
 def _run_per_ref(
-    ws: Workspace, step: str, refs: list[str], all_views: bool, options: DepthOptions, out_path, work
-) -> StageReport:  # noqa: ANN001
-    """Shared loop: resolve refs, skip finished outputs, run ``work`` per reference, log the step."""
+    ws: Workspace,
+    step: str,
+    refs: list[str],
+    all_views: bool,
+    options: DepthOptions,
+    out_path,  # noqa: ANN001
+    work,  # noqa: ANN001
+    on_skip=None,  # noqa: ANN001
+) -> StageReport:
+    """Shared loop: resolve refs, skip finished outputs (calling ``on_skip(name)`` for each), run
+    ``work`` per reference, log the step."""
     if options.aggregate not in AGGREGATIONS:
         choices = ", ".join(AGGREGATIONS)
         raise InputError(f"unknown aggregation {options.aggregate!r}; choose one of: {choices}")
@@ -334,8 +346,8 @@ def _run_per_ref(
         for entry in entries:
             if out_path(entry["name"]).exists() and not options.overwrite:
                 rep.skipped.append(entry["name"])
-                if out_path == ws.depth_path:
-                    restore_preview(ws, entry["name"])
+                if on_skip is not None:
+                    on_skip(entry["name"])
                 prog.advance(task)
                 continue
             try:
@@ -419,7 +431,9 @@ def run_depth(
         rep.add_time("infer", t2 - t1)
         rep.add_time("refine", t3 - t2)
 
-    rep = _run_per_ref(ws, "depth", refs, all_views, options, ws.depth_path, work)
+    rep = _run_per_ref(
+        ws, "depth", refs, all_views, options, ws.depth_path, work, lambda n: restore_preview(ws, n)
+    )
     if options.consistency and rep.done:
         t0 = time.perf_counter()
         updated = update_consistency(ws, rep.done, options.num_neighbors)
@@ -531,4 +545,6 @@ def run_refine(
         write_depth(ws, entry, Camera(K, pose, rgb.shape[1], rgb.shape[0]), res, meta)
         rep.add_time("refine", time.perf_counter() - t0)
 
-    return _run_per_ref(ws, "refine", refs, all_views, options, ws.depth_path, work)
+    return _run_per_ref(
+        ws, "refine", refs, all_views, options, ws.depth_path, work, lambda n: restore_preview(ws, n)
+    )

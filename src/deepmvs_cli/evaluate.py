@@ -10,6 +10,20 @@ import numpy as np
 from .camera import Camera
 
 
+def scored_pixels(
+    pred: np.ndarray, gt: np.ndarray, min_depth: float, max_depth: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mask of the scored pixels, their predictions, their GT) as every metric here scores them: GT
+    in (min_depth, max_depth); an unanswered prediction (0, inf, NaN) counts as the far end, and
+    predictions are clipped to [min_depth, far]."""
+    mask = (gt > min_depth) & (gt < max_depth) & np.isfinite(gt)
+    g = gt[mask].astype(np.float64)
+    p = pred[mask].astype(np.float64)
+    far = max_depth if np.isfinite(max_depth) else float(g.max()) if len(g) else 1.0
+    p = np.clip(np.where((p > 0) & np.isfinite(p), p, far), min_depth, far)
+    return mask, p, g
+
+
 def depth_metrics(
     pred: np.ndarray, gt: np.ndarray, min_depth: float = 1e-6, max_depth: float = np.inf
 ) -> dict[str, float]:
@@ -18,12 +32,7 @@ def depth_metrics(
 
     Returns abs_rel, abs_diff, sq_rel, rmse, rmse_log, a1, a2, a3 and the pixel count.
     """
-    mask = (gt > min_depth) & (gt < max_depth) & np.isfinite(gt)
-    g = gt[mask].astype(np.float64)
-    p = pred[mask].astype(np.float64)
-    far = max_depth if np.isfinite(max_depth) else float(g.max()) if len(g) else 1.0
-    p = np.where((p > 0) & np.isfinite(p), p, far)
-    p = np.clip(p, min_depth, far)
+    mask, p, g = scored_pixels(pred, gt, min_depth, max_depth)
     if len(g) == 0:
         return {"abs_rel": float("nan"), "n": 0}
     ratio = np.maximum(p / g, g / p)
@@ -57,13 +66,9 @@ def sparsification(
     end); ties in confidence are broken by pixel order, so a constant confidence gives a flat curve up
     to sampling. An honest confidence gives a curve that rises towards f = 1 (the full abs_rel).
     """
-    mask = (gt > min_depth) & (gt < max_depth) & np.isfinite(gt)
-    g = gt[mask].astype(np.float64)
+    mask, p, g = scored_pixels(pred, gt, min_depth, max_depth)
     if len(g) == 0:
         return [float("nan")] * len(fractions)
-    p = pred[mask].astype(np.float64)
-    far = max_depth if np.isfinite(max_depth) else float(g.max())
-    p = np.clip(np.where((p > 0) & np.isfinite(p), p, far), min_depth, far)
     err = np.abs(p - g) / g
     c = np.nan_to_num(confidence[mask].astype(np.float64), nan=-1.0)
     order = np.argsort(-c, kind="stable")

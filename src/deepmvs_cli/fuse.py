@@ -101,6 +101,17 @@ def backproject(dm: DepthMap, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return dm.camera.unproject(uv, 1.0 / dm.disparity[v, u].astype(np.float64)), uv
 
 
+def _lookup(other: DepthMap, Xw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Project world points into ``other``: (indices of the points in front of it whose nearest pixel
+    is inside its map, that pixel's column and row, every point's depth in ``other``)."""
+    uv, z = other.camera.project(Xw)
+    h, w = other.disparity.shape
+    with np.errstate(invalid="ignore"):
+        uj, vj = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+    idx = np.nonzero((z > 0) & (uj >= 0) & (uj < w) & (vj >= 0) & (vj < h))[0]
+    return idx, uj[idx].astype(np.int64), vj[idx].astype(np.int64), z
+
+
 def depth_disagreement(dm: DepthMap, others: list[DepthMap]) -> np.ndarray:
     """Per pixel of ``dm``: the smallest relative depth difference |z - z_other| / z_other over the
     ``others`` that see it (the pixel's 3D point projected into each other map, nearest pixel); inf
@@ -114,13 +125,8 @@ def depth_disagreement(dm: DepthMap, others: list[DepthMap]) -> np.ndarray:
     Xw, _ = backproject(dm, valid)
     flat = np.flatnonzero(valid)
     for other in others:
-        uv, z = other.camera.project(Xw)
-        h, w = other.disparity.shape
-        with np.errstate(invalid="ignore"):
-            uj, vj = np.rint(uv[:, 0]), np.rint(uv[:, 1])
-        ok = (z > 0) & (uj >= 0) & (uj < w) & (vj >= 0) & (vj < h)
-        idx = np.nonzero(ok)[0]
-        d_other = other.disparity[vj[idx].astype(np.int64), uj[idx].astype(np.int64)].astype(np.float64)
+        idx, uj, vj, z = _lookup(other, Xw)
+        d_other = other.disparity[vj, uj].astype(np.float64)
         answered = np.isfinite(d_other) & (d_other > 0)
         idx, d_other = idx[answered], d_other[answered]
         rel = np.abs(z[idx] * d_other - 1.0)  # |z - 1/d| / (1/d)
@@ -137,14 +143,7 @@ def _check_view(
     opts: FuseOptions,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Which points ``other`` confirms. Returns (agree mask, other's points, their pixel rows, cols)."""
-    uv, z = other.camera.project(Xw)
-    h, w = other.disparity.shape
-    with np.errstate(invalid="ignore"):
-        uj = np.rint(uv[:, 0])
-        vj = np.rint(uv[:, 1])
-    ok = (z > 0) & (uj >= 0) & (uj < w) & (vj >= 0) & (vj < h)
-    idx = np.nonzero(ok)[0]
-    uj_i, vj_i = uj[idx].astype(np.int64), vj[idx].astype(np.int64)
+    idx, uj_i, vj_i, z = _lookup(other, Xw)
     good = valid_other[vj_i, uj_i]
     idx, uj_i, vj_i = idx[good], uj_i[good], vj_i[good]
     z_map = 1.0 / other.disparity[vj_i, uj_i].astype(np.float64)

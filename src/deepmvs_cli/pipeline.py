@@ -144,10 +144,8 @@ def evaluate_posed_sample(
     """
     import dataclasses
 
-    import cv2
-
     from .datasets import load_demon_sample, write_posed_workspace
-    from .evaluate import depth_metrics, sparsification
+    from .eval import image_metrics
 
     sample = load_demon_sample(sample_dir)
     write_posed_workspace(ws, sample, overwrite=True)
@@ -159,12 +157,6 @@ def evaluate_posed_sample(
     seconds = time.perf_counter() - t0
     with np.load(ws.depth_path(sample.names[0])) as z:
         disp, conf = z["disparity"], z["confidence"]
-    gt = sample.depths[0]
-    disp = cv2.resize(disp, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_NEAREST)
-    conf = cv2.resize(conf, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_NEAREST)
-    pred = np.where(disp > 0, 1.0 / np.maximum(disp, 1e-12), 0.0)
-    m = depth_metrics(pred, gt, min_depth, max_depth)
-    m["sparsification"] = sparsification(pred, gt, conf, min_depth, max_depth)
-    m["abs_rel@conf50"] = m["sparsification"][4]
+    m = image_metrics(disp, sample.depths[0], min_depth=min_depth, max_depth=max_depth, confidence=conf)
     m["seconds"] = seconds
     return m

@@ -11,6 +11,7 @@ in front of the camera) times ``stretch``; the minimum is always 0.
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -200,8 +201,6 @@ def run_select(
     ws: Workspace, options: SelectOptions = SelectOptions(), overwrite: bool = True
 ) -> dict[str, Any]:
     """Read the workspace model, select neighbours and ranges, write ``views.json``; returns its content."""
-    import time
-
     t0 = time.perf_counter()
     ws.require_model()
     model = read_model(ws.sparse_dir)

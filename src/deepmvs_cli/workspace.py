@@ -141,7 +141,7 @@ def versions() -> dict[str, str]:
 
 
 LOCK_NAME = ".deepmvs.lock"
-_HELD: dict[str, list[Any]] = {}  # resolved lock path -> [fd, depth]: re-entrant within a process
+_HELD: set[str] = set()  # resolved lock paths this process holds: the lock is re-entrant
 
 
 @contextlib.contextmanager
@@ -167,12 +167,8 @@ def workspace_lock(root: Path, step: str, create: bool = True) -> Iterator[None]
     root.mkdir(parents=True, exist_ok=True)
     path = root / LOCK_NAME
     key = str(path.resolve())
-    if key in _HELD:
-        _HELD[key][1] += 1
-        try:
-            yield
-        finally:
-            _HELD[key][1] -= 1
+    if key in _HELD:  # an outer step of this process holds it (and releases it)
+        yield
         return
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
     try:
@@ -190,12 +186,12 @@ def workspace_lock(root: Path, step: str, create: bool = True) -> Iterator[None]
         os.write(fd, f"deepmvs pid {os.getpid()} running {step}".encode())
     except OSError:
         pass  # the lock holds even if its note cannot be written (full disk)
-    _HELD[key] = [fd, 1]
+    _HELD.add(key)
     try:
         clean_stale(root)
         yield
     finally:
-        del _HELD[key]
+        _HELD.discard(key)
         if made and {p.name for p in root.iterdir()} <= {LOCK_NAME}:  # the step left nothing: no folder
             path.unlink(missing_ok=True)
             with contextlib.suppress(OSError):
