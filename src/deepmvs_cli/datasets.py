@@ -14,6 +14,7 @@ import numpy as np
 
 from .camera import Camera, K_from_colmap
 from .errors import InputError
+from .images import read_rgb, read_unchanged
 from .sparse import write_model
 from .workspace import Workspace, atomic_dir
 
@@ -47,13 +48,11 @@ def load_demon_sample(folder: Path) -> PosedSample:
     names, rgbs, cams, depths = [], [], [], []
     Kidx = K_from_colmap(K)
     for p, pose in zip(images, poses, strict=True):
-        bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise InputError(f"cannot read {p}")
+        rgb = read_rgb(p)
         d = folder / f"{p.stem}.npy"
         names.append(p.name)
-        rgbs.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-        cams.append(Camera(Kidx, pose, bgr.shape[1], bgr.shape[0]))
+        rgbs.append(rgb)
+        cams.append(Camera(Kidx, pose, rgb.shape[1], rgb.shape[0]))
         depths.append(np.load(d).astype(np.float32) if d.exists() else None)
     return PosedSample(names, rgbs, cams, depths)
 
@@ -86,13 +85,6 @@ def _quat_to_R(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
     )
 
 
-def _read_rgb(path: Path) -> np.ndarray:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise InputError(f"cannot read {path}")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
 def load_scannet_mvs2d(folder: Path) -> PosedSample:
     """The MVS2D ScanNet demo layout: ``rgb/*.jpg``, ``depth/<frame>.png`` (uint16 mm, 0 = invalid,
     only for some frames), ``pose/<frame>.txt`` (4 x 4 **world-to-camera**), ``intrinsics.txt``
@@ -103,15 +95,13 @@ def load_scannet_mvs2d(folder: Path) -> PosedSample:
     frames.sort(key=lambda f: not (folder / "depth" / f"{f}.png").exists())
     names, imgs, cams, depths = [], [], [], []
     for f in frames:
-        img = _read_rgb(folder / "rgb" / f"{f}.jpg")
+        img = read_rgb(folder / "rgb" / f"{f}.jpg")
         pose = np.loadtxt(folder / "pose" / f"{f}.txt").reshape(4, 4)[:3]
         d = folder / "depth" / f"{f}.png"
         names.append(f"{f}.jpg")
         imgs.append(img)
         cams.append(Camera(K, pose, img.shape[1], img.shape[0]))
-        depths.append(
-            cv2.imread(str(d), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0 if d.exists() else None
-        )
+        depths.append(read_unchanged(d).astype(np.float32) / 1000.0 if d.exists() else None)
     return PosedSample(names, imgs, cams, depths)
 
 
@@ -123,11 +113,11 @@ def load_tum_style_rgbd(folder: Path, K: np.ndarray, depth_scale: float, depth_e
     poses = np.loadtxt(folder / "pose.txt").reshape(-1, 7)
     names, imgs, cams, depths = [], [], [], []
     for i, row in enumerate(poses, start=1):
-        img = _read_rgb(folder / "color" / f"{i}.png")
+        img = read_rgb(folder / "color" / f"{i}.png")
         R_wc = _quat_to_R(*row[3:])
         R = R_wc.T
         t = -R @ row[:3]
-        d = cv2.imread(str(folder / "depth" / f"{i}{depth_ext}"), cv2.IMREAD_UNCHANGED)
+        d = read_unchanged(folder / "depth" / f"{i}{depth_ext}")
         names.append(f"{i}.png")
         imgs.append(img)
         cams.append(Camera(K, np.c_[R, t], img.shape[1], img.shape[0]))

@@ -28,6 +28,7 @@ from .camera import Camera
 from .constants import DEFAULT_METHOD
 from .crf import CRFOptions, refine
 from .errors import DeepMVSError, InputError, PipelineError, WorkspaceError
+from .images import read_rgb, workspace_rgb  # noqa: F401 - read_rgb re-exported (old name)
 from .matching import get_matcher
 from .select_views import load_views, max_disparity_from_baseline
 from .sparse import SparseModel, read_model
@@ -96,18 +97,8 @@ def resolve_refs(views: dict[str, Any], refs: list[str], all_views: bool) -> lis
     return out
 
 
-def read_rgb(path) -> np.ndarray:  # noqa: ANN001 - Path
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise WorkspaceError(f"cannot read {path}; rerun `deepmvs sfm` to regenerate the workspace images")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
 def _image_for(ws: Workspace, name: str, camera: Camera) -> np.ndarray:
-    img = read_rgb(ws.image_path(name))
-    if img.shape[:2] != (camera.height, camera.width):
-        img = cv2.resize(img, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
-    return img
+    return workspace_rgb(ws, name, camera)
 
 
 def _max_disparity(entry: dict[str, Any], options: DepthOptions, ref: Camera, nbrs: list[Camera]) -> float:

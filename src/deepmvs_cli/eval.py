@@ -481,7 +481,8 @@ def evaluate_workspace(
     ``work/<method>``, which shares the workspace's images and model) for the images that have GT.
     Rephotography uses each reference's first ``depth.num_neighbors`` neighbours of ``views.json``.
     """
-    from .depth import read_rgb, run_depth
+    from .depth import run_depth
+    from .images import workspace_rgb
     from .select_views import load_views, run_select
     from .sparse import read_model
     from .train_data import gt_path, load_gt_depth
@@ -517,10 +518,7 @@ def evaluate_workspace(
 
     def image(name: str, cam: Camera) -> np.ndarray:
         if name not in cache:
-            img = read_rgb(ws.image_path(name))
-            if img.shape[:2] != (cam.height, cam.width):
-                img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-            cache[name] = img
+            cache[name] = workspace_rgb(ws, name, cam)
         return cache[name]
 
     for label, w in runs:

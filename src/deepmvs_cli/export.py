@@ -47,6 +47,7 @@ from . import console
 from .camera import Camera, K_to_colmap
 from .errors import InputError, PipelineError, WorkspaceError
 from .fuse import DepthMap, FuseOptions
+from .images import read_bgr, read_unchanged
 from .plyfile import check_complete
 from .sparse import add_camera_copy
 from .workspace import Workspace, atomic_path, write_json
@@ -300,7 +301,7 @@ def read_png16_depth(path: Path) -> np.ndarray:
     path = Path(path)
     side = path.with_name(path.name[: -len(".png")] + ".json")
     meta = json.loads(side.read_text())
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    raw = read_unchanged(path)
     if raw is None or raw.dtype != np.uint16:
         raise InputError(f"{path} is not a 16-bit PNG")
     return (raw.astype(np.float64) * meta["depth_scale"]).astype(np.float32)
@@ -524,9 +525,7 @@ def _copy_as_jpeg(src: Path, dst: Path, quality: int) -> None:
         with atomic_path(dst) as tmp:
             shutil.copyfile(src, tmp)
         return
-    img = cv2.imread(str(src), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError(f"cannot read {src}")
+    img = read_bgr(src)
     with atomic_path(dst, suffix=".jpg") as tmp:
         if not cv2.imwrite(str(tmp), img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)]):
             raise PipelineError(f"cannot write {dst}")

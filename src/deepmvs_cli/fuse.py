@@ -17,12 +17,12 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from . import console
 from .camera import Camera
 from .errors import InputError, PipelineError, WorkspaceError
+from .images import try_read_rgb
 from .plyfile import write_verified
 from .select_views import load_views
 from .workspace import Workspace, locked
@@ -175,11 +175,10 @@ def _neighbor_ids(ws: Workspace, maps: list[DepthMap]) -> dict[int, list[int]]:
 
 
 def _colors(ws: Workspace, dm: DepthMap) -> np.ndarray:
-    img = cv2.imread(str(ws.image_path(dm.name)), cv2.IMREAD_COLOR)
+    img = try_read_rgb(ws.image_path(dm.name), (dm.disparity.shape[1], dm.disparity.shape[0]))
     if img is None:
         return np.full((*dm.disparity.shape, 3), 0.5)
-    img = cv2.resize(img, (dm.disparity.shape[1], dm.disparity.shape[0]), interpolation=cv2.INTER_AREA)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float64) / 255.0
+    return img.astype(np.float64) / 255.0
 
 
 def fuse_maps(

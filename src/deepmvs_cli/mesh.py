@@ -30,12 +30,12 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from . import console
 from .errors import InputError, PipelineError
 from .fuse import DepthMap, FuseOptions, load_depth_maps, ply_output
+from .images import try_read_rgb
 from .plyfile import write_verified
 from .workspace import Workspace
 
@@ -134,11 +134,8 @@ def _map_max_depth(ws: Workspace, name: str) -> float:
 
 def _colour_image(ws: Workspace, dm: DepthMap) -> np.ndarray:
     h, w = dm.disparity.shape
-    img = cv2.imread(str(ws.image_path(dm.name)), cv2.IMREAD_COLOR)
-    if img is None:
-        return np.full((h, w, 3), 128, np.uint8)
-    img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-    return np.ascontiguousarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+    img = try_read_rgb(ws.image_path(dm.name), (w, h))
+    return np.full((h, w, 3), 128, np.uint8) if img is None else img
 
 
 def _tsdf_inputs(ws: Workspace, dm: DepthMap, options: MeshOptions) -> tuple[np.ndarray, np.ndarray]:

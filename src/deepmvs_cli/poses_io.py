@@ -45,12 +45,12 @@ _GL_TO_CV = np.diag([1.0, -1.0, -1.0])  # OpenGL camera axes (x right, y up, z b
 # Small helpers
 # ------------------------------------------------------------------------------------------------
 def _image_size(path: Path) -> tuple[int, int]:
-    import cv2
+    from .images import image_size
 
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
+    size = image_size(path)
+    if size is None:
         raise InputError(f"cannot read image {path}")
-    return int(img.shape[1]), int(img.shape[0])
+    return size
 
 
 def _find_with_stem(folder: Path, stem: str) -> Path | None:

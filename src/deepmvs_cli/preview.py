@@ -38,6 +38,7 @@ import torch
 
 from .camera import Camera
 from .errors import InputError, WorkspaceError
+from .images import try_read_rgb
 from .workspace import Workspace, atomic_path
 
 DEFAULT_WIDTH = 1024
@@ -738,9 +739,7 @@ def load_depth_view(ws: Workspace, name: str) -> DepthView:
     return DepthView(name, image_id, disp, conf, float(max_disp), meta)
 
 
-def read_image_rgb(path: Path) -> np.ndarray | None:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+read_image_rgb = try_read_rgb  # old name (images.try_read_rgb)
 
 
 def fit(img: np.ndarray, width: int, height: int, background: int = 235) -> np.ndarray:
@@ -807,7 +806,7 @@ def contact_sheet(
             f"finite {100 * valid:.0f}%   mean confidence {float(dv.confidence.mean()):.2f}"
         )
         _text(sheet, _ellipsize(label, width - 2 * gap, 0.45), (gap + 2, y + 17), 0.45, (40, 40, 40))
-        img = read_image_rgb(ws.image_path(name))
+        img = try_read_rgb(ws.image_path(name))
         if img is None:
             img = np.full((*dv.disparity.shape, 3), 200, np.uint8)
             _text(img, "image missing", (8, 24), 0.6, (120, 0, 0))

@@ -33,6 +33,7 @@ import numpy as np
 
 from . import __version__, console
 from .errors import DeepMVSError, InputError
+from .images import try_read_rgb
 from .preview import (
     DepthView,
     RenderOptions,
@@ -44,7 +45,6 @@ from .preview import (
     load_depth_view,
     load_geometry,
     ply_element_counts,
-    read_image_rgb,
     render,
 )
 from .workspace import Workspace, atomic_dir
@@ -530,7 +530,7 @@ def _view_row(
 ) -> str:  # noqa: ANN001
     tw = options.thumb_width
     cells = []
-    img = read_image_rgb(ws.image_path(name))
+    img = try_read_rgb(ws.image_path(name))
     if img is not None:
         href = save(f"view{i:04d}_image.jpg", cv2.cvtColor(_thumb(img, tw), cv2.COLOR_RGB2BGR))
         cells.append(

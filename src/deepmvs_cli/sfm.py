@@ -140,17 +140,9 @@ def list_images(images_dir: Path) -> list[str]:
 
 def _image_size(path: Path) -> tuple[int, int] | None:
     """(width, height) of a decodable image (pixels as stored, EXIF orientation ignored), else None."""
-    import cv2
-    import numpy as np
+    from .images import image_size
 
-    try:
-        data = np.fromfile(str(path), dtype=np.uint8)
-        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    except Exception:  # unreadable file, permission error, decoder failure
-        return None
-    if img is None or img.ndim < 2 or img.shape[0] < 2 or img.shape[1] < 2:
-        return None
-    return int(img.shape[1]), int(img.shape[0])
+    return image_size(path)
 
 
 def check_images(images_dir: Path, names: Sequence[str], num_threads: int = -1) -> dict[str, tuple[int, int]]:

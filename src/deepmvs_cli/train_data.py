@@ -54,6 +54,7 @@ from torch.utils.data import IterableDataset, get_worker_info  # noqa: E402
 
 from .camera import Camera, K_from_colmap  # noqa: E402
 from .errors import InputError  # noqa: E402
+from .images import read_bgr, read_exr, read_rgb, read_unchanged, try_read_rgb  # noqa: E402
 from .select_views import SelectOptions, max_disparity_from_depths  # noqa: E402
 from .sweep import disparity_to_label, plane_disparities, sweep_homographies  # noqa: E402
 
@@ -493,10 +494,7 @@ class MVSSynthSource(_FileSource):
     def sequence(self, key: Any) -> FrameSequence:
         seq = Path(self.entries[key][0])
         ids = self._ids(seq)
-        first = cv2.imread(str(seq / "images" / f"{ids[0]}.png"), cv2.IMREAD_COLOR)
-        if first is None:
-            raise InputError(f"cannot read {seq / 'images' / (ids[0] + '.png')}")
-        H, W = first.shape[:2]
+        H, W = read_bgr(seq / "images" / f"{ids[0]}.png").shape[:2]
         native = []
         for i in ids:
             try:
@@ -510,44 +508,14 @@ class MVSSynthSource(_FileSource):
 
         def load(k: int) -> Frame:
             i = ids[k]
-            bgr = cv2.imread(str(seq / "images" / f"{i}.png"), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise InputError(f"cannot read {seq / 'images' / (i + '.png')}")
+            rgb = read_rgb(seq / "images" / f"{i}.png")
             depth = read_exr(seq / "depths" / f"{i}.exr")
-            if bgr.shape[:2] != (H, W) or depth.shape != (H, W):
+            if rgb.shape[:2] != (H, W) or depth.shape != (H, W):
                 raise InputError(f"{seq}: frame {i} is not {W}x{H} like frame {ids[0]}")
             disp, valid = depth_to_disparity(depth)
-            return resize_frame(
-                Frame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), native[k], disp, valid), self.size
-            )
+            return resize_frame(Frame(rgb, native[k], disp, valid), self.size)
 
         return FrameSequence(f"{self.name}:{seq.name}", cams, load)
-
-
-def read_exr(path: Path) -> np.ndarray:
-    """(H, W) float32 of a single-channel (or the first channel of a multi-channel) EXR file: OpenCV
-    when built with OpenEXR (``OPENCV_IO_ENABLE_OPENEXR=1``), else the ``openexr`` package."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path} does not exist")
-    if cv2.haveImageReader(str(path)):
-        d = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
-        if d is not None:
-            return (d[..., 0] if d.ndim == 3 else d).astype(np.float32)
-    try:
-        import OpenEXR
-    except ImportError as exc:
-        raise InputError(
-            f"cannot read {path}: this OpenCV has no OpenEXR support; `pip install openexr`"
-        ) from exc
-    try:
-        with OpenEXR.File(str(path)) as f:
-            ch = f.channels()
-            key = next((k for k in ("Y", "Z", "R", "depth", "RGB", "RGBA") if k in ch), sorted(ch)[0])
-            d = np.asarray(ch[key].pixels)
-    except Exception as exc:  # noqa: BLE001 - the bindings raise plain exceptions
-        raise InputError(f"cannot read {path}: {exc}") from exc
-    return (d[..., 0] if d.ndim == 3 else d).astype(np.float32)
 
 
 class DemonSource(_FileSource):
@@ -612,17 +580,13 @@ class ColmapGTSource(_FileSource):
 
         def load(k: int) -> Frame:
             v = views[k]
-            bgr = cv2.imread(str(self.ws.image_path(v.name)), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise InputError(f"cannot read {self.ws.image_path(v.name)}")
             c = v.camera
-            if bgr.shape[:2] != (c.height, c.width):
-                bgr = cv2.resize(bgr, (c.width, c.height), interpolation=cv2.INTER_AREA)
+            rgb = read_rgb(self.ws.image_path(v.name), (c.width, c.height))
             depth = load_gt_depth(gt_path(self.gt_dir, v.name))
             if depth.shape != (c.height, c.width):
                 depth = cv2.resize(depth, (c.width, c.height), interpolation=cv2.INTER_NEAREST)
             disp, valid = depth_to_disparity(depth)
-            return resize_frame(Frame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), c, disp, valid), self.size)
+            return resize_frame(Frame(rgb, c, disp, valid), self.size)
 
         return FrameSequence(f"{self.name}:{self.ws.root.name}", cams, load)
 
@@ -684,25 +648,22 @@ class PosedRGBDSource(_FileSource):
                 f"{len(stems)} frames; write one row of 12 (row-major [R|t]) per frame"
             )
         rgb_files = {p.stem: p for p in (seq / "rgb").iterdir()}
-        first = cv2.imread(str(rgb_files[stems[0]]), cv2.IMREAD_COLOR)
-        if first is None:
-            raise InputError(f"cannot read {rgb_files[stems[0]]}")
-        H0, W0 = first.shape[:2]
+        H0, W0 = read_bgr(rgb_files[stems[0]]).shape[:2]
         size = self.size
         assert size is not None
         cams = [fit_camera(Camera(K, p.reshape(3, 4), W0, H0), size)[0] for p in poses]
 
         def load(k: int) -> Frame:
             f_rgb, f_d = rgb_files[stems[k]], seq / "depth" / f"{stems[k]}.png"
-            bgr = cv2.imread(str(f_rgb), cv2.IMREAD_COLOR)
-            mm = cv2.imread(str(f_d), cv2.IMREAD_UNCHANGED)
-            if bgr is None or mm is None or mm.dtype != np.uint16:
+            rgb = try_read_rgb(f_rgb)
+            mm = read_unchanged(f_d)
+            if rgb is None or mm is None or mm.dtype != np.uint16:
                 raise InputError(f"cannot read {f_rgb} or {f_d} (a uint16 PNG in millimetres)")
-            if bgr.shape[:2] != (H0, W0) or mm.shape != (H0, W0):
+            if rgb.shape[:2] != (H0, W0) or mm.shape != (H0, W0):
                 raise InputError(f"{seq}: frame {stems[k]} is not {W0}x{H0} like the first frame")
             disp, valid = depth_to_disparity(mm.astype(np.float32) / 1000.0)
             cam = Camera(K, poses[k].reshape(3, 4), W0, H0)
-            return fit_frame(Frame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), cam, disp, valid), size)
+            return fit_frame(Frame(rgb, cam, disp, valid), size)
 
         return FrameSequence(
             f"{self.name}:{seq.name}", cams, load, selector=InferenceSelector(cams, self.options, self.seed)
@@ -764,7 +725,7 @@ def photo_textures(folder: str | None = None, max_side: int = 1024) -> list[np.n
     for p in paths:
         if p.parent.name == "data" and p.name in _SKIP_PHOTOS:
             continue
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        img = try_read_rgb(p)
         if img is None or min(img.shape[:2]) < 64:
             continue
         s = max_side / max(img.shape[:2])
@@ -772,7 +733,7 @@ def photo_textures(folder: str | None = None, max_side: int = 1024) -> list[np.n
             img = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         if float(img.std()) < 8.0:  # nearly flat images teach nothing
             continue
-        out.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+        out.append(img)
     _PHOTO_CACHE[key] = out
     return out
 
