@@ -128,7 +128,8 @@ def test_sigterm_is_one_line_and_exit_143(tmp_path):
     code = (
         "import os, signal, threading, time\n"
         "from deepmvs_cli import cli as c\n"
-        "signal.signal(signal.SIGTERM, c._on_sigterm)\n"
+        "from deepmvs_cli.cli.base import on_sigterm\n"
+        "signal.signal(signal.SIGTERM, on_sigterm)\n"
         "import click\n"
         "@c.cli.command('sleepy')\n"
         "def sleepy():\n"

@@ -177,7 +177,8 @@ def _guided_torch(cost: torch.Tensor, grey: np.ndarray, options: GuidedOptions) 
     return (tmean(a_t) * g + tmean(b_t))[:, 0]
 
 
-AGGREGATIONS = ("none", "sgm", "guided")
+from .settings import AGGREGATIONS  # noqa: E402 - the choices live with the options
+
 # SGM penalties for log-probability costs (nats): the classical matcher's log-probs are ZNCC / 0.1, so
 # these are SGMOptions' ZNCC-unit defaults x 10 (p1 = 0.1, p2 = 1.5, p2_min = 0.3 in 1 - ZNCC units).
 SGM_LOGPROB = SGMOptions(p1=1.0, p2=15.0, p2_min=3.0, edge_sigma=8.0, paths=8)

@@ -11,13 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-
-@dataclass(frozen=True)
-class CRFOptions:
-    sxy: float = 80.0
-    srgb: float = 15.0
-    compat_sigma: float = 10.0
-    iterations: int = 5
+from .settings import CRFOptions  # re-exported: the CRF constants live with the other options
 
 
 def label_compatibility(num_labels: int, sigma: float) -> np.ndarray:

@@ -23,45 +23,19 @@ import numpy as np
 import torch
 
 from . import console
-from .aggregate import AGGREGATIONS, aggregate_log_probs
+from .aggregate import aggregate_log_probs
 from .camera import Camera
-from .constants import DEFAULT_METHOD
-from .crf import CRFOptions, refine
+from .crf import refine
 from .errors import DeepMVSError, InputError, PipelineError, WorkspaceError
 from .images import read_rgb, workspace_rgb  # noqa: F401 - read_rgb re-exported (old name)
 from .matching import get_matcher
 from .select_views import load_views, max_disparity_from_baseline
+from .settings import AGGREGATIONS, DepthOptions
 from .sparse import SparseModel, read_model
 from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, normalize_image
 from .workspace import Workspace, atomic_path, locked, write_npz
 
 SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
-
-
-@dataclass(frozen=True)
-class DepthOptions:
-    method: str = DEFAULT_METHOD
-    method_options: dict[str, Any] = field(default_factory=dict)  # matcher parameters (e.g. window)
-    num_disparities: int = 100
-    image_height: int | None = 540
-    max_disparity: float | None = None
-    num_neighbors: int = 4
-    use_crf: bool = True
-    subplane: bool = True
-    # cost aggregation before the refinement: guided (cost filter, the default: it wins on every
-    # measured set, docs/benchmarks.md), sgm (semi-global, 8 paths) or none
-    aggregate: str = "guided"
-    device: str = "auto"
-    overwrite: bool = False
-    crf: CRFOptions = field(default_factory=CRFOptions)
-    # Two-pass range: after a first pass over [0, max], sweep again over [0, margin x the quantile of the
-    # first pass's answered disparities] when that is much narrower (a coarse-to-fine search, like
-    # cascade MVS networks): a wide user-fixed range then gets the plane density of a tight one.
-    refine_range: bool = False
-    refine_range_quantile: float = 0.98
-    refine_range_margin: float = 1.25
-    memory_guard: bool = True  # refuse maps estimated not to fit in the available memory
-    consistency: bool = True  # fold multi-view consistency into the confidence where neighbours have maps
 
 
 def resolve_device(name: str) -> torch.device:
@@ -396,7 +370,7 @@ def run_depth(
     ws: Workspace, refs: list[str], all_views: bool = False, options: DepthOptions = DepthOptions()
 ) -> StageReport:
     """Sweep, infer and refine each reference in one process (no stored intermediates)."""
-    matcher = get_matcher(options.method, **options.method_options)
+    matcher = get_matcher(options.method, **options.matcher_kwargs())
 
     def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:
         t0 = time.perf_counter()
@@ -489,7 +463,7 @@ def run_infer(
 
     Uses the stored sweep volume when ``deepmvs sweep`` wrote one, else sweeps on the fly.
     """
-    matcher = get_matcher(options.method, **options.method_options)
+    matcher = get_matcher(options.method, **options.matcher_kwargs())
     device = resolve_device(options.device)
 
     def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:

@@ -369,13 +369,9 @@ def method_runs(methods: tuple[str, ...], models: tuple[str, ...]) -> list[tuple
 
 
 def depth_options_for(method: str, options: EvalOptions, model: str | None = None) -> DepthOptions:
-    """The dense options of ``method`` (``deepmvs`` gets its model and the device)."""
-    mo: dict[str, Any] = dict(options.depth.method_options)
-    if method == "deepmvs":
-        if model:
-            mo["model"] = model
-        mo.setdefault("device", options.depth.device)
-    return dataclasses.replace(options.depth, method=method, method_options=mo, overwrite=True)
+    """The dense options of ``method`` (``deepmvs`` gets its model)."""
+    changes: dict[str, Any] = {"model": model} if method == "deepmvs" and model else {}
+    return dataclasses.replace(options.depth, method=method, overwrite=True, **changes)
 
 
 def demon_samples(root: Path) -> list[Path]:

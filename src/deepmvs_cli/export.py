@@ -49,39 +49,13 @@ from .errors import InputError, PipelineError, WorkspaceError
 from .fuse import DepthMap, FuseOptions
 from .images import read_bgr, read_unchanged
 from .plyfile import check_complete
+from .settings import ExportOptions
 from .sparse import add_camera_copy
 from .workspace import Workspace, atomic_path, write_json
 
 FORMATS = ("colmap", "pfm", "png16", "npy", "mvsnet")
 PLAIN_FORMATS = ("pfm", "png16", "npy")
 K_CONVENTION = "array-index (top-left pixel centre at (0, 0)); COLMAP's K = this K + 0.5 on cx, cy"
-
-
-@dataclass(frozen=True)
-class ExportOptions:
-    """Options of :func:`run_export`.
-
-    Attributes:
-        min_confidence: pixels below it are written as "no depth" (0).
-        input_type: COLMAP map type in the file names (``geometric`` is what fusion reads by default).
-        interpolation: resampling to the image size (COLMAP maps, ``full_resolution``): ``linear``
-            (bilinear in disparity where the four samples agree within 5 %, nearest elsewhere, so
-            surfaces are never mixed) or ``nearest``.
-        colmap_pixel_shift: sample the COLMAP maps on the rays COLMAP's MVS code uses (see module doc).
-        full_resolution: write pfm/png16/npy at the images' size instead of the depth maps' size.
-        png16_scale: model units per PNG count (default per image: max depth / 65000).
-        mvsnet_depth_num: DEPTH_NUM in the MVSNet cam files (DEPTH_INTERVAL = range / (num - 1)).
-        jpeg_quality: quality of re-encoded MVSNet images (JPEG inputs are copied unchanged).
-    """
-
-    min_confidence: float = 0.0
-    input_type: str = "geometric"
-    interpolation: str = "linear"
-    colmap_pixel_shift: bool = True
-    full_resolution: bool = False
-    png16_scale: float | None = None
-    mvsnet_depth_num: int = 192
-    jpeg_quality: int = 95
 
 
 @dataclass

@@ -25,17 +25,8 @@ from .errors import InputError, PipelineError, WorkspaceError
 from .images import try_read_rgb
 from .plyfile import write_verified
 from .select_views import load_views
+from .settings import FuseOptions
 from .workspace import Workspace, locked
-
-
-@dataclass(frozen=True)
-class FuseOptions:
-    min_views: int = 2
-    max_reproj_error: float = 2.0
-    max_depth_error: float = 0.01
-    min_confidence: float = 0.0
-    voxel_size: float | None = None
-    normals_knn: int = 30
 
 
 @dataclass
@@ -266,9 +257,22 @@ def load_depth_maps(ws: Workspace) -> list[DepthMap]:
 
 @locked("fuse")
 def run_fuse(
-    ws: Workspace, output: Path | None = None, options: FuseOptions = FuseOptions(), overwrite: bool = True
+    ws: Workspace,
+    output: Path | None = None,
+    options: FuseOptions = FuseOptions(),
+    overwrite: bool = True,
+    backend: str = "own",
 ) -> FuseReport:
-    """Fuse every depth map in the workspace and write a binary PLY (xyz, rgb, normals)."""
+    """Fuse every depth map in the workspace and write a binary PLY (xyz, rgb, normals).
+
+    ``backend``: ``own`` (this module's consistency fusion) or ``colmap`` (``pycolmap.stereo_fusion``
+    on exported COLMAP maps, :func:`fuse_colmap`)."""
+    if backend == "colmap":
+        from .export import fuse_colmap
+
+        return fuse_colmap(ws, output, options, max_normal_error=options.max_normal_error)
+    if backend != "own":
+        raise InputError(f"unknown fusion backend {backend!r}: own or colmap")
     import open3d as o3d
 
     out = ply_output(ws, output, ws.fused_path)

@@ -37,26 +37,10 @@ from .errors import InputError, PipelineError
 from .fuse import DepthMap, FuseOptions, load_depth_maps, ply_output
 from .images import try_read_rgb
 from .plyfile import write_verified
+from .settings import MeshOptions
 from .workspace import Workspace
 
 METHODS = ("tsdf", "poisson")
-
-
-@dataclass(frozen=True)
-class MeshOptions:
-    """Options of :func:`run_mesh` (see the module docstring for the defaults' rules)."""
-
-    method: str = "tsdf"
-    voxel_size: float | None = None
-    sdf_trunc: float | None = None
-    min_confidence: float = 0.0
-    confidence_weights: bool = True
-    min_weight: float = 1.0
-    max_depth: float | None = None
-    density_quantile: float = 0.05
-    poisson_depth: int | None = None
-    min_views: int = 2  # for the in-memory fusion feeding Poisson when there is no cloud
-    cloud: Path | None = None
 
 
 @dataclass

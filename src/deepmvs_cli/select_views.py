@@ -12,26 +12,18 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
 
 from .camera import Camera
 from .errors import InputError, WorkspaceError
+from .settings import SelectOptions
 from .sparse import SparseModel, View, read_model
 from .workspace import Workspace, locked, write_json
 
 VIEWS_FORMAT = 1
-
-
-@dataclass(frozen=True)
-class SelectOptions:
-    max_neighbors: int = 16
-    quantile: float = 0.99
-    stretch: float = 1.333333
-    min_shared: int = 10  # below this for every candidate, fall back to the pose rule
-    min_points: int = 10  # fewer points in front of the camera: no disparity estimate
 
 
 def max_disparity_from_depths(

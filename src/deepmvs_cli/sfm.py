@@ -37,40 +37,16 @@ from typing import Any
 
 from . import console as con
 from .errors import InputError, PipelineError
+from .settings import SFM_MATCHERS as MATCHERS
+from .settings import SfmOptions
 from .sparse import add_camera_copy
 from .workspace import Workspace, locked
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
-MATCHERS = ("exhaustive", "sequential")
 #: Minimum triangulation angle (degrees) with known poses: small-baseline pairs (video frames, DeMoN-style
 #: pairs at 0.5-1 degree) still get points; the range rule's 99th percentile tolerates the noisier ones.
 KNOWN_POSES_MIN_ANGLE = 0.25
 RAW_MODEL_DIRNAME = "raw_sparse"  # under ws.scratch_dir: the distorted model before undistortion
-
-
-@dataclass(frozen=True)
-class SfmOptions:
-    """Options of :func:`run_sfm`.
-
-    Attributes:
-        matcher: "exhaustive" (every pair) or "sequential" (neighbours in name order: videos).
-        camera_model: COLMAP camera model name used for extraction (see :func:`camera_model_names`).
-        single_camera: all photos share one camera (they must all have the same size).
-        max_image_size: SIFT extraction and undistortion maximum image side, in pixels.
-        known_poses: COLMAP model folder (text or binary) whose cameras and poses are trusted; points
-            are triangulated with these poses and intrinsics held fixed instead of running incremental
-            mapping. Only the model's images are used; ``camera_model`` and ``single_camera`` are ignored.
-        num_threads: CPU threads (-1: all cores).
-        overwrite: recompute even if the workspace already holds a sparse model.
-    """
-
-    matcher: str = "exhaustive"
-    camera_model: str = "SIMPLE_RADIAL"
-    single_camera: bool = False
-    max_image_size: int = 2000
-    known_poses: Path | None = None
-    num_threads: int = -1
-    overwrite: bool = False
 
 
 @dataclass

@@ -22,13 +22,11 @@ the batches the uninterrupted run would have seen (with the same ``num_workers``
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import math
 import random
 import time
-import typing
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -39,9 +37,9 @@ from torch import nn
 
 from . import console
 from .errors import InputError
+from .train_config import PRESETS, TrainConfig  # noqa: F401 - re-exported
 from .train_data import (
     SampleOptions,
-    SynthOptions,
     TrainStream,
     holdout_batches,
     make_source,
@@ -70,269 +68,6 @@ LOG_COLUMNS = (
     "hold_a1",
 )
 _CKPT_FORMAT = 1
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Every training setting. Sampling fields mirror :class:`SampleOptions`; ``synth_*`` fields (and
-    ``textures``) mirror :class:`SynthOptions`."""
-
-    name: str = "custom"
-    # model and initialisation
-    model: str = "lite"  # network preset (deepmvs_cli.network.PRESETS)
-    init: str | None = None  # weights / checkpoint to initialise from where names match (stage 2)
-    # MobileNetV2 stems: "imagenet" (torchvision's checkpoint, see weights.load_mobilenet_v2), "random",
-    # or the path of a torchvision MobileNetV2 state_dict
-    backbone_init: str = "imagenet"
-    freeze: tuple[str, ...] = ()  # parameter-name prefixes kept fixed (e.g. the first ImageNet blocks)
-    # data
-    data: tuple[str, ...] = ("synth",)  # synth | mvs-synth:DIR | demon:DIR | colmap:WS:GT_DIR
-    data_weights: tuple[float, ...] | None = None
-    holdout: str | None = None  # a posed-rgbd sequence (folder name) kept out of training, validated on
-    holdout_samples: int = 12
-    # optimisation
-    steps: int = 320_000
-    batch_size: int = 1
-    optimizer: str = "adam"  # adam | adamw
-    lr: float = 1e-5
-    betas: tuple[float, float] = (0.9, 0.999)
-    weight_decay: float = 0.0
-    schedule: str = "constant"  # constant | cosine (to min_lr_ratio x lr), after a linear warmup
-    warmup_steps: int = 0
-    min_lr_ratio: float = 0.1
-    grad_clip: float = 1.0  # max gradient norm (0: no clipping)
-    # samples (REFERENCE section 3)
-    patch: tuple[int, int] = (64, 64)
-    num_planes: int = 100
-    min_neighbors: int = 1
-    max_neighbors: int = 4
-    min_valid: float = 0.8
-    max_disp_mean: float = 1.2
-    max_disp_std: float = 0.2
-    max_disp_clip: tuple[float, float] = (0.8, 2.0)
-    max_disp_quantile: float = 1.0
-    max_disp_wide_prob: float = 0.0
-    max_disp_wide: tuple[float, float] = (1.0, 10.0)
-    image_size: tuple[int, int] | None = None  # (H, W) resize of file datasets
-    photometric: bool = True
-    aug_gain: tuple[float, float] = (0.7, 1.35)
-    aug_channel: float = 0.08
-    aug_gamma: tuple[float, float] = (0.8, 1.25)
-    aug_offset: float = 0.04
-    aug_noise: float = 0.02
-    aug_blur: float = 0.15
-    select_points: int = 1000
-    select_min_overlap: float = 0.3
-    select_min_baseline: float = 0.01
-    select_pool: int = 2
-    fixed_range_prob: float = 0.3
-    fixed_range: tuple[float, float] = (0.5, 4.0)
-    crop_neighbors: bool = False  # lite: crop each neighbour to the region the patch can warp from
-    # synthetic generator
-    synth_size: tuple[int, int] = (240, 320)
-    synth_views: tuple[int, int] = (4, 8)
-    synth_extra_views: tuple[int, int] = (2, 5)
-    synth_spread_deg: tuple[float, float] = (4.0, 60.0)
-    synth_jitter: float = 0.12
-    synth_rotate_deg: float = 6.0
-    synth_zoom: tuple[float, float] = (0.8, 1.25)
-    synth_room_prob: float = 0.35
-    synth_photo_prob: float = 0.6
-    synth_mix_prob: float = 0.3
-    synth_pattern_prob: float = 0.15
-    synth_low_contrast_prob: float = 0.15
-    synth_plain_prob: float = 0.0
-    synth_supersample: int = 2
-    synth_reuse: int = 4
-    textures: str | None = None
-    # loop, logging, validation, checkpoints
-    seed: int = 0
-    num_workers: int = 1
-    device: str = "auto"
-    amp: bool = False  # bfloat16 autocast on CUDA
-    log_every: int = 10
-    val_every: int = 500
-    val_scenes: int = 8
-    val_patch: tuple[int, int] = (128, 160)
-    checkpoint_every: int = 500
-    keep_checkpoints: int = 3
-
-    def sample_options(self) -> SampleOptions:
-        names = {f.name for f in fields(SampleOptions)}
-        return SampleOptions(**{k: v for k, v in asdict(self).items() if k in names})
-
-    def synth_options(self) -> SynthOptions:
-        names = {f.name for f in fields(SynthOptions)}
-        kw = {k[6:]: v for k, v in asdict(self).items() if k.startswith("synth_") and k[6:] in names}
-        return SynthOptions(textures=self.textures, **kw)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise InputError(f"unknown training settings: {', '.join(unknown)}")
-        return cls(**{k: _coerce(cls, k, v) for k, v in d.items()})
-
-    def replace(self, **changes: Any) -> TrainConfig:
-        known = {f.name for f in fields(self)}
-        unknown = sorted(set(changes) - known)
-        if unknown:
-            raise InputError(f"unknown training settings: {', '.join(unknown)} (see `deepmvs train --list`)")
-        return dataclasses.replace(self, **{k: _coerce(type(self), k, v) for k, v in changes.items()})
-
-    def validate(self) -> None:
-        if self.steps < 0 or self.batch_size < 1 or self.lr <= 0:
-            raise InputError("steps must be >= 0, batch_size >= 1 and lr > 0")
-        if not 1 <= self.min_neighbors <= self.max_neighbors:
-            raise InputError("need 1 <= min_neighbors <= max_neighbors")
-        if self.optimizer not in ("adam", "adamw") or self.schedule not in ("constant", "cosine"):
-            raise InputError("optimizer must be adam|adamw and schedule constant|cosine")
-        if self.num_planes < 2 or min(self.patch) < 8:
-            raise InputError("num_planes must be >= 2 and the patch at least 8 x 8")
-        if self.data_weights is not None and len(self.data_weights) != len(self.data):
-            raise InputError(
-                f"{self.name}: data_weights {list(self.data_weights)} need one weight per data source, got "
-                f"{len(self.data)} ({', '.join(self.data)}); e.g. --data posed-rgbd:DIR --data synth, or "
-                "--set data_weights=none"
-            )
-
-
-def _coerce(cls: type, name: str, value: Any) -> Any:
-    """JSON lists -> tuples; strings from ``--set key=value`` -> the field's type."""
-    hint = typing.get_type_hints(cls)[name]
-    args = typing.get_args(hint)
-    is_tuple = (
-        hint is tuple or typing.get_origin(hint) is tuple or any(typing.get_origin(a) is tuple for a in args)
-    )
-    if isinstance(value, str):
-        s = value.strip()
-        if s.lower() in ("none", "null") and type(None) in args:
-            return None
-        if is_tuple:
-            parts = (
-                [p for p in s.replace("x", ",").split(",") if p.strip()] if name != "data" else s.split(",")
-            )
-            elem = _tuple_elem(hint)
-            try:
-                return tuple(elem(p.strip()) for p in parts)
-            except ValueError as exc:
-                raise InputError(f"{name}: expected values like 96x128 or 1,4, got {value!r}") from exc
-        base = next((a for a in (args or (hint,)) if a is not type(None)), str)
-        if base is bool:
-            if s.lower() in ("1", "true", "yes", "on"):
-                return True
-            if s.lower() in ("0", "false", "no", "off"):
-                return False
-            raise InputError(f"{name}: expected true/false, got {value!r}")
-        try:
-            return base(s) if base in (int, float, str) else s
-        except ValueError as exc:
-            raise InputError(f"{name}: expected {base.__name__}, got {value!r}") from exc
-    if isinstance(value, list):
-        return tuple(value)
-    return value
-
-
-def _tuple_elem(hint: Any) -> type:
-    for t in (hint, *typing.get_args(hint)):
-        a = typing.get_args(t)
-        if typing.get_origin(t) is tuple and a:
-            return a[0] if a[0] in (int, float, str) else str
-    return str
-
-
-# REFERENCE section 3, stage 1: pretraining network, Adam 1e-5, clip 1.0, 320k iterations, batch 1.
-_PAPER_STAGE1 = TrainConfig(
-    name="paper-stage1",
-    model="paper-stage1",
-    steps=320_000,
-    batch_size=1,
-    lr=1e-5,
-    grad_clip=1.0,
-    patch=(64, 64),
-    synth_size=(360, 480),
-    val_patch=(64, 64),
-    val_every=5000,
-    checkpoint_every=5000,
-    log_every=50,
-    num_workers=4,
-)
-
-PRESETS: dict[str, TrainConfig] = {
-    "paper-stage1": _PAPER_STAGE1,
-    # Stage 2: full network initialised from stage 1 (--init), Adam 1e-6, clip 0.1, 320k iterations.
-    "paper-stage2": replace(_PAPER_STAGE1, name="paper-stage2", model="paper", lr=1e-6, grad_clip=0.1),
-    # CPU-sized: the lite network (matching at 1/4 resolution), Adam 5e-4 with warmup and cosine decay,
-    # batch 4 of 96 x 128 crops from 192 x 256 synthetic renders (about 1-2 s per step on 2 CPU cores).
-    "lite": TrainConfig(
-        name="lite",
-        model="lite",
-        steps=4000,
-        batch_size=4,
-        lr=5e-4,
-        schedule="cosine",
-        warmup_steps=200,
-        min_lr_ratio=0.05,
-        grad_clip=1.0,
-        patch=(96, 128),
-        synth_size=(192, 256),
-        val_patch=(96, 128),
-        val_scenes=12,
-        val_every=250,
-        checkpoint_every=250,
-        log_every=10,
-        num_workers=1,
-    ),
-}
-# Fine-tuning of ``lite`` (``--init`` its weights) for user-fixed depth ranges: 60 % of the samples take
-# a max disparity 1-10x the nearest point (scene in the low planes, as with ``--min-depth 0.5`` indoors),
-# and a quarter of the objects are untextured (textureless walls and tables at finite depth, not sky).
-PRESETS["lite-wide"] = replace(
-    PRESETS["lite"],
-    name="lite-wide",
-    steps=4000,
-    lr=3e-4,
-    warmup_steps=100,
-    max_disp_wide_prob=0.6,
-    synth_plain_prob=0.25,
-)
-
-
-# lite2: the lite network on an ImageNet MobileNetV2 stem with the classical ZNCC evidence as input,
-# trained on real posed RGB-D sequences mixed with the synthetic generator (give the data with
-# --data posed-rgbd:DIR --data synth; the held-out sequence validates). Real sensor depth has holes, so
-# crops need only half their pixels with GT; frames are fitted to 240 x 320 (a 96 x 128 patch then sees
-# a sizeable part of the scene; a step costs about 3-4 s on 2 CPU cores) and the neighbours are
-# cropped to what a patch samples; the two full-resolution ImageNet blocks stay fixed.
-PRESETS["lite2"] = replace(
-    PRESETS["lite"],
-    name="lite2",
-    model="lite2",
-    data=("synth",),
-    data_weights=(0.7, 0.3),
-    holdout="sun3d_studyroom_b",
-    freeze=("mobilenet.features.0.", "mobilenet.features.1."),  # the full-resolution ImageNet blocks
-    steps=700,
-    lr=5e-4,
-    warmup_steps=100,
-    min_valid=0.5,
-    image_size=(240, 320),
-    crop_neighbors=True,
-    max_disp_wide_prob=0.3,
-    synth_plain_prob=0.2,
-    val_scenes=4,
-    holdout_samples=10,
-    val_every=200,
-    checkpoint_every=50,
-)
-# ablations of lite2 (docs/benchmarks.md): without the ZNCC input; the same network from random weights
-PRESETS["lite2-no-zncc"] = replace(PRESETS["lite2"], name="lite2-no-zncc", model="lite2-no-zncc")
-PRESETS["lite2-random"] = replace(PRESETS["lite2"], name="lite2-random", backbone_init="random")
-PRESETS["lite2-no-skip"] = replace(PRESETS["lite2"], name="lite2-no-skip", model="lite2-no-skip")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -696,247 +431,314 @@ def train(
     locks held by open3d's and torch's threads), so a script calling this needs the usual
     ``if __name__ == "__main__":`` guard; the CLI has it.
     """
-    from .depth import resolve_device
+    run = _Run.start(config, Path(out), resume, model, validation)
+    try:
+        run.loop()
+    except KeyboardInterrupt:
+        if run.step > 0 and not run.checkpointed_now():
+            run.checkpoint()
+            console.info(f"train: interrupted; checkpoint {run.last_ckpt} (rerun with --resume)")
+        run.log.close()
+        raise
+    return run.finish(export)
 
-    config.validate()
-    t_start = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    ck_path = _resolve_resume(out, resume)
-    ck = load_checkpoint(ck_path) if ck_path is not None else None
-    if resume is True and ck is None:
-        console.info(f"train: no checkpoint in {checkpoint_dir(out)}; starting from step 0")
-    if ck is not None:
-        _warn_config_changes(TrainConfig.from_dict(ck["config"]), config)
 
-    random.seed(config.seed)
-    np.random.seed(config.seed % 2**32)
-    torch.manual_seed(config.seed)
-    device = resolve_device(config.device)
-    if model is None:
-        model = build_network(config)
-    model.to(device)
-    model.train()
-    if config.init and ck is None:
-        loaded, left = init_from(model, Path(config.init))
-        console.info(
-            f"train: initialised {len(loaded)} tensors from {config.init}; {len(left)} left as initialised"
+class _Run:
+    """One training run: set-up (:meth:`start`), steps (:meth:`step_once`), validation, checkpoints,
+    and the final export (:meth:`finish`)."""
+
+    def __init__(self, config: TrainConfig, out: Path) -> None:
+        self.config, self.out = config, out
+        self.t_start = time.perf_counter()
+        self.step = 0
+        self.extra: dict[str, Any] = {}
+        self.ck: dict[str, Any] | None = None
+        self.last_ckpt: Path | None = None
+        self.final_loss: float | None = None
+        self.best_path = out / "best.pt"
+        self.window: dict[str, list[float]] = {
+            k: [] for k in ("loss", "acc", "within2", "grad_norm", "data_s", "step_s")
+        }
+
+    # -- set-up ------------------------------------------------------------------------------------
+    @classmethod
+    def start(
+        cls,
+        config: TrainConfig,
+        out: Path,
+        resume: bool | str | Path,
+        model: nn.Module | None,
+        validation: list[dict[str, torch.Tensor]] | None,
+    ) -> _Run:
+        """Validate the settings, build (or resume) the model and optimizer, the validation sets and the
+        log."""
+        from .depth import resolve_device
+
+        config.validate()
+        out.mkdir(parents=True, exist_ok=True)
+        run = cls(config, out)
+        ck_path = _resolve_resume(out, resume)
+        run.ck = load_checkpoint(ck_path) if ck_path is not None else None
+        run.last_ckpt = ck_path
+        if resume is True and run.ck is None:
+            console.info(f"train: no checkpoint in {checkpoint_dir(out)}; starting from step 0")
+        if run.ck is not None:
+            _warn_config_changes(TrainConfig.from_dict(run.ck["config"]), config)
+        random.seed(config.seed)
+        np.random.seed(config.seed % 2**32)
+        torch.manual_seed(config.seed)
+        run.device = resolve_device(config.device)
+        run._build_model(model)
+        if run.ck is not None:
+            run._restore(ck_path)
+        write_json(out / "config.json", config.to_dict())
+        run.sample_opt, run.synth_opt = config.sample_options(), config.synth_options()
+        if validation is None and config.val_scenes > 0 and config.val_every > 0:
+            console.info(f"train: building {config.val_scenes} fixed synthetic validation samples")
+            validation = validation_batches(
+                run.sample_opt, run.synth_opt, config.val_scenes, config.val_patch
+            )
+        run.validation = validation or []
+        run.holdout = _holdout_batches(config, run.sample_opt) if config.holdout else []
+        run.log = TrainLog(out, run.step if run.ck is not None else None)
+        run.best = run.extra.get("best_validation")
+        run.last_val = run.extra.get("last_validation") or {}
+        return run
+
+    def _build_model(self, model: nn.Module | None) -> None:
+        config = self.config
+        self.model = model if model is not None else build_network(config)
+        self.model.to(self.device)
+        self.model.train()
+        if config.init and self.ck is None:
+            loaded, left = init_from(self.model, Path(config.init))
+            console.info(
+                f"train: initialised {len(loaded)} tensors from {config.init}; "
+                f"{len(left)} left as initialised"
+            )
+        if config.freeze:
+            frozen = [n for n, _ in self.model.named_parameters() if n.startswith(tuple(config.freeze))]
+            if not frozen:
+                raise InputError(
+                    f"freeze {list(config.freeze)}: no parameter name starts with these prefixes"
+                )
+            for n, p in self.model.named_parameters():
+                if n in frozen:
+                    p.requires_grad_(False)
+            console.info(f"train: {len(frozen)} parameter tensors frozen ({', '.join(config.freeze)})")
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        opt_cls = torch.optim.AdamW if config.optimizer == "adamw" else torch.optim.Adam
+        self.opt = opt_cls(
+            self.params, lr=config.lr, betas=tuple(config.betas), weight_decay=config.weight_decay
         )
-    if config.freeze:
-        frozen = [n for n, p in model.named_parameters() if n.startswith(tuple(config.freeze))]
-        if not frozen:
-            raise InputError(f"freeze {list(config.freeze)}: no parameter name starts with these prefixes")
-        for n, p in model.named_parameters():
-            if n in frozen:
-                p.requires_grad_(False)
-        console.info(f"train: {len(frozen)} parameter tensors frozen ({', '.join(config.freeze)})")
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt_cls = torch.optim.AdamW if config.optimizer == "adamw" else torch.optim.Adam
-    opt = opt_cls(params, lr=config.lr, betas=tuple(config.betas), weight_decay=config.weight_decay)
-    step = 0
-    extra: dict[str, Any] = {}
-    if ck is not None:
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
+
+    def _restore(self, ck_path: Path | None) -> None:
+        ck = self.ck
+        assert ck is not None
+        self.model.load_state_dict(ck["model"])
+        self.opt.load_state_dict(ck["optimizer"])
         _set_rng_state(ck["rng"])
-        step = int(ck["step"])
-        extra = dict(ck.get("extra") or {})
-        if extra.get("num_workers") not in (None, config.num_workers):
+        self.step = int(ck["step"])
+        self.extra = dict(ck.get("extra") or {})
+        if self.extra.get("num_workers") not in (None, self.config.num_workers):
             console.warn(
-                f"resuming with num_workers={config.num_workers} (checkpoint: {extra['num_workers']}): "
+                f"resuming with num_workers={self.config.num_workers} "
+                f"(checkpoint: {self.extra['num_workers']}): "
                 "the data stream continues, but not batch-for-batch as the original run"
             )
-        console.info(f"train: resumed from {ck_path} at step {step}")
-    write_json(out / "config.json", config.to_dict())
+        console.info(f"train: resumed from {ck_path} at step {self.step}")
 
-    sample_opt, synth_opt = config.sample_options(), config.synth_options()
-    if validation is None and config.val_scenes > 0 and config.val_every > 0:
-        console.info(f"train: building {config.val_scenes} fixed synthetic validation samples")
-        validation = validation_batches(sample_opt, synth_opt, config.val_scenes, config.val_patch)
-    validation = validation or []
-    holdout = _holdout_batches(config, sample_opt) if config.holdout else []
-
-    log = TrainLog(out, step if ck is not None else None)
-    best = extra.get("best_validation")
-    best_path = out / "best.pt"
-    last_val: dict[str, float] = extra.get("last_validation") or {}
-    last_ckpt: Path | None = ck_path
-    window: dict[str, list[float]] = {
-        "loss": [],
-        "acc": [],
-        "within2": [],
-        "grad_norm": [],
-        "data_s": [],
-        "step_s": [],
-    }
-    final_loss = None
-
-    def checkpoint() -> None:
-        nonlocal last_ckpt
-        last_ckpt = save_checkpoint(
-            out,
-            model,
-            opt,
-            step,
-            config,
-            {
-                "num_workers": config.num_workers,
-                "best_validation": best,
-                "last_validation": last_val,
-                "elapsed_s": extra.get("elapsed_s", 0.0) + time.perf_counter() - t_start,
-            },
-        )
-        write_json(
-            out / "summary.json",
-            {
-                "step": step,
-                "steps": config.steps,
-                "checkpoint": str(last_ckpt),
-                "validation": last_val,
-                "best": best,
-            },
-        )
-
-    def run_validation() -> None:
-        nonlocal best, last_val
-        if not validation and not holdout:
-            return
-        last_val = validate(model, validation, device)
-        if holdout:
-            hv = validate(model, holdout, device)
-            last_val.update({f"hold_{k[4:]}": v for k, v in hv.items() if k[4:] in ("geo", "abs_rel", "a1")})
-        row = {"step": step, "time_s": round(time.perf_counter() - t_start, 2), **last_val}
-        log.write(row)
-        key = "val_abs_rel" if math.isfinite(last_val.get("val_abs_rel", float("nan"))) else "val_loss"
-        if math.isfinite(last_val.get("hold_abs_rel", float("nan"))):
-            key = "hold_abs_rel"  # real held-out data decides the best weights when there is some
-        if best is None or last_val[key] < best.get(key, float("inf")):
-            best = {**last_val, "step": step}
-            export_weights(
-                model, best_path, {"train_config": config.to_dict(), "step": step, "validation": last_val}
-            )
-        console.info(
-            f"train: step {step} validation loss {last_val['val_loss']:.4f} acc {last_val['val_acc']:.3f} "
-            f"geo {last_val['val_geo']:.4f} abs_rel {last_val['val_abs_rel']:.4f}"
-            + (f"; held-out {config.holdout} abs_rel {last_val['hold_abs_rel']:.4f}" if holdout else "")
-        )
-
-    loader = None
-    if step < config.steps:
+    def _loader(self) -> torch.utils.data.DataLoader:
+        config = self.config
         excl = (config.holdout,) if config.holdout else ()
-        sources = [make_source(s, sample_opt, synth_opt, config.seed, exclude=excl) for s in config.data]
+        sources = [
+            make_source(s, self.sample_opt, self.synth_opt, config.seed, exclude=excl) for s in config.data
+        ]
         stream = TrainStream(
             sources,
-            sample_opt,
+            self.sample_opt,
             config.batch_size,
             config.seed,
-            start=step,
+            start=self.step,
             reuse=config.synth_reuse,
             weights=config.data_weights,
         )
-        loader = torch.utils.data.DataLoader(
+        return torch.utils.data.DataLoader(
             stream,
             batch_size=None,
             num_workers=config.num_workers,
-            pin_memory=device.type == "cuda",
+            pin_memory=self.device.type == "cuda",
             prefetch_factor=2 if config.num_workers > 0 else None,
             persistent_workers=False,
             # forked workers deadlock on locks held by open3d's / torch's threads in the parent
             multiprocessing_context="spawn" if config.num_workers > 0 else None,
         )
-    use_amp = config.amp and device.type == "cuda"
-    interactive = console.console.is_terminal
-    try:
+
+    # -- the loop ----------------------------------------------------------------------------------
+    def loop(self) -> None:
+        config = self.config
+        if self.step >= config.steps:
+            return
+        it = iter(self._loader())
         with console.progress() as prog:
-            task = prog.add_task("train", total=config.steps, completed=step)
-            it = iter(loader) if loader is not None else None
+            task = prog.add_task("train", total=config.steps, completed=self.step)
             t_prev = time.perf_counter()
-            while step < config.steps:
-                assert it is not None
+            while self.step < config.steps:
                 t0 = time.perf_counter()
-                batch = _to(next(it), device)
+                batch = _to(next(it), self.device)
                 t1 = time.perf_counter()
-                lr = lr_at(config, step)
-                for g in opt.param_groups:
-                    g["lr"] = lr
-                with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
-                    logits = forward(model, batch, crop=config.crop_neighbors)
-                loss = label_loss(logits, batch["label"])
-                if not torch.isfinite(loss):
-                    console.warn(f"train: non-finite loss at step {step}; update skipped")
-                    step += 1
+                if not self.step_once(batch):
                     continue
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if config.grad_clip > 0:
-                    gn = float(torch.nn.utils.clip_grad_norm_(params, config.grad_clip))
-                else:
-                    gn = float(torch.nn.utils.clip_grad_norm_(params, float("inf")))
-                opt.step()
-                step += 1
-                with torch.no_grad():
-                    pred = logits.argmax(1)
-                    lab = batch["label"]
-                    ok = lab >= 0
-                    window["acc"].append(float((pred == lab)[ok].float().mean()))
-                    window["within2"].append(float(((pred - lab).abs() <= 2)[ok].float().mean()))
-                final_loss = loss.item()
-                window["loss"].append(final_loss)
-                window["grad_norm"].append(gn)
                 now = time.perf_counter()
-                window["data_s"].append(t1 - t0)
-                window["step_s"].append(now - t_prev)
+                self.window["data_s"].append(t1 - t0)
+                self.window["step_s"].append(now - t_prev)
                 t_prev = now
-                prog.update(task, advance=1, description=f"train loss {final_loss:.3f}")
-                if step % config.log_every == 0 or step == config.steps:
-                    row = {k: float(np.mean(v)) for k, v in window.items() if v}
-                    row.update(
-                        step=step,
-                        time_s=round(now - t_start, 2),
-                        lr=lr,
-                        samples_per_s=config.batch_size / max(row.get("step_s", 1e-9), 1e-9),
-                    )
-                    log.write(row)
-                    if not interactive and step % (5 * config.log_every) == 0:
-                        console.info(
-                            f"train: step {step}/{config.steps} loss {row['loss']:.4f} acc {row['acc']:.3f} "
-                            f"lr {lr:.2e} {row['step_s']:.2f} s/step (data {row['data_s']:.2f} s)"
-                        )
-                    window = {k: [] for k in window}
-                if config.val_every > 0 and step % config.val_every == 0:
-                    run_validation()
-                if config.checkpoint_every > 0 and step % config.checkpoint_every == 0:
-                    checkpoint()
-    except KeyboardInterrupt:
-        if step > 0 and (last_ckpt is None or not last_ckpt.name.endswith(f"{step:08d}.pt")):
-            checkpoint()
-            console.info(f"train: interrupted; checkpoint {last_ckpt} (rerun with --resume)")
-        log.close()
-        raise
-    if (validation or holdout) and (config.val_every <= 0 or step % config.val_every != 0 or not last_val):
-        run_validation()
-    if last_ckpt is None or not last_ckpt.name.endswith(f"{step:08d}.pt"):
-        checkpoint()
-    log.close()
-    weights = export_weights(
-        model,
-        Path(export) if export else out / "final.pt",
-        {"train_config": config.to_dict(), "step": step, "validation": last_val},
-    )
-    res = TrainResult(
-        out=str(out),
-        steps=step,
-        resumed_from=int(ck["step"]) if ck is not None else None,
-        final_loss=final_loss,
-        validation=last_val,
-        best_validation=best,
-        weights=str(weights),
-        best_weights=str(best_path) if best_path.exists() else None,
-        checkpoint=str(last_ckpt) if last_ckpt else None,
-        seconds=time.perf_counter() - t_start,
-    )
-    write_json(out / "summary.json", asdict(res))
-    return res
+                prog.update(task, advance=1, description=f"train loss {self.final_loss:.3f}")
+                if self.step % config.log_every == 0 or self.step == config.steps:
+                    self._log_window(now)
+                if config.val_every > 0 and self.step % config.val_every == 0:
+                    self.run_validation()
+                if config.checkpoint_every > 0 and self.step % config.checkpoint_every == 0:
+                    self.checkpoint()
+
+    def step_once(self, batch: dict[str, torch.Tensor]) -> bool:
+        """One optimisation step on ``batch``; False when the loss was not finite (update skipped)."""
+        config = self.config
+        self.lr = lr_at(config, self.step)
+        for g in self.opt.param_groups:
+            g["lr"] = self.lr
+        use_amp = config.amp and self.device.type == "cuda"
+        with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=use_amp):
+            logits = forward(self.model, batch, crop=config.crop_neighbors)
+        loss = label_loss(logits, batch["label"])
+        if not torch.isfinite(loss):
+            console.warn(f"train: non-finite loss at step {self.step}; update skipped")
+            self.step += 1
+            return False
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        max_norm = config.grad_clip if config.grad_clip > 0 else float("inf")
+        gn = float(torch.nn.utils.clip_grad_norm_(self.params, max_norm))
+        self.opt.step()
+        self.step += 1
+        with torch.no_grad():
+            pred = logits.argmax(1)
+            lab = batch["label"]
+            ok = lab >= 0
+            self.window["acc"].append(float((pred == lab)[ok].float().mean()))
+            self.window["within2"].append(float(((pred - lab).abs() <= 2)[ok].float().mean()))
+        self.final_loss = loss.item()
+        self.window["loss"].append(self.final_loss)
+        self.window["grad_norm"].append(gn)
+        return True
+
+    def _log_window(self, now: float) -> None:
+        config = self.config
+        row = {k: float(np.mean(v)) for k, v in self.window.items() if v}
+        row.update(
+            step=self.step,
+            time_s=round(now - self.t_start, 2),
+            lr=self.lr,
+            samples_per_s=config.batch_size / max(row.get("step_s", 1e-9), 1e-9),
+        )
+        self.log.write(row)
+        if not console.console.is_terminal and self.step % (5 * config.log_every) == 0:
+            console.info(
+                f"train: step {self.step}/{config.steps} loss {row['loss']:.4f} acc {row['acc']:.3f} "
+                f"lr {self.lr:.2e} {row['step_s']:.2f} s/step (data {row['data_s']:.2f} s)"
+            )
+        self.window = {k: [] for k in self.window}
+
+    # -- validation and checkpoints ----------------------------------------------------------------
+    def run_validation(self) -> None:
+        """Score the fixed validation batches (and the held-out sequence); export ``best.pt`` when the
+        deciding score improved (held-out abs_rel when there is real held-out data)."""
+        if not self.validation and not self.holdout:
+            return
+        config = self.config
+        last_val = validate(self.model, self.validation, self.device)
+        if self.holdout:
+            hv = validate(self.model, self.holdout, self.device)
+            last_val.update({f"hold_{k[4:]}": v for k, v in hv.items() if k[4:] in ("geo", "abs_rel", "a1")})
+        self.last_val = last_val
+        self.log.write(
+            {"step": self.step, "time_s": round(time.perf_counter() - self.t_start, 2), **last_val}
+        )
+        key = "val_abs_rel" if math.isfinite(last_val.get("val_abs_rel", float("nan"))) else "val_loss"
+        if math.isfinite(last_val.get("hold_abs_rel", float("nan"))):
+            key = "hold_abs_rel"  # real held-out data decides the best weights when there is some
+        if self.best is None or last_val[key] < self.best.get(key, float("inf")):
+            self.best = {**last_val, "step": self.step}
+            export_weights(
+                self.model,
+                self.best_path,
+                {"train_config": config.to_dict(), "step": self.step, "validation": last_val},
+            )
+        console.info(
+            f"train: step {self.step} validation loss {last_val['val_loss']:.4f} "
+            f"acc {last_val['val_acc']:.3f} "
+            f"geo {last_val['val_geo']:.4f} abs_rel {last_val['val_abs_rel']:.4f}"
+            + (f"; held-out {config.holdout} abs_rel {last_val['hold_abs_rel']:.4f}" if self.holdout else "")
+        )
+
+    def checkpointed_now(self) -> bool:
+        return self.last_ckpt is not None and self.last_ckpt.name.endswith(f"{self.step:08d}.pt")
+
+    def checkpoint(self) -> None:
+        config = self.config
+        self.last_ckpt = save_checkpoint(
+            self.out,
+            self.model,
+            self.opt,
+            self.step,
+            config,
+            {
+                "num_workers": config.num_workers,
+                "best_validation": self.best,
+                "last_validation": self.last_val,
+                "elapsed_s": self.extra.get("elapsed_s", 0.0) + time.perf_counter() - self.t_start,
+            },
+        )
+        write_json(
+            self.out / "summary.json",
+            {
+                "step": self.step,
+                "steps": config.steps,
+                "checkpoint": str(self.last_ckpt),
+                "validation": self.last_val,
+                "best": self.best,
+            },
+        )
+
+    def finish(self, export: Path | None) -> TrainResult:
+        """Last validation and checkpoint, the final weights, ``OUT/summary.json``."""
+        config = self.config
+        if (self.validation or self.holdout) and (
+            config.val_every <= 0 or self.step % config.val_every != 0 or not self.last_val
+        ):
+            self.run_validation()
+        if not self.checkpointed_now():
+            self.checkpoint()
+        self.log.close()
+        weights = export_weights(
+            self.model,
+            Path(export) if export else self.out / "final.pt",
+            {"train_config": config.to_dict(), "step": self.step, "validation": self.last_val},
+        )
+        res = TrainResult(
+            out=str(self.out),
+            steps=self.step,
+            resumed_from=int(self.ck["step"]) if self.ck is not None else None,
+            final_loss=self.final_loss,
+            validation=self.last_val,
+            best_validation=self.best,
+            weights=str(weights),
+            best_weights=str(self.best_path) if self.best_path.exists() else None,
+            checkpoint=str(self.last_ckpt) if self.last_ckpt else None,
+            seconds=time.perf_counter() - self.t_start,
+        )
+        write_json(self.out / "summary.json", asdict(res))
+        return res
 
 
 def _holdout_batches(config: TrainConfig, sample_opt: SampleOptions) -> list[dict[str, torch.Tensor]]:

@@ -27,11 +27,12 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from .errors import WorkspaceError
+
+if TYPE_CHECKING:  # numpy is imported where it is used: the CLI imports this module for --help
+    import numpy as np
 
 DEFAULT_WORKSPACE = "deepmvs-ws"
 TMP_MARK = ".tmp-"
@@ -114,6 +115,8 @@ def write_json(path: Path, obj: Any) -> None:
 def write_npz(path: Path, compress: bool = True, **arrays: np.ndarray) -> None:
     """Write an .npz atomically (``np.savez`` would append '.npz' to a name without it), flushed to
     disk before the rename."""
+    import numpy as np
+
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         (np.savez_compressed if compress else np.savez)(f, **arrays)
         f.flush()
@@ -121,6 +124,8 @@ def write_npz(path: Path, compress: bool = True, **arrays: np.ndarray) -> None:
 
 
 def _json_default(o: Any) -> Any:
+    import numpy as np
+
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):

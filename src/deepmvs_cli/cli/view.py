@@ -1,7 +1,6 @@
 """``deepmvs preview`` and ``deepmvs report``: looking at results without a display.
 
-Registered on the main click group (imported at the end of :mod:`deepmvs_cli.cli`). Data (output
-paths, JSON) goes to stdout; logs go to stderr.
+Data (output paths, JSON) goes to stdout; logs go to stderr.
 """
 
 from __future__ import annotations
@@ -12,13 +11,14 @@ from typing import Any
 
 import click
 
-from . import console
-from .cli import cli, json_option, workspace_option
-from .errors import InputError
-from .workspace import Workspace
+from .. import console
+from ..errors import InputError
+from ..workspace import Workspace
+from .base import command
+from .options import json_option, workspace_option
 
 
-@cli.command("preview")
+@command("preview")
 @click.argument(
     "input_path", metavar="[INPUT]", required=False, type=click.Path(dir_okay=False, path_type=Path)
 )
@@ -105,7 +105,7 @@ def preview_cmd(
       deepmvs preview gt_mesh.ply -o mesh.png --width 1600
       deepmvs preview --sheet -w ws -o sheet.png --max-views 8
     """
-    from .preview import RenderOptions, ViewRequest, contact_sheet, parse_color, render_file, write_png
+    from ..preview import RenderOptions, ViewRequest, contact_sheet, parse_color, render_file, write_png
 
     ws = Workspace(workspace) if workspace is not None else None
     if sheet:
@@ -151,7 +151,7 @@ def preview_cmd(
     click.echo(json.dumps(summary, indent=2, default=str) if as_json else str(output))
 
 
-@cli.command("report")
+@command("report")
 @workspace_option
 @click.option(
     "--gt",
@@ -183,7 +183,7 @@ def report_cmd(
       deepmvs report -w ws
       deepmvs synth scene/ && ... && deepmvs report -w ws --gt scene/depth
     """
-    from .report import ReportOptions, build_report
+    from ..report import ReportOptions, build_report
 
     ws = Workspace(workspace)
     res = build_report(
@@ -194,3 +194,6 @@ def report_cmd(
         click.echo(json.dumps(vars(res), indent=2, default=str))
     else:
         click.echo(res.path)
+
+
+COMMANDS = [preview_cmd, report_cmd]

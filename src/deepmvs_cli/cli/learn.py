@@ -1,4 +1,4 @@
-"""``deepmvs train`` and ``deepmvs eval`` (registered on the main click group)."""
+"""``deepmvs train`` and ``deepmvs eval``: learning the matcher and scoring depth maps."""
 
 from __future__ import annotations
 
@@ -9,26 +9,19 @@ from typing import Any
 
 import click
 
-from . import console
-from .cli import cli, range_option, refine_options
-from .errors import InputError
-
-
-def _parse_sets(items: tuple[str, ...]) -> dict[str, str]:
-    out = {}
-    for it in items:
-        key, sep, value = it.partition("=")
-        if not sep or not key.strip():
-            raise InputError(f"--set {it!r}: write KEY=VALUE (e.g. --set patch=96x128)")
-        out[key.strip().replace("-", "_")] = value
-    return out
+from .. import console
+from ..errors import InputError
+from ..settings import DepthOptions
+from ..train_config import TrainConfig, parse_sets, resolve_config
+from .base import command
+from .options import overrides, settings_options, to_settings
 
 
 def _print_presets() -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from .train import PRESETS, TrainConfig
+    from ..train_config import PRESETS, TrainConfig
 
     names = list(PRESETS)
     t = Table(title="deepmvs train presets (--preset NAME, change any value with --set KEY=VALUE)")
@@ -41,7 +34,7 @@ def _print_presets() -> None:
     Console(file=sys.stdout, soft_wrap=False, width=160).print(t)
 
 
-@cli.command()
+@command("train")
 @click.option(
     "-o",
     "--out",
@@ -49,7 +42,9 @@ def _print_presets() -> None:
     default=None,
     help="Output folder (checkpoints, logs, weights).",
 )
-@click.option("--preset", default=None, help="Settings preset: lite (CPU), paper-stage1, paper-stage2.")
+@click.option(
+    "--preset", default=None, help="Settings preset: lite, lite2, paper-stage1, paper-stage2 (see --list)."
+)
 @click.option(
     "--data",
     "data",
@@ -78,23 +73,7 @@ def _print_presets() -> None:
     default=None,
     help="Where the final weights go (default OUT/final.pt).",
 )
-@click.option("--steps", type=click.IntRange(min=0), default=None)
-@click.option("--batch-size", type=click.IntRange(min=1), default=None)
-@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None)
-@click.option("--seed", type=int, default=None)
-@click.option(
-    "--workers", "num_workers", type=click.IntRange(min=0), default=None, help="Data loader workers."
-)
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None)
-@click.option(
-    "--val-every", type=click.IntRange(min=0), default=None, help="Validate every N steps (0: never)."
-)
-@click.option(
-    "--textures",
-    type=click.Path(exists=True, file_okay=False),
-    default=None,
-    help="A folder of photos used as synthetic textures (besides scikit-image's samples).",
-)
+@settings_options(TrainConfig, override=True)
 @click.option(
     "--set",
     "sets",
@@ -127,47 +106,31 @@ def train(
       deepmvs train -o runs/mine --preset lite --data demon:my_samples --set image_size=192x256
       deepmvs train --list
     """
-    from .train import PRESETS, TrainConfig
-    from .train import train as run_train
-
     if list_presets:
         _print_presets()
         return
     if out is None:
         raise InputError("name the output folder with -o/--out")
-    saved = out / "config.json"
-    if (resume or resume_from) and preset is None and saved.is_file():
-        try:
-            config = TrainConfig.from_dict(json.loads(saved.read_text()))
-        except (OSError, ValueError) as exc:
-            raise InputError(f"{saved} is unreadable ({exc}); pass --preset to start from a preset") from exc
-        console.info(f"train: settings from {saved}")
-    else:
-        name = preset or "lite"
-        if name not in PRESETS:
-            raise InputError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
-        config = PRESETS[name]
-    changes: dict[str, Any] = {k: v for k, v in kw.items() if v is not None}
+    changes = overrides(TrainConfig, kw)
     if data:
         changes["data"] = tuple(data)
     if init is not None:
         changes["init"] = str(init)
-    config = config.replace(**changes).replace(**_parse_sets(sets))
-    if config.model == "paper" and not config.init and not (resume or resume_from):
-        console.warn(
-            "paper-stage2 without --init trains the full network from scratch (the paper starts from stage 1)"
-        )
+    config = resolve_config(out, preset, bool(resume or resume_from), changes, parse_sets(sets))
+
+    from ..train import train as run_train
+
     res = run_train(config, out, resume=resume_from or resume, export=export)
     payload = dict(vars(res))
     if as_json:
-        from .eval import clean
+        from ..eval import clean
 
         click.echo(json.dumps(clean(payload), indent=2))
     else:
         click.echo(res.weights)
 
 
-@cli.command("eval")
+@command("eval")
 @click.option(
     "--demon",
     type=click.Path(exists=True, file_okay=False, path_type=Path),
@@ -206,19 +169,20 @@ def train(
 @click.option(
     "--max-depth", type=click.FloatRange(min=0, min_open=True), default=None, help="DeMoN default 10."
 )
-@click.option("--num-disparities", type=click.IntRange(min=2), default=100, show_default=True)
-@click.option(
-    "--image-height",
-    type=click.IntRange(min=0),
-    default=480,
-    show_default=True,
-    help="Dense resolution (0 keeps the size).",
+@settings_options(
+    DepthOptions,
+    only=(
+        "num_disparities",
+        "image_height",
+        "max_disparity",
+        "num_neighbors",
+        "device",
+        "aggregate",
+        "use_crf",
+        "subplane",
+        "refine_range",
+    ),
 )
-@click.option("--max-disparity", type=float, default=None, help="Override the maximum disparity.")
-@click.option("--neighbors", "num_neighbors", type=click.IntRange(1, 16), default=4, show_default=True)
-@refine_options
-@range_option
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option(
     "--thresholds",
     default=None,
@@ -258,8 +222,7 @@ def eval_cmd(
       deepmvs eval -w ws --gt gt_depth/
       deepmvs eval -w ws --gt gt_depth/ --method classical --json
     """
-    from .depth import DepthOptions
-    from .eval import (
+    from ..eval import (
         DEFAULT_THRESHOLDS,
         EvalOptions,
         evaluate_demon,
@@ -267,7 +230,7 @@ def eval_cmd(
         summarise,
         write_results,
     )
-    from .workspace import Workspace
+    from ..workspace import Workspace
 
     if (demon is None) == (workspace is None):
         raise InputError("give either --demon DIR or --workspace WS with --gt DIR")
@@ -281,17 +244,7 @@ def eval_cmd(
             raise InputError(f"--thresholds {kw['thresholds']!r}: comma-separated numbers") from exc
         if not thresholds:
             raise InputError("--thresholds needs at least one value")
-    dopt = DepthOptions(
-        num_disparities=kw["num_disparities"],
-        image_height=kw["image_height"] or None,
-        max_disparity=kw["max_disparity"],
-        num_neighbors=kw["num_neighbors"],
-        use_crf=not kw["no_crf"],
-        aggregate=kw["aggregate"],
-        subplane=not kw["no_subplane"],
-        device=kw["device"],
-        refine_range=kw["refine_range"],
-    )
+    dopt = to_settings(DepthOptions, kw)
     opts = EvalOptions(
         methods=tuple(methods) or ("classical",),
         models=tuple(models),
@@ -314,7 +267,7 @@ def eval_cmd(
     summary = summarise(rows, thresholds)
     files = write_results(out, rows, summary, title)
     if as_json:
-        from .eval import clean
+        from ..eval import clean
 
         click.echo(json.dumps(clean({"summary": summary, "images": rows, **files}), indent=2))
         return
@@ -327,7 +280,7 @@ def _print_tables(summary: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from .eval import HEADLINE_THRESHOLDS, METRIC_KEYS
+    from ..eval import HEADLINE_THRESHOLDS, METRIC_KEYS
 
     out = Console(file=sys.stdout, soft_wrap=False)
     methods = summary["methods"]
@@ -373,3 +326,6 @@ def _f(v: Any) -> str:
     except (TypeError, ValueError):
         return str(v)
     return "nan" if x != x else f"{x:.4f}"
+
+
+COMMANDS = [train, eval_cmd]
