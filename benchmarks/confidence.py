@@ -19,6 +19,7 @@ import numpy as np
 
 from deepmvs_cli.datasets import load_demon_sample, write_posed_workspace
 from deepmvs_cli.depth import DepthOptions, run_depth
+from deepmvs_cli.depthmap import read_arrays
 from deepmvs_cli.evaluate import sparsification
 from deepmvs_cli.select_views import SelectOptions, run_select
 from deepmvs_cli.workspace import Workspace
@@ -47,8 +48,8 @@ def main() -> None:
             run_select(ws, SelectOptions())
             run_depth(ws, [], True, opts)
             gt = s.depths[0]
-            with np.load(ws.depth_path(s.names[0])) as z:
-                disp, conf, photo = z["disparity"], z["confidence"], z["confidence_photometric"]
+            z = read_arrays(ws.depth_path(s.names[0]), ("disparity", "confidence", "confidence_photometric"))
+            disp, conf, photo = z["disparity"], z["confidence"], z["confidence_photometric"]
 
             d = _up(disp, gt.shape)
             pred = np.where(d > 0, 1.0 / np.maximum(d, 1e-12), 0.0)

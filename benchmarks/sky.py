@@ -18,6 +18,7 @@ import numpy as np
 
 from deepmvs_cli.datasets import PosedSample, write_posed_workspace
 from deepmvs_cli.depth import DepthOptions, run_depth
+from deepmvs_cli.depthmap import DepthMap
 from deepmvs_cli.eval import image_metrics
 from deepmvs_cli.select_views import SelectOptions, run_select
 from deepmvs_cli.synth import make_scene
@@ -50,8 +51,7 @@ def main() -> None:
                 if method == "deepmvs" and args.model:
                     opts.method_options["model"] = args.model
                 run_depth(ws, [views[0].name], False, opts)
-                with np.load(ws.depth_path(views[0].name)) as z:
-                    disp = z["disparity"]
+                disp = DepthMap.load(ws.depth_path(views[0].name)).disparity
                 sky, scene = depth == 0, depth > 0
                 m = image_metrics(disp, depth, min_depth=1e-6, max_depth=float(depth.max()))
                 print(

@@ -18,7 +18,6 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 
@@ -26,6 +25,19 @@ from . import console
 from .aggregate import aggregate_log_probs
 from .camera import Camera
 from .crf import refine
+from .depthmap import (  # disparity_preview, restore_preview, write_depth: re-exported (old home)
+    CONFIDENCE,
+    CONFIDENCE_PHOTOMETRIC,
+    DISAGREEMENT,
+    META,
+    DepthMap,
+    disparity_preview,  # noqa: F401
+    meta_of,
+    read_arrays,
+    restore_preview,
+    write_arrays,
+    write_depth,
+)
 from .errors import DeepMVSError, InputError, PipelineError, WorkspaceError
 from .images import read_rgb, workspace_rgb  # noqa: F401 - read_rgb re-exported (old name)
 from .matching import get_matcher
@@ -33,7 +45,7 @@ from .select_views import load_views, max_disparity_from_baseline
 from .settings import AGGREGATIONS, DepthOptions
 from .sparse import SparseModel, read_model
 from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, normalize_image
-from .workspace import Workspace, atomic_path, locked, write_npz
+from .workspace import Workspace, locked, write_npz
 
 SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
 
@@ -186,30 +198,6 @@ def prepare_sweep(
     )
 
 
-def disparity_preview(disparity: np.ndarray, max_disparity: float) -> np.ndarray:
-    """(H, W, 3) BGR turbo colour map of a disparity map (near = red, far/infinity = blue)."""
-    x = np.clip(disparity / max(max_disparity, 1e-12), 0, 1)
-    return cv2.applyColorMap((x * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-
-
-def write_depth(ws: Workspace, entry: dict[str, Any], camera: Camera, result, meta: dict[str, Any]) -> None:  # noqa: ANN001
-    """Write ``depth/<name>.npz`` and its ``.png`` preview (each atomically)."""
-    name = entry["name"]
-    write_npz(
-        ws.depth_path(name),
-        disparity=result.disparity,
-        disparity_label=result.disparity_label,
-        confidence=result.confidence,
-        K=camera.K.astype(np.float64),
-        cam_from_world=camera.cam_from_world.astype(np.float64),
-        image_id=np.int64(entry["id"]),
-        image_name=np.str_(name),
-        meta=np.str_(json.dumps(meta)),
-    )
-    with atomic_path(ws.depth_preview_path(name), suffix=".png") as tmp:
-        cv2.imwrite(str(tmp), disparity_preview(result.disparity, meta["max_disparity"]))
-
-
 CONSISTENCY_SCALE = 0.05  # relative depth disagreement at which the confidence falls to 1/e
 
 
@@ -224,7 +212,7 @@ def update_consistency(ws: Workspace, names: list[str], num_neighbors: int) -> l
     On the DeMoN dev samples this halves the gap to an honest confidence: the most confident half of
     the pixels has 0.66x the abs_rel of all pixels, against 0.86x for the CRF marginal alone.
     """
-    from .fuse import DepthMap, depth_disagreement
+    from .fuse import depth_disagreement
 
     views = load_views(ws)
     nbrs = {e["name"]: [n["name"] for n in e["neighbors"][:num_neighbors]] for e in views["views"]}
@@ -243,36 +231,17 @@ def update_consistency(ws: Workspace, names: list[str], num_neighbors: int) -> l
         if not path.exists() or not others:
             continue
         rel = depth_disagreement(load(name), [load(n) for n in others])
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-        photo = arrays.get("confidence_photometric", arrays["confidence"]).astype(np.float32)
-        arrays["confidence_photometric"] = photo
-        arrays["confidence"] = (photo * np.exp(-rel / CONSISTENCY_SCALE)).astype(np.float32)
-        arrays["disagreement"] = rel.astype(np.float32)
-        meta = json.loads(str(arrays["meta"])) if "meta" in arrays else {}
+        arrays = read_arrays(path)
+        photo = arrays.get(CONFIDENCE_PHOTOMETRIC, arrays[CONFIDENCE]).astype(np.float32)
+        arrays[CONFIDENCE_PHOTOMETRIC] = photo
+        arrays[CONFIDENCE] = (photo * np.exp(-rel / CONSISTENCY_SCALE)).astype(np.float32)
+        arrays[DISAGREEMENT] = rel.astype(np.float32)
+        meta = meta_of(arrays)
         meta["consistency_with"] = others
-        arrays["meta"] = np.str_(json.dumps(meta))
-        write_npz(path, **arrays)
+        arrays[META] = np.str_(json.dumps(meta))
+        write_arrays(path, arrays)
         done.append(name)
     return done
-
-
-def restore_preview(ws: Workspace, name: str) -> bool:
-    """Write the ``.png`` preview of a finished depth map when it is missing (a run killed between the
-    map and its preview); True if one was written. An unreadable map is left to the steps that read it."""
-    png = ws.depth_preview_path(name)
-    if png.exists():
-        return False
-    try:
-        with np.load(ws.depth_path(name), allow_pickle=False) as z:
-            disp = z["disparity"].astype(np.float32)
-            meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
-    except (OSError, KeyError, ValueError):
-        return False
-    top = float(meta.get("max_disparity") or (disp.max() if disp.size else 1.0) or 1.0)
-    with atomic_path(png, suffix=".png") as tmp:
-        cv2.imwrite(str(tmp), disparity_preview(disp, top))
-    return True
 
 
 @dataclass

@@ -36,7 +36,7 @@ import numpy as np
 from . import console
 from .camera import Camera
 from .depth import DepthOptions
-from .errors import InputError
+from .errors import InputError, WorkspaceError
 from .evaluate import SPARSIFICATION_FRACTIONS
 from .workspace import Workspace, atomic_path, write_json
 
@@ -391,11 +391,16 @@ def _read_prediction(ws: Workspace, name: str) -> tuple[np.ndarray, Camera, np.n
     path = ws.depth_path(name)
     if not path.exists():
         raise InputError(f"{path} is missing: no depth map for {name}")
-    with np.load(path) as z:
-        disp = z["disparity"].astype(np.float32)
-        K, pose = z["K"], z["cam_from_world"]
-        conf = z["confidence"].astype(np.float32) if "confidence" in z.files else None
-    return disp, Camera(K, pose, disp.shape[1], disp.shape[0]), conf
+    from . import depthmap as dm
+
+    z = dm.read_arrays(path, (dm.DISPARITY, dm.K, dm.CAM_FROM_WORLD, dm.CONFIDENCE))
+    if not {dm.DISPARITY, dm.K, dm.CAM_FROM_WORLD} <= z.keys():
+        raise WorkspaceError(
+            f"{path} is not a deepmvs depth map (no disparity, K or cam_from_world); {dm.FIX}"
+        )
+    disp = z[dm.DISPARITY].astype(np.float32)
+    conf = z[dm.CONFIDENCE].astype(np.float32) if dm.CONFIDENCE in z else None
+    return disp, Camera(z[dm.K], z[dm.CAM_FROM_WORLD], disp.shape[1], disp.shape[0]), conf
 
 
 def evaluate_demon(root: Path, work: Path, options: EvalOptions) -> list[dict[str, Any]]:

@@ -26,7 +26,7 @@ Formats (``deepmvs export -w WS --format ...``):
     ``image_names.txt`` (index -> workspace image name), indices 0..N-1 in image-id order. Intrinsics
     are written in COLMAP's pixel convention (``cx = K[0, 2] + 0.5``), as ``colmap2mvsnet.py`` does.
 
-Everything here reads ``depth/<name>.npz`` (:class:`deepmvs_cli.fuse.DepthMap`) and the sparse model;
+Everything here reads ``depth/<name>.npz`` (:class:`deepmvs_cli.depthmap.DepthMap`) and the sparse model;
 every file is written atomically. Exports always rewrite their outputs (they are cheap conversions).
 """
 
@@ -45,8 +45,9 @@ import numpy as np
 
 from . import console
 from .camera import Camera, K_to_colmap
+from .depthmap import DepthMap, load_depth_maps
 from .errors import InputError, PipelineError, WorkspaceError
-from .fuse import DepthMap, FuseOptions
+from .fuse import FuseOptions
 from .images import read_bgr, read_unchanged
 from .plyfile import check_complete
 from .settings import ExportOptions
@@ -294,13 +295,6 @@ def _write_text(path: Path, text: str) -> None:
 # ------------------------------------------------------------------------------------------------
 # Workspace inputs
 # ------------------------------------------------------------------------------------------------
-def _load_maps(ws: Workspace) -> list[DepthMap]:
-    names = ws.depth_names()
-    if not names:
-        raise WorkspaceError(f"no depth maps in {ws.depth_dir}: run `deepmvs depth --all -w {ws.root}` first")
-    return [DepthMap.load(ws.depth_path(n)) for n in names]
-
-
 def _views_doc(ws: Workspace) -> dict | None:
     from .select_views import load_views
 
@@ -567,7 +561,7 @@ def run_export(
     for fmt in fmts:
         t0 = time.perf_counter()
         if fmt != "mvsnet" and maps is None:
-            maps = _load_maps(ws)
+            maps = load_depth_maps(ws)
             rep.num_maps = len(maps)
         if fmt == "colmap":
             done = export_colmap(ws, maps, options)
@@ -695,7 +689,7 @@ def fuse_colmap(
     eo = ExportOptions(**{**asdict(eo), "min_confidence": options.min_confidence})
     t0 = time.perf_counter()
     if export:
-        names = export_colmap(ws, _load_maps(ws), eo)
+        names = export_colmap(ws, load_depth_maps(ws), eo)
     else:
         if not ws.colmap_fusion_cfg_path.is_file():
             raise WorkspaceError(

@@ -21,47 +21,13 @@ import numpy as np
 
 from . import console
 from .camera import Camera
-from .errors import InputError, PipelineError, WorkspaceError
+from .depthmap import DepthMap, load_depth_maps  # DepthMap, load_depth_maps: re-exported (old home)
+from .errors import InputError, PipelineError
 from .images import try_read_rgb
 from .plyfile import write_verified
 from .select_views import load_views
 from .settings import FuseOptions
 from .workspace import Workspace, locked
-
-
-@dataclass
-class DepthMap:
-    """A stored depth result. ``camera`` is at the map's resolution (array-index pixel convention)."""
-
-    image_id: int
-    name: str
-    disparity: np.ndarray
-    confidence: np.ndarray
-    camera: Camera
-
-    @classmethod
-    def load(cls, path: Path) -> DepthMap:
-        fix = "rerun `deepmvs depth --overwrite`"
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                disp = z["disparity"].astype(np.float32)
-                conf = z["confidence"].astype(np.float32)
-                K, pose = np.asarray(z["K"], np.float64), np.asarray(z["cam_from_world"], np.float64)
-                image_id, name = int(z["image_id"]), str(z["image_name"])
-        except (OSError, KeyError, ValueError, TypeError) as exc:
-            raise WorkspaceError(f"{path} is not a deepmvs depth map ({exc}); {fix}") from exc
-        if disp.ndim != 2 or conf.shape != disp.shape or K.shape != (3, 3) or pose.shape != (3, 4):
-            raise WorkspaceError(
-                f"{path}: disparity {disp.shape}, confidence {conf.shape}, K {K.shape} and cam_from_world "
-                f"{pose.shape} do not fit together (H x W, H x W, 3 x 3, 3 x 4); {fix}"
-            )
-        H, W = disp.shape
-        cx, cy = K[0, 2], K[1, 2]
-        if not (np.isfinite(K).all() and np.isfinite(pose).all() and -1 <= cx <= W and -1 <= cy <= H):
-            raise WorkspaceError(
-                f"{path}: its K (principal point {cx:.4g}, {cy:.4g}) does not describe a {W} x {H} map; {fix}"
-            )
-        return cls(image_id, name, disp, conf, Camera(K, pose, W, H))
 
 
 @dataclass
@@ -245,14 +211,6 @@ def ply_output(ws: Workspace, output: Path | None, default: Path) -> Path:
     if out.suffix.lower() != ".ply":
         raise InputError(f"output {out} must end in .ply")
     return out
-
-
-def load_depth_maps(ws: Workspace) -> list[DepthMap]:
-    """Every finished depth map of the workspace, sorted by image name."""
-    names = ws.depth_names()
-    if not names:
-        raise WorkspaceError(f"no depth maps in {ws.depth_dir}: run `deepmvs depth --all -w {ws.root}` first")
-    return [DepthMap.load(ws.depth_path(n)) for n in names]
 
 
 @locked("fuse")

@@ -24,7 +24,6 @@ defaults to 4 voxels; the Poisson octree depth defaults to ``ceil(log2(extent / 
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -33,8 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from . import console
-from .errors import InputError, PipelineError
-from .fuse import DepthMap, FuseOptions, load_depth_maps, ply_output
+from .depthmap import DepthMap, load_depth_maps, read_meta
+from .errors import InputError, PipelineError, WorkspaceError
+from .fuse import FuseOptions, ply_output
 from .images import try_read_rgb
 from .plyfile import write_verified
 from .settings import MeshOptions
@@ -106,9 +106,8 @@ def pixel_footprint(maps: list[DepthMap]) -> float:
 def _map_max_depth(ws: Workspace, name: str) -> float:
     """Depth of the first non-zero sweep plane of a stored map, or inf when its meta lacks the sweep."""
     try:
-        with np.load(ws.depth_path(name)) as z:
-            meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
-    except (OSError, ValueError):
+        meta = read_meta(ws.depth_path(name))
+    except (WorkspaceError, ValueError):
         return math.inf
     md, nd = meta.get("max_disparity"), meta.get("num_disparities")
     if md and nd and nd > 1:

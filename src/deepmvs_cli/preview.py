@@ -25,7 +25,6 @@ Conventions are those of :mod:`deepmvs_cli.camera` (``cam_from_world``, OpenCV a
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -36,6 +35,7 @@ import cv2
 import numpy as np
 import torch
 
+from . import depthmap as dm
 from .camera import Camera
 from .errors import InputError, WorkspaceError
 from .images import try_read_rgb
@@ -723,12 +723,12 @@ class DepthView:
 def load_depth_view(ws: Workspace, name: str) -> DepthView:
     path = ws.depth_path(name)
     try:
-        with np.load(path) as z:
-            disp = z["disparity"].astype(np.float32)
-            conf = z["confidence"].astype(np.float32) if "confidence" in z.files else np.ones_like(disp)
-            meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
-            image_id = int(z["image_id"]) if "image_id" in z.files else -1
-    except (OSError, KeyError, ValueError) as exc:
+        z = dm.read_arrays(path, (dm.DISPARITY, dm.CONFIDENCE, dm.META, dm.IMAGE_ID))
+        disp = z[dm.DISPARITY].astype(np.float32)
+        conf = z[dm.CONFIDENCE].astype(np.float32) if dm.CONFIDENCE in z else np.ones_like(disp)
+        meta = dm.meta_of(z)
+        image_id = int(z[dm.IMAGE_ID]) if dm.IMAGE_ID in z else -1
+    except (KeyError, ValueError) as exc:
         raise WorkspaceError(
             f"{path} is not a deepmvs depth map ({exc}); rerun `deepmvs depth --overwrite`"
         ) from exc
@@ -822,6 +822,4 @@ def contact_sheet(
 
 
 def _depth_to_rgb(dv: DepthView) -> np.ndarray:
-    from .depth import disparity_preview
-
-    return disparity_preview(dv.disparity, dv.max_disparity)
+    return dm.disparity_preview(dv.disparity, dv.max_disparity)

@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from . import __version__, console
+from .depthmap import disparity_preview
 from .errors import DeepMVSError, InputError
 from .images import try_read_rgb
 from .preview import (
@@ -547,8 +548,6 @@ def _view_row(
         except DeepMVSError as exc:
             meta_rows.append(("depth", f'<span class="warn">{_e(exc)}</span>'))
     if dv is not None:
-        from .depth import disparity_preview
-
         small_d = _thumb(dv.disparity, tw, cv2.INTER_NEAREST)
         small_c = _thumb(dv.confidence, tw, cv2.INTER_AREA)
         hd = save(f"view{i:04d}_disparity.png", disparity_preview(small_d, dv.max_disparity))
