@@ -29,6 +29,38 @@ class PosedSample:
     depths: list[np.ndarray | None]
 
 
+# Ground-truth depth files: the one lookup rule, used by eval, report, training and the DeMoN reader.
+GT_FILE_NAMES = "<image name>.npy (e.g. IMG_1.jpg.npy) or <name without extension>.npy (IMG_1.npy)"
+
+
+def gt_path(gt_dir: Path, name: str) -> Path | None:
+    """The GT depth file of image ``name`` in ``gt_dir``, in this order: ``<gt>/<image name>.npy``,
+    else ``<gt>/<name without extension>.npy``; None if neither exists."""
+    for p in (Path(gt_dir) / f"{name}.npy", (Path(gt_dir) / name).with_suffix(".npy")):
+        if p.is_file():
+            return p
+    return None
+
+
+def load_gt_depth(path: Path) -> np.ndarray:
+    """A GT depth map ``.npy`` as (H, W) float32; InputError naming the file for anything else
+    (pickled / object arrays are never loaded, a trailing channel of 1 is accepted)."""
+    try:
+        a = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise InputError(
+            f"{path}: not a numeric depth array ({str(exc).splitlines()[0][:100]}); "
+            "save an H x W float array with numpy.save"
+        ) from exc
+    if a.ndim == 3 and a.shape[-1] == 1:
+        a = a[..., 0]
+    if a.ndim != 2 or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        raise InputError(
+            f"{path}: a GT depth map must be an H x W numeric array, got shape {a.shape} dtype {a.dtype}"
+        )
+    return a.astype(np.float32)
+
+
 def load_demon_sample(folder: Path) -> PosedSample:
     """A DPSNet/DeMoN-format two-view sample: ``0000.jpg``, ``0001.jpg``, ``000{0,1}.npy`` depth,
     ``cam.txt`` (3 x 3 K, shared) and ``poses.txt`` (one row-major 3 x 4 ``cam_from_world`` a line).
@@ -49,11 +81,11 @@ def load_demon_sample(folder: Path) -> PosedSample:
     Kidx = K_from_colmap(K)
     for p, pose in zip(images, poses, strict=True):
         rgb = read_rgb(p)
-        d = folder / f"{p.stem}.npy"
+        d = gt_path(folder, p.name)
         names.append(p.name)
         rgbs.append(rgb)
         cams.append(Camera(Kidx, pose, rgb.shape[1], rgb.shape[0]))
-        depths.append(np.load(d).astype(np.float32) if d.exists() else None)
+        depths.append(None if d is None else load_gt_depth(d))
     return PosedSample(names, rgbs, cams, depths)
 
 

@@ -406,7 +406,7 @@ def _read_prediction(ws: Workspace, name: str) -> tuple[np.ndarray, Camera, np.n
 def evaluate_demon(root: Path, work: Path, options: EvalOptions) -> list[dict[str, Any]]:
     """Run every method on every sample (view 0 = reference, the other views its neighbours, given
     poses; max disparity 1 / min_depth; GT masked to [min_depth, max_depth], default [0.5, 10])."""
-    from .datasets import load_demon_sample, write_posed_workspace
+    from .datasets import GT_FILE_NAMES, load_demon_sample, write_posed_workspace
     from .depth import run_depth
     from .select_views import SelectOptions, run_select
 
@@ -423,7 +423,7 @@ def evaluate_demon(root: Path, work: Path, options: EvalOptions) -> list[dict[st
             sample = load_demon_sample(sdir)
             if sample.depths[0] is None:
                 raise InputError(
-                    f"{sdir}: the reference view has no GT depth ({Path(sample.names[0]).stem}.npy)"
+                    f"{sdir}: the reference view {sample.names[0]} has no GT depth ({GT_FILE_NAMES})"
                 )
             for label, meth, model in runs:
                 ws = Workspace(Path(work) / _safe(label) / sdir.name)
@@ -482,17 +482,17 @@ def evaluate_workspace(
     ``work/<method>``, which shares the workspace's images and model) for the images that have GT.
     Rephotography uses each reference's first ``depth.num_neighbors`` neighbours of ``views.json``.
     """
+    from .datasets import GT_FILE_NAMES, gt_path, load_gt_depth
     from .depth import run_depth
     from .images import workspace_rgb
     from .select_views import load_views, run_select
     from .sparse import read_model
-    from .train_data import gt_path, load_gt_depth
 
     ws.require_model()
     model = read_model(ws.sparse_dir)
     names = [v.name for v in model.views if gt_path(gt_dir, v.name) is not None]
     if not names:
-        raise InputError(f"{gt_dir}: no GT depth map <image name>.npy for any image of {ws.root}")
+        raise InputError(f"{gt_dir}: no GT depth map {GT_FILE_NAMES} for any image of {ws.root}")
     runs: list[tuple[str, Workspace]] = []
     if methods is None:
         names = [n for n in names if ws.depth_path(n).exists()]

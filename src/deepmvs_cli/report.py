@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from . import __version__, console
+from .datasets import GT_FILE_NAMES, gt_path, load_gt_depth
 from .depthmap import disparity_preview
 from .errors import DeepMVSError, InputError
 from .images import try_read_rgb
@@ -139,7 +140,8 @@ def step_timings(ws: Workspace) -> list[dict[str, Any]]:
 
 
 def completeness(ws: Workspace, names: list[str], gt_dir: Path, scale_mode: str = "median") -> dict[str, Any]:
-    """Completeness curves of the depth maps against ``gt_dir/<image name>.npy`` (see module docstring).
+    """Completeness curves of the depth maps against their GT in ``gt_dir`` (:func:`datasets.gt_path`:
+    ``<image name>.npy`` or ``<name without extension>.npy``; see the module docstring).
 
     Raises:
         InputError: no depth map has a GT file, or a GT file is unreadable.
@@ -148,16 +150,11 @@ def completeness(ws: Workspace, names: list[str], gt_dir: Path, scale_mode: str 
         raise InputError(f"--gt-scale {scale_mode!r}: choose median or none")
     pairs = []
     for name in names:
-        gp = Path(gt_dir) / f"{name}.npy"
-        if not gp.is_file():
+        gp = gt_path(gt_dir, name)
+        if gp is None:
             continue
-        try:
-            gt = np.load(gp).astype(np.float64)
-        except (OSError, ValueError) as exc:
-            raise InputError(f"cannot read GT depth {gp}: {exc}") from exc
+        gt = load_gt_depth(gp).astype(np.float64)
         dv = load_depth_view(ws, name)
-        if gt.ndim != 2:
-            raise InputError(f"{gp}: expected an H x W depth map, got shape {gt.shape}")
         h, w = dv.disparity.shape
         if gt.shape != (h, w):
             gt = cv2.resize(gt, (w, h), interpolation=cv2.INTER_NEAREST)
@@ -167,8 +164,7 @@ def completeness(ws: Workspace, names: list[str], gt_dir: Path, scale_mode: str 
         pairs.append((name, gt[valid], pred[valid]))
     if not pairs:
         raise InputError(
-            f"no GT depth for any depth map in {gt_dir}: expected files named <image name>.npy "
-            f"(e.g. {names[0] + '.npy' if names else 'IMG_0001.jpg.npy'})"
+            f"no GT depth for any depth map in {gt_dir}: expected files named {GT_FILE_NAMES}"
         )
     scale = 1.0
     if scale_mode == "median":

@@ -53,6 +53,7 @@ import torch  # noqa: E402
 from torch.utils.data import IterableDataset, get_worker_info  # noqa: E402
 
 from .camera import Camera, K_from_colmap  # noqa: E402
+from .datasets import GT_FILE_NAMES, gt_path, load_gt_depth  # noqa: E402 - the last two re-exported (old home)
 from .errors import InputError  # noqa: E402
 from .images import read_bgr, read_exr, read_rgb, read_unchanged, try_read_rgb  # noqa: E402
 from .select_views import SelectOptions, max_disparity_from_depths  # noqa: E402
@@ -520,7 +521,8 @@ class MVSSynthSource(_FileSource):
 
 class DemonSource(_FileSource):
     """DPSNet/DeMoN-format folders (:func:`deepmvs_cli.datasets.load_demon_sample`): ``root`` is one
-    sample or holds sample folders (any number of views each; depth ``<stem>.npy``, 0 = invalid)."""
+    sample or holds sample folders (any number of views each; depth :func:`~deepmvs_cli.datasets.gt_path`,
+    0 = invalid)."""
 
     name = "demon"
 
@@ -569,7 +571,9 @@ class ColmapGTSource(_FileSource):
         model = read_model(self.ws.sparse_dir)
         self.views = [v for v in model.views if gt_path(self.gt_dir, v.name) is not None]
         if len(self.views) < 2:
-            raise InputError(f"{self.gt_dir}: fewer than 2 workspace images have a GT depth map <name>.npy")
+            raise InputError(
+                f"{self.gt_dir}: fewer than 2 workspace images have a GT depth map {GT_FILE_NAMES}"
+            )
         super().__init__([(str(self.ws.root), len(self.views))], size)
 
     def sequence(self, key: Any) -> FrameSequence:
@@ -668,33 +672,6 @@ class PosedRGBDSource(_FileSource):
         return FrameSequence(
             f"{self.name}:{seq.name}", cams, load, selector=InferenceSelector(cams, self.options, self.seed)
         )
-
-
-def gt_path(gt_dir: Path, name: str) -> Path | None:
-    """``<gt>/<image name>.npy``, else ``<gt>/<name without extension>.npy``; None if neither exists."""
-    for p in (Path(gt_dir) / f"{name}.npy", (Path(gt_dir) / name).with_suffix(".npy")):
-        if p.is_file():
-            return p
-    return None
-
-
-def load_gt_depth(path: Path) -> np.ndarray:
-    """A GT depth map ``.npy`` as (H, W) float32; InputError naming the file for anything else
-    (pickled / object arrays are never loaded, a trailing channel of 1 is accepted)."""
-    try:
-        a = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise InputError(
-            f"{path}: not a numeric depth array ({str(exc).splitlines()[0][:100]}); "
-            "save an H x W float array with numpy.save"
-        ) from exc
-    if a.ndim == 3 and a.shape[-1] == 1:
-        a = a[..., 0]
-    if a.ndim != 2 or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
-        raise InputError(
-            f"{path}: a GT depth map must be an H x W numeric array, got shape {a.shape} dtype {a.dtype}"
-        )
-    return a.astype(np.float32)
 
 
 # --- synthetic ------------------------------------------------------------------------------------
