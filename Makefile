@@ -6,7 +6,7 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.deepmvs-installed
 
-.PHONY: setup demo test lint clean-venv
+.PHONY: setup demo test test-fast lint clean-venv
 
 setup: $(STAMP)
 
@@ -27,6 +27,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests
+
+# the quick loop while developing: no end-to-end, real-data or training tests (`make test` runs all)
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow and not realdata and not train" tests
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from deepmvs_cli.depth import DepthOptions
-from deepmvs_cli.pipeline import evaluate_posed_sample
+from deepmvs_cli.eval import evaluate_posed_sample
 from deepmvs_cli.workspace import Workspace
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demon_test_dev"

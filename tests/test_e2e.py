@@ -7,7 +7,7 @@ import pytest
 from click.testing import CliRunner
 
 from deepmvs_cli.cli import cli
-from deepmvs_cli.pipeline import evaluate_against_synth
+from deepmvs_cli.eval import evaluate_against_synth
 from deepmvs_cli.workspace import Workspace
 
 pytestmark = pytest.mark.slow

@@ -11,15 +11,8 @@ from click.testing import CliRunner
 
 from deepmvs_cli.camera import Camera, K_to_colmap
 from deepmvs_cli.cli import cli
-from deepmvs_cli.eval import (
-    completeness_curve,
-    geometric_error,
-    group_of,
-    image_metrics,
-    photometric_error,
-    plot_completeness,
-    summarise,
-)
+from deepmvs_cli.eval import group_of, image_metrics, plot_completeness, summarise
+from deepmvs_cli.metrics import disparity_completeness, geometric_error, photometric_error
 from helpers import pinhole, render_plane, rot_y, texture
 
 W, H = 128, 96
@@ -103,7 +96,7 @@ def test_gt_mask_and_resizing():
     )
 
 
-def test_completeness_curve_is_monotone_and_exact():
+def test_disparity_completeness_is_monotone_and_exact():
     rng = np.random.default_rng(0)
     gt = rng.uniform(0.1, 2.0, (40, 50))
     pred = gt + rng.normal(0, 0.05, gt.shape)
@@ -111,7 +104,7 @@ def test_completeness_curve_is_monotone_and_exact():
     mask = np.ones_like(gt, bool)
     mask[:, :3] = False
     t = np.linspace(0.0, 0.3, 31)
-    c = completeness_curve(pred, gt, mask, t)
+    c = disparity_completeness(pred, gt, mask, t)
     assert np.all(np.diff(c) >= 0) and c[0] == 0.0 and 0 < c[-1] <= 1
     err = np.abs(pred - gt)[mask]
     assert c[10] == pytest.approx(np.mean(np.nan_to_num(err, nan=np.inf) < t[10]))
@@ -128,7 +121,7 @@ def test_rephotography_needs_the_right_disparity():
 
 
 def test_sparsification_ranks_pixels_by_confidence():
-    from deepmvs_cli.evaluate import sparsification
+    from deepmvs_cli.metrics import sparsification
 
     rng = np.random.default_rng(0)
     gt = rng.uniform(1.0, 5.0, (40, 50))

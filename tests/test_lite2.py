@@ -22,6 +22,8 @@ from deepmvs_cli.network import (
 )
 from test_network import _batch, _sweep
 
+pytestmark = pytest.mark.train  # `make test-fast` skips the training tests
+
 
 def _fake_mobilenet(path, seed: int = 0):
     """A torchvision-shaped MobileNetV2 state_dict: our stem's keys (random values) + later blocks."""

@@ -3,7 +3,7 @@
 import pytest
 
 from deepmvs_cli.depth import DepthOptions
-from deepmvs_cli.pipeline import evaluate_posed_sample
+from deepmvs_cli.eval import evaluate_posed_sample
 from deepmvs_cli.workspace import Workspace
 
 pytestmark = pytest.mark.realdata

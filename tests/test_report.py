@@ -15,7 +15,7 @@ from click.testing import CliRunner
 
 from deepmvs_cli.cli import cli
 from deepmvs_cli.errors import InputError
-from deepmvs_cli.report import THRESHOLDS, ReportOptions, build_report, completeness, plot_curves
+from deepmvs_cli.report import THRESHOLDS, ReportOptions, build_report, depth_completeness, plot_curves
 from deepmvs_cli.workspace import Workspace, write_npz
 from test_preview import build_tiny_workspace
 
@@ -82,15 +82,15 @@ def test_completeness_scale_and_missing_predictions(tmp_path, tiny):
     write_npz(ws.depth_path(name), **{**arrays, "disparity": disp})
     valid_gt = np.load(gt / f"{name}.npy") > 0
     expect = float((valid_gt[:, 40:]).sum() / valid_gt.sum())
-    c = completeness(ws, [name], gt, "median")
+    c = depth_completeness(ws, [name], gt, "median")
     assert c["scale"] == pytest.approx(0.5, rel=1e-4)
     assert c["at"]["1%"] == pytest.approx(expect, abs=1e-6)
     assert c["all"][-1] == pytest.approx(expect, abs=1e-6)  # missing pixels never count
-    raw = completeness(ws, [name], gt, "none")
+    raw = depth_completeness(ws, [name], gt, "none")
     assert raw["at"]["10%"] == 0.0  # 100 % error everywhere without alignment
     assert len(raw["all"]) == len(THRESHOLDS) and raw["all"] == sorted(raw["all"])
     with pytest.raises(InputError, match="no GT depth"):
-        completeness(ws, [name], tmp_path, "median")
+        depth_completeness(ws, [name], tmp_path, "median")
 
 
 def test_report_on_a_bare_workspace(tmp_path, tiny):

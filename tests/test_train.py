@@ -43,6 +43,8 @@ from deepmvs_cli.train_data import (
 )
 from helpers import pinhole, render_plane, rot_y, texture
 
+pytestmark = pytest.mark.train  # `make test-fast` skips the training tests
+
 D = 16
 TINY_SYNTH = SynthOptions(
     size=(64, 80),

@@ -24,6 +24,8 @@ from deepmvs_cli.train_data import (
     make_source,
 )
 
+pytestmark = pytest.mark.train  # `make test-fast` skips the training tests
+
 D = 16
 OPT = SampleOptions(patch=(32, 48), num_planes=D, max_neighbors=2, min_valid=0.5, image_size=(64, 80))
 

@@ -10,7 +10,8 @@ Metrics per reference image, then averaged over the images (and per group of DeM
 * **completeness**: the fraction of GT pixels whose disparity error is below a threshold, over a range of
   thresholds (also drawn as a PNG);
 * the standard depth metrics abs_rel, abs_diff, sq_rel, rmse, rmse_log, a1 / a2 / a3
-  (:func:`deepmvs_cli.evaluate.depth_metrics`), GT masked to [min_depth, max_depth].
+  (:func:`deepmvs_cli.metrics.depth_metrics`; every metric lives in :mod:`deepmvs_cli.metrics`,
+  every evaluation run here), GT masked to [min_depth, max_depth].
 
 Inputs: a folder of DPSNet/DeMoN-format samples (each run through the dense pipeline with its given
 poses; view 0 is the reference, the others its neighbours), or a workspace plus a folder of GT depth
@@ -25,7 +26,6 @@ from __future__ import annotations
 import dataclasses
 import shutil
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,9 +35,15 @@ import numpy as np
 
 from . import console
 from .camera import Camera
-from .depth import DepthOptions
 from .errors import InputError, WorkspaceError
-from .evaluate import SPARSIFICATION_FRACTIONS
+from .metrics import (
+    SPARSIFICATION_FRACTIONS,
+    disparity_completeness,
+    geometric_error,
+    gt_mask,
+    photometric_error,
+)
+from .settings import DepthOptions, SelectOptions
 from .workspace import Workspace, atomic_path, write_json
 
 DEFAULT_THRESHOLDS = tuple(float(x) for x in np.round(np.linspace(0.005, 0.2, 40), 4))
@@ -55,99 +61,6 @@ METRIC_KEYS = (
     "a2",
     "a3",
 )
-
-
-# --------------------------------------------------------------------------------------------------
-# Metrics
-# --------------------------------------------------------------------------------------------------
-def gt_mask(depth_gt: np.ndarray, min_depth: float = 0.0, max_depth: float = np.inf) -> np.ndarray:
-    """Pixels with GT in (min_depth, max_depth) -- the mask of :func:`evaluate.depth_metrics`."""
-    g = np.asarray(depth_gt, np.float64)
-    return np.isfinite(g) & (g > max(min_depth, 0.0)) & (g < max_depth)
-
-
-def geometric_error(disp: np.ndarray, disp_gt: np.ndarray, mask: np.ndarray) -> float:
-    """Mean |disp - disp_gt| over ``mask`` (NaN when the mask is empty)."""
-    if not mask.any():
-        return float("nan")
-    return float(np.mean(np.abs(disp[mask].astype(np.float64) - disp_gt[mask])))
-
-
-def completeness_curve(
-    disp: np.ndarray, disp_gt: np.ndarray, mask: np.ndarray, thresholds: tuple[float, ...] | np.ndarray
-) -> np.ndarray:
-    """Fraction of the GT pixels (``mask``) whose |disp - disp_gt| is below each threshold. A pixel
-    without a prediction (NaN / negative disparity) never counts as complete. Non-decreasing."""
-    t = np.asarray(thresholds, np.float64)
-    n = int(mask.sum())
-    if n == 0:
-        return np.full(len(t), np.nan)
-    d = disp[mask].astype(np.float64)
-    err = np.where(np.isfinite(d) & (d >= 0), np.abs(d - disp_gt[mask]), np.inf)
-    err.sort()
-    return np.searchsorted(err, t, side="left") / n
-
-
-def rephoto(
-    ref_camera: Camera,
-    disparity: np.ndarray,
-    nbr_images: list[np.ndarray],
-    nbr_cameras: list[Camera],
-) -> tuple[np.ndarray, np.ndarray]:
-    """Rephotography of the reference from its neighbours with ``disparity`` (H x W, at the resolution
-    of ``ref_camera``; 0 = infinity, negative / NaN = no prediction).
-
-    Returns ((H, W, 3) float32 per-channel median of the valid neighbour samples in [0, 1], NaN where
-    no neighbour sees the pixel; (H, W) int count of valid samples).
-    """
-    H, W = disparity.shape
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    rays = np.stack([u.ravel(), v.ravel(), np.ones(H * W)])
-    rays = np.linalg.inv(ref_camera.K) @ rays  # (3, HW), camera z = 1
-    d = disparity.astype(np.float64).ravel()
-    have = np.isfinite(d) & (d >= 0)
-    d = np.where(have, d, 0.0)
-    samples = np.full((len(nbr_images), H, W, 3), np.nan, np.float32)
-    for i, (img, cam) in enumerate(zip(nbr_images, nbr_cameras, strict=True)):
-        R, t = cam.relative_to(ref_camera)
-        x = R @ rays + t[:, None] * d[None]  # homogeneous point [ray / d, 1] scaled by d >= 0
-        z = x[2]
-        front = have & (z > 1e-9)
-        zs = np.where(front, z, 1.0)
-        p = cam.K @ (x / zs)
-        mx = np.where(front, p[0], -10.0).reshape(H, W).astype(np.float32)
-        my = np.where(front, p[1], -10.0).reshape(H, W).astype(np.float32)
-        inside = (mx >= 0) & (mx <= cam.width - 1) & (my >= 0) & (my <= cam.height - 1)
-        im = img.astype(np.float32) / (255.0 if img.dtype == np.uint8 else 1.0)
-        s = cv2.remap(im, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
-        samples[i][inside] = s[inside]
-    count = np.isfinite(samples[..., 0]).sum(0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels: no neighbour sees them
-        med = np.nanmedian(samples, axis=0) if len(nbr_images) else np.full((H, W, 3), np.nan, np.float32)
-    return med.astype(np.float32), count
-
-
-def photometric_error(
-    ref_image: np.ndarray,
-    ref_camera: Camera,
-    disparity: np.ndarray,
-    nbr_images: list[np.ndarray],
-    nbr_cameras: list[Camera],
-    border: int = 0,
-) -> tuple[float, int]:
-    """(mean L1 RGB rephotography error in [0, 3], number of pixels scored); see the module docstring.
-    ``ref_image`` is (H, W, 3) uint8 at the resolution of ``disparity``."""
-    med, count = rephoto(ref_camera, disparity, nbr_images, nbr_cameras)
-    ref = ref_image.astype(np.float32) / 255.0
-    ok = count > 0
-    if border > 0:
-        ok[:border] = ok[-border:] = False
-        ok[:, :border] = ok[:, -border:] = False
-    if not ok.any():
-        return float("nan"), 0
-    err = np.abs(med - ref).sum(-1)
-    return float(err[ok].mean()), int(ok.sum())
 
 
 def image_metrics(
@@ -168,7 +81,7 @@ def image_metrics(
     the rephotography runs at that resolution when a reference image, camera and neighbours are given
     (``ref_camera`` at the resolution of ``disparity``). With ``confidence`` (same grid as
     ``disparity``) also the sparsification curve (abs_rel of the most confident 10 % ... 100 %)."""
-    from .evaluate import depth_metrics, sparsification
+    from .metrics import depth_metrics, sparsification
 
     gt = np.asarray(depth_gt, np.float32)
     Hg, Wg = gt.shape
@@ -188,10 +101,10 @@ def image_metrics(
         m["sparsification"] = curve_s
         m["abs_rel@conf50"] = curve_s[4]  # the most confident half
     m["geo"] = geometric_error(disp, disp_gt, mask)
-    curve = completeness_curve(disp, disp_gt, mask, thresholds)
+    curve = disparity_completeness(disp, disp_gt, mask, thresholds)
     m["completeness"] = [float(x) for x in curve]
     for t in HEADLINE_THRESHOLDS:
-        m[f"compl@{t:g}"] = float(completeness_curve(disp, disp_gt, mask, (t,))[0])
+        m[f"compl@{t:g}"] = float(disparity_completeness(disp, disp_gt, mask, (t,))[0])
     m["photo"], m["photo_n"] = float("nan"), 0
     if ref_image is not None and ref_camera is not None and nbr_images:
         cam = ref_camera.resized(Wg, Hg) if (ref_camera.height, ref_camera.width) != (Hg, Wg) else ref_camera
@@ -408,7 +321,7 @@ def evaluate_demon(root: Path, work: Path, options: EvalOptions) -> list[dict[st
     poses; max disparity 1 / min_depth; GT masked to [min_depth, max_depth], default [0.5, 10])."""
     from .datasets import GT_FILE_NAMES, load_demon_sample, write_posed_workspace
     from .depth import run_depth
-    from .select_views import SelectOptions, run_select
+    from .select_views import run_select
 
     min_d = 0.5 if options.min_depth is None else options.min_depth
     max_d = 10.0 if options.max_depth is None else options.max_depth
@@ -589,3 +502,75 @@ def clean(obj: Any) -> Any:
     if isinstance(obj, float) and not np.isfinite(obj):
         return None
     return obj
+
+
+# --------------------------------------------------------------------------------------------------
+# Whole-pipeline scoring: the demo scene and one posed sample (benchmarks, tests)
+# --------------------------------------------------------------------------------------------------
+def evaluate_against_synth(
+    ws: Workspace, scene_dir: Path, cloud: Path, tolerance_rel: float = 0.01
+) -> dict[str, Any]:
+    """Align the workspace model to a synthetic scene's true poses (Sim3 from camera centres) and
+    measure the fused cloud against the back-projected GT depth maps.
+
+    ``tolerance_rel`` is a fraction of the scene extent (the GT bounding-box diagonal).
+    """
+    import open3d as o3d
+
+    from .metrics import backproject_depth, cloud_accuracy_completeness, sim3_from_centers
+    from .sparse import read_model
+
+    est = read_model(ws.sparse_dir)
+    gt = read_model(scene_dir / "sparse")
+    gt_by_name = {v.name: v for v in gt.views}
+    common = [v for v in est.views if v.name in gt_by_name]
+    s, R, t = sim3_from_centers(
+        np.array([v.camera.center for v in common]),
+        np.array([gt_by_name[v.name].camera.center for v in common]),
+    )
+    pcd = o3d.io.read_point_cloud(str(cloud))
+    pts = (s * np.asarray(pcd.points) @ R.T) + t
+    gt_pts = np.concatenate(
+        [
+            backproject_depth(np.load(scene_dir / "depth" / f"{v.name}.npy"), v.camera, stride=4)
+            for v in gt.views
+        ]
+    )
+    extent = float(np.linalg.norm(gt_pts.max(0) - gt_pts.min(0)))
+    res = cloud_accuracy_completeness(pts, gt_pts, tolerance_rel * extent)
+    res.update(scene_extent=extent, registered=len(common), num_views=len(gt.views))
+    return res
+
+
+def evaluate_posed_sample(
+    sample_dir: Path,
+    ws: Workspace,
+    depth_options: DepthOptions,
+    min_depth: float = 0.5,
+    max_depth: float = 10.0,
+) -> dict[str, Any]:
+    """Run the dense pipeline on a DeMoN/DPSNet-format sample with its given poses and score view 0.
+
+    The maximum disparity is 1 / ``min_depth`` unless ``depth_options`` sets one; the GT is masked to
+    [min_depth, max_depth] as in the published tables on these sets. The prediction is resized
+    (nearest) to the GT resolution.
+    """
+    import dataclasses
+
+    from .datasets import load_demon_sample, write_posed_workspace
+    from .depth import run_depth
+    from .select_views import run_select
+
+    sample = load_demon_sample(sample_dir)
+    write_posed_workspace(ws, sample, overwrite=True)
+    run_select(ws, SelectOptions())
+    if depth_options.max_disparity is None:
+        depth_options = dataclasses.replace(depth_options, max_disparity=1.0 / min_depth)
+    t0 = time.perf_counter()
+    run_depth(ws, [sample.names[0]], False, dataclasses.replace(depth_options, overwrite=True))
+    seconds = time.perf_counter() - t0
+    with np.load(ws.depth_path(sample.names[0])) as z:
+        disp, conf = z["disparity"], z["confidence"]
+    m = image_metrics(disp, sample.depths[0], min_depth=min_depth, max_depth=max_depth, confidence=conf)
+    m["seconds"] = seconds
+    return m

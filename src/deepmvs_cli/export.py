@@ -47,10 +47,9 @@ from . import console
 from .camera import Camera, K_to_colmap
 from .depthmap import DepthMap, load_depth_maps
 from .errors import InputError, PipelineError, WorkspaceError
-from .fuse import FuseOptions
 from .images import read_bgr, read_unchanged
 from .plyfile import check_complete
-from .settings import ExportOptions
+from .settings import ExportOptions, FuseOptions
 from .sparse import add_camera_copy
 from .workspace import Workspace, atomic_path, write_json
 

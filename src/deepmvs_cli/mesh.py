@@ -34,10 +34,10 @@ import numpy as np
 from . import console
 from .depthmap import DepthMap, load_depth_maps, read_meta
 from .errors import InputError, PipelineError, WorkspaceError
-from .fuse import FuseOptions, ply_output
+from .fuse import ply_output
 from .images import try_read_rgb
 from .plyfile import write_verified
-from .settings import MeshOptions
+from .settings import FuseOptions, MeshOptions
 from .workspace import Workspace
 
 METHODS = ("tsdf", "poisson")

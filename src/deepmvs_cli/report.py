@@ -36,6 +36,7 @@ from .datasets import GT_FILE_NAMES, gt_path, load_gt_depth
 from .depthmap import disparity_preview
 from .errors import DeepMVSError, InputError
 from .images import try_read_rgb
+from .metrics import fraction_below
 from .preview import (
     DepthView,
     RenderOptions,
@@ -139,9 +140,11 @@ def step_timings(ws: Workspace) -> list[dict[str, Any]]:
     return rows
 
 
-def completeness(ws: Workspace, names: list[str], gt_dir: Path, scale_mode: str = "median") -> dict[str, Any]:
-    """Completeness curves of the depth maps against their GT in ``gt_dir`` (:func:`datasets.gt_path`:
-    ``<image name>.npy`` or ``<name without extension>.npy``; see the module docstring).
+def depth_completeness(
+    ws: Workspace, names: list[str], gt_dir: Path, scale_mode: str = "median"
+) -> dict[str, Any]:
+    """Relative-depth completeness curves (:func:`metrics.relative_depth_completeness`: the fraction of GT
+    pixels within a relative depth error) of the depth maps against ``gt_dir`` (see module docstring).
 
     Raises:
         InputError: no depth map has a GT file, or a GT file is unreadable.
@@ -198,8 +201,7 @@ def completeness(ws: Workspace, names: list[str], gt_dir: Path, scale_mode: str 
 def _fractions(err: np.ndarray) -> list[float]:
     if len(err) == 0:
         return [0.0] * len(THRESHOLDS)
-    s = np.sort(err)
-    return [float(x) for x in np.searchsorted(s, THRESHOLDS, side="left") / len(s)]
+    return [float(x) for x in fraction_below(err, THRESHOLDS)]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -374,7 +376,7 @@ def build_report(ws: Workspace, options: ReportOptions = ReportOptions()) -> Rep
     steps = step_timings(ws)
     comp = None
     if options.gt_dir is not None:
-        comp = completeness(ws, [n for n in depth_names], options.gt_dir, options.gt_scale)
+        comp = depth_completeness(ws, [n for n in depth_names], options.gt_dir, options.gt_scale)
     timings["gather"] = time.perf_counter() - t0
 
     with atomic_dir(ws.report_dir) as tmp:
@@ -433,18 +435,20 @@ def build_report(ws: Workspace, options: ReportOptions = ReportOptions()) -> Rep
             comp_html = _completeness_section(comp, href, options)
 
         page = _page(
-            ws,
-            mstats,
-            sfm_log,
-            steps,
-            cloud_html,
-            comp_html,
-            view_rows,
-            names,
-            shown,
-            depth_names,
-            fused_points,
-            views_doc is not None,
+            _PageParts(
+                ws=ws,
+                model_stats=mstats,
+                sfm_log=sfm_log,
+                steps=steps,
+                cloud_html=cloud_html,
+                completeness_html=comp_html,
+                view_rows=view_rows,
+                names=names,
+                shown=shown,
+                depth_names=depth_names,
+                fused_points=fused_points,
+                has_views=views_doc is not None,
+            )
         )
         (tmp / ws.report_index_path.relative_to(ws.report_dir)).write_text(page, encoding="utf-8")
     timings["total"] = time.perf_counter() - t0
@@ -633,20 +637,29 @@ def _completeness_section(comp: dict, href: str, options: ReportOptions) -> str:
     )
 
 
-def _page(
-    ws: Workspace,
-    mstats,
-    sfm_log,
-    steps,
-    cloud_html,
-    comp_html,
-    view_rows,
-    names,
-    shown,  # noqa: ANN001
-    depth_names,
-    fused_points,
-    has_views,
-) -> str:
+@dataclass
+class _PageParts:
+    """What the report page is made of (computed by :func:`build_report`)."""
+
+    ws: Workspace
+    model_stats: dict[str, Any] | None  # sparse model statistics, or {"error": ...}
+    sfm_log: dict[str, Any] | None  # WS/logs/sfm.json
+    steps: list[dict[str, Any]]  # per-step timings
+    cloud_html: str
+    completeness_html: str
+    view_rows: list[str]
+    names: list[str]  # every view
+    shown: list[str]  # the views listed
+    depth_names: list[str]  # views with a depth map
+    fused_points: int | None
+    has_views: bool  # WS/views.json exists
+
+
+def _page(parts: _PageParts) -> str:
+    ws, mstats, sfm_log, steps = parts.ws, parts.model_stats, parts.sfm_log, parts.steps
+    cloud_html, comp_html, view_rows = parts.cloud_html, parts.completeness_html, parts.view_rows
+    names, shown, depth_names = parts.names, parts.shown, parts.depth_names
+    fused_points, has_views = parts.fused_points, parts.has_views
     result = (sfm_log or {}).get("result") or {}
     reg = (mstats or {}).get("registered_images", result.get("num_registered"))
     n_in = result.get("num_input_images")

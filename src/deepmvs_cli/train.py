@@ -153,7 +153,7 @@ def validate(
 ) -> dict[str, float]:
     """Validation of the argmax prediction: loss, label accuracy, geometric error (mean |disp - disp_gt|
     over valid GT, sky included) and the depth metrics abs_rel / a1 (GT at infinity excluded)."""
-    from .evaluate import depth_metrics
+    from .metrics import depth_metrics
 
     was_training = model.training
     model.eval()

@@ -56,7 +56,8 @@ from .camera import Camera, K_from_colmap  # noqa: E402
 from .datasets import GT_FILE_NAMES, gt_path, load_gt_depth  # noqa: E402 - the last two re-exported (old home)
 from .errors import InputError  # noqa: E402
 from .images import read_bgr, read_exr, read_rgb, read_unchanged, try_read_rgb  # noqa: E402
-from .select_views import SelectOptions, max_disparity_from_depths  # noqa: E402
+from .select_views import max_disparity_from_depths  # noqa: E402
+from .settings import SelectOptions  # noqa: E402
 from .sweep import disparity_to_label, plane_disparities, sweep_homographies  # noqa: E402
 
 #: Scene seeds of the training stream are below 2**31; validation scenes use 2**31 + i (disjoint).
