@@ -35,6 +35,7 @@ import numpy as np
 
 from .camera import Camera, K_from_colmap, K_to_colmap
 from .errors import InputError
+from .sparse import is_colmap_model
 
 POSE_FORMATS = ("colmap", "mvsnet", "transforms")
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
@@ -332,7 +333,7 @@ def detect_pose_format(path: Path) -> str:
         if re.fullmatch(r"\d+_cam\.txt", p.name):
             return "mvsnet"
     elif p.is_dir():
-        if any((p / f"images.{e}").is_file() for e in ("bin", "txt")):
+        if is_colmap_model(p):
             return "colmap"
         if (p / "transforms.json").is_file():
             return "transforms"

@@ -399,11 +399,9 @@ def _load_known_poses(path: Path, names: Sequence[str], sizes: dict[str, tuple[i
     """
     import pycolmap
 
-    path = Path(path)
-    if not path.is_dir() or not any((path / f"images.{e}").is_file() for e in ("bin", "txt")):
-        raise InputError(
-            f"known poses {path} is not a COLMAP model folder: expected cameras/images .bin or .txt files"
-        )
+    from .sparse import require_colmap_model
+
+    path = require_colmap_model(path, "known poses ")
     try:
         model = pycolmap.Reconstruction(str(path))
     except Exception as exc:

@@ -62,6 +62,23 @@ class SparseModel:
         return self.points[idx[ok]]
 
 
+MODEL_FILES = "cameras/images/points3D .bin or .txt"
+
+
+def is_colmap_model(path: Path) -> bool:
+    """The one test of a COLMAP model folder: a folder with ``images.bin`` or ``images.txt``."""
+    path = Path(path)
+    return path.is_dir() and any((path / f"images.{e}").is_file() for e in ("bin", "txt"))
+
+
+def require_colmap_model(path: Path, what: str = "") -> Path:
+    """``path`` when :func:`is_colmap_model`, else an :class:`InputError` naming it (``what`` prefixes the
+    name, e.g. ``"known poses "``) and the files expected."""
+    if not is_colmap_model(path):
+        raise InputError(f"{what}{path} is not a COLMAP model folder (expected {MODEL_FILES})")
+    return Path(path)
+
+
 def read_model(path: Path, require_pinhole: bool = True) -> SparseModel:
     """Read a COLMAP model folder (binary or text) with registered images.
 
@@ -70,11 +87,7 @@ def read_model(path: Path, require_pinhole: bool = True) -> SparseModel:
     """
     import pycolmap
 
-    path = Path(path)
-    if not path.is_dir() or not any((path / f"images.{e}").is_file() for e in ("bin", "txt")):
-        raise InputError(
-            f"{path} is not a COLMAP model folder (expected cameras/images/points3D .bin or .txt)"
-        )
+    path = require_colmap_model(path)
     try:
         rec = pycolmap.Reconstruction(str(path))
     except Exception as exc:  # pycolmap raises plain RuntimeError/ValueError on corrupt files

@@ -355,7 +355,9 @@ class Workspace:
             )
 
     def has_model(self) -> bool:
-        return (self.sparse_dir / "images.bin").is_file() or (self.sparse_dir / "images.txt").is_file()
+        from .sparse import is_colmap_model  # numpy: not at import time (the CLI imports this for --help)
+
+        return is_colmap_model(self.sparse_dir)
 
     def require_model(self) -> None:
         self.require_exists()
