@@ -384,3 +384,43 @@ def test_known_poses_pair_triangulates_points_and_gets_a_range(sample, tmp_path)
     assert res.num_registered == 2 and res.num_points3D >= 20, res
     doc = run_select(ws)
     assert all(v["max_disparity"] and v["max_disparity"] > 0 for v in doc["views"])
+
+
+def test_spatial_pairs_are_the_nearest_cameras(tmp_path):
+    """Each image is paired with its k nearest camera centres, each pair written once."""
+    import pycolmap
+
+    from deepmvs_cli.synth import make_scene, write_scene
+
+    scene = make_scene(seed=1, num_views=6, width=64, height=48)
+    write_scene(scene, tmp_path / "scene")
+    model = pycolmap.Reconstruction(str(tmp_path / "scene" / "sparse"))
+    names = sorted(model.images[i].name for i in model.reg_image_ids())
+    n = sfm.write_spatial_pairs(model, names, 2, tmp_path / "pairs.txt")
+    lines = (tmp_path / "pairs.txt").read_text().splitlines()
+    assert n == len(lines) == len(set(lines)) and 6 <= n <= 12
+    by = {model.images[i].name: model.images[i].projection_center() for i in model.reg_image_ids()}
+    pairs = {tuple(sorted(ln.split())) for ln in lines}
+    for a in names:
+        d = sorted((float(np.linalg.norm(by[a] - by[b])), b) for b in names if b != a)
+        for _, b in d[:2]:
+            assert tuple(sorted((a, b))) in pairs
+
+
+def test_spatial_matcher_with_known_poses_triangulates(tmp_path):
+    from deepmvs_cli.synth import make_scene, write_scene
+
+    write_scene(make_scene(seed=2, num_views=5, width=320, height=240), tmp_path / "scene")
+    ws = Workspace(tmp_path / "ws")
+    opts = SfmOptions(known_poses=tmp_path / "scene" / "sparse", matcher="spatial", overlap=2)
+    res = run_sfm(tmp_path / "scene" / "images", ws, opts)
+    assert res.num_registered == 5 and res.num_points3D > 50
+
+
+def test_spatial_matcher_without_positions_is_one_clear_error(tmp_path):
+    for i in range(3):
+        _noise_image(tmp_path / "photos" / f"{i}.png", size=128, seed=i)
+    ws = Workspace(tmp_path / "ws")
+    with pytest.raises(InputError, match="--matcher spatial needs camera positions"):
+        run_sfm(tmp_path / "photos", ws, SfmOptions(matcher="spatial"))
+    assert not (tmp_path / "ws" / "sparse").exists()

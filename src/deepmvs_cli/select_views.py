@@ -212,3 +212,31 @@ def run_select(
         pose_rule=[e["name"] for e in entries if e["neighbor_rule"] != "shared_points"],
     )
     return doc
+
+
+def parse_shard(spec: str) -> tuple[int, int]:
+    """``"I/N"`` -> (I, N) with 0 <= I < N: part I of N (0-based, like ``$SLURM_ARRAY_TASK_ID``)."""
+    i_s, sep, n_s = str(spec).partition("/")
+    try:
+        i, n = int(i_s), int(n_s)
+    except ValueError:
+        i, n = -1, 0
+    if not sep or n < 1 or not 0 <= i < n:
+        raise InputError(
+            f"--shard {spec!r}: write I/N with 0 <= I < N (part I of N, e.g. $SLURM_ARRAY_TASK_ID/8)"
+        )
+    return i, n
+
+
+def shard_entries(entries: list[Any], shard: tuple[int, int] | None) -> list[Any]:
+    """The views of part ``shard = (I, N)``: ordered by image id, every N-th from the I-th, so the parts
+    are disjoint, cover every view, differ in size by at most one, and do not depend on which views
+    are already done (a rerun of part I redoes exactly part I)."""
+    if shard is None:
+        return list(entries)
+    i, n = shard
+
+    def key(e: Any) -> int:
+        return int(e["id"] if isinstance(e, dict) else e.id)
+
+    return [e for k, e in enumerate(sorted(entries, key=key)) if k % n == i]

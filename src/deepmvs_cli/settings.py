@@ -21,7 +21,7 @@ DEFAULT_METHOD = "classical"
 METHODS = ("classical", "deepmvs")
 DEVICES = ("auto", "cpu", "cuda")
 AGGREGATIONS = ("none", "sgm", "guided")
-SFM_MATCHERS = ("exhaustive", "sequential")
+SFM_MATCHERS = ("exhaustive", "sequential", "spatial")
 
 
 @dataclass(frozen=True)
@@ -73,13 +73,18 @@ class SfmOptions:
     """Options of :func:`deepmvs_cli.sfm.run_sfm`.
 
     Attributes:
-        matcher: "exhaustive" (every pair) or "sequential" (neighbours in name order: videos).
+        matcher: "exhaustive" (every pair: N^2 / 2 pairs), "sequential" (each image with the next
+            ``overlap`` in name order, plus quadratic steps: video; N x overlap pairs) or "spatial"
+            (each image with its ``overlap`` nearest by position: the known poses' camera centres, else
+            GPS in the photos' EXIF; N x overlap pairs).
         camera_model: COLMAP camera model name used for extraction (see ``sfm.camera_model_names``).
         single_camera: all photos share one camera (they must all have the same size).
         max_image_size: SIFT extraction and undistortion maximum image side, in pixels.
         known_poses: COLMAP model folder (text or binary) whose cameras and poses are trusted; points
             are triangulated with these poses and intrinsics held fixed instead of running incremental
             mapping. Only the model's images are used; ``camera_model`` and ``single_camera`` are ignored.
+        num_threads: CPU threads (-1: all cores).
+        overlap: sequential / spatial matchers: how many other images each image is matched with.
         num_threads: CPU threads (-1: all cores).
         overwrite: recompute even if the workspace already holds a sparse model.
     """
@@ -88,7 +93,8 @@ class SfmOptions:
         "exhaustive",
         "--matcher",
         choices=SFM_MATCHERS,
-        help="Pairs to match: every pair (cost grows as N^2) or sequential (video frames in name order).",
+        help="Pairs to match: every pair (cost grows as N^2), sequential (video frames in name order) or "
+        "spatial (nearest camera positions: --known-poses or GPS EXIF); the last two grow as N x --overlap.",
     )
     camera_model: str = cli_field("SIMPLE_RADIAL", "--camera-model", help="COLMAP camera model for SfM.")
     single_camera: bool = cli_field(False, "--single-camera", help="All images share one camera.")
@@ -100,6 +106,9 @@ class SfmOptions:
         exists=True,
         help="Trusted poses (COLMAP model folder, MVSNet cams/ folder or transforms.json): "
         "triangulate instead of mapping.",
+    )
+    overlap: int = cli_field(
+        10, "--overlap", min=1, help="sequential / spatial matcher: images each image is matched with."
     )
     num_threads: int = -1
     overwrite: bool = False
@@ -201,6 +210,25 @@ class DepthOptions:
         group="range",
         help="Second pass over the disparity range the first pass answered (when much narrower).",
     )
+    # where the per-view work runs: part I of N of the views (job arrays), and/or one Ray task per view
+    shard: str | None = cli_field(
+        None,
+        "--shard",
+        type="str",
+        group="shard",
+        help="Only part I of N of the views (0 <= I < N, e.g. $SLURM_ARRAY_TASK_ID/8): job arrays.",
+    )
+    ray: str | None = cli_field(
+        None,
+        "--ray",
+        type="str",
+        group="ray",
+        help="One Ray task per view: 'auto' (the running cluster, else a local one) or ADDRESS.",
+    )
+    ray_cpus: float = cli_field(
+        1.0, "--ray-cpus", min=0, min_open=True, group="ray", help="CPUs per Ray task (its torch threads)."
+    )
+    ray_gpus: float = cli_field(0.0, "--ray-gpus", min=0, group="ray", help="GPUs per Ray task (e.g. 1).")
     refine_range_quantile: float = 0.98
     refine_range_margin: float = 1.25
     memory_guard: bool = True  # refuse maps estimated not to fit in the available memory
@@ -230,6 +258,20 @@ class FuseOptions:
         None, "--voxel-size", type="float", min=0, min_open=True, help="Voxel down-sampling of the cloud."
     )
     normals_knn: int = 30
+    max_memory: float = cli_field(
+        2048.0,
+        "--max-memory",
+        min=1,
+        help="MB fusion may hold besides one view's work arrays: a quarter caches depth maps, half gives "
+        "the cloud its normals (in slabs when larger).",
+    )
+    fallback_neighbors: int = cli_field(
+        32,
+        "--fallback-neighbors",
+        min=1,
+        help="Without views.json: each view is checked against this many nearest cameras (all if fewer).",
+    )
+    threads: int = 0  # neighbour checks run in parallel on this many threads (0: one per core)
     max_normal_error: float = cli_field(
         10.0,
         "--max-normal-error",

@@ -734,8 +734,34 @@ def _run_colmap(
         task = bar.add_task(f"matching ({options.matcher})", total=None)
         with _colmap_call("feature matching", log_path):
             if options.matcher == "sequential":
+                seq = pycolmap.SequentialPairingOptions()
+                seq.overlap = int(options.overlap)
                 logp.watch(task, r"Processing image \[(\d+)/(\d+)\]", _indexed)
-                pycolmap.match_sequential(db_path, matching_options=matching, device=pycolmap.Device.cpu)
+                pycolmap.match_sequential(
+                    db_path, matching_options=matching, pairing_options=seq, device=pycolmap.Device.cpu
+                )
+            elif options.matcher == "spatial" and known is not None:
+                pairs = work / "spatial_pairs.txt"
+                n_pairs = write_spatial_pairs(known, sorted(extracted), options.overlap, pairs)
+                con.info(f"sfm: spatial matching, {n_pairs} pairs ({options.overlap} nearest per image)")
+                imported = pycolmap.ImportedPairingOptions()
+                imported.match_list_path = str(pairs)
+                pycolmap.match_image_pairs(
+                    db_path, matching_options=matching, pairing_options=imported, device=pycolmap.Device.cpu
+                )
+            elif options.matcher == "spatial":
+                with pycolmap.Database.open(db_path) as db:
+                    n_priors = db.num_pose_priors()
+                if n_priors < 2:
+                    raise InputError(
+                        f"--matcher spatial needs camera positions: the photos in {images_dir} carry no GPS "
+                        "(EXIF); give --known-poses, or use --matcher sequential (video) or exhaustive"
+                    )
+                spatial = pycolmap.SpatialPairingOptions()
+                spatial.max_num_neighbors = int(options.overlap)
+                pycolmap.match_spatial(
+                    db_path, matching_options=matching, pairing_options=spatial, device=pycolmap.Device.cpu
+                )
             else:
                 pairing = pycolmap.ExhaustivePairingOptions()
                 pairing.block_size = max(10, min(50, math.ceil(len(extracted) / 4)))  # finer progress
@@ -824,3 +850,27 @@ def _run_colmap(
         bar.update(task, completed=rec.num_reg_images())
         timings["undistort"] = time.perf_counter() - t0
     return extracted
+
+
+def write_spatial_pairs(model: Any, names: list[str], k: int, path: Path) -> int:
+    """Write the pairs file of the spatial matcher for known poses: each image with its ``k`` nearest
+    images by camera centre (a pair once). Returns the number of pairs. Brute force in blocks of 1024
+    rows (memory 1024 x N distances): 10,000 images take well under a second."""
+    import numpy as np
+
+    by_name = {model.images[i].name: model.images[i] for i in model.reg_image_ids()}
+    use = [n for n in names if n in by_name]
+    centers = np.array([by_name[n].projection_center() for n in use], np.float64)
+    kk = min(int(k), len(use) - 1)
+    pairs: set[tuple[int, int]] = set()
+    for a in range(0, len(use), 1024):
+        d = np.linalg.norm(centers[a : a + 1024, None] - centers[None], axis=-1)
+        for r, row in enumerate(d):
+            i = a + r
+            row[i] = np.inf
+            for j in np.argpartition(row, kk - 1)[:kk] if kk > 0 else []:
+                pairs.add((min(i, int(j)), max(i, int(j))))
+    with open(path, "w", encoding="utf-8") as f:
+        for i, j in sorted(pairs):
+            f.write(f"{use[i]} {use[j]}\n")
+    return len(pairs)

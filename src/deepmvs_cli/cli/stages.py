@@ -96,7 +96,7 @@ def _dense_command(step: str, doc: str, groups: tuple[str, ...]) -> click.Comman
 
     cmd.__doc__ = doc
     f: Callable = json_option(overwrite_option(cmd))
-    for g in reversed(groups):
+    for g in reversed((*groups, "shard")):
         f = settings_options(DepthOptions, group=g)(f)
     f = settings_options(DepthOptions)(f)
     return command(step)(ref_options(workspace_option(f)))
@@ -142,7 +142,7 @@ depth = _dense_command(
       deepmvs depth --all -w ws --neighbors 8
       deepmvs depth --ref IMG_0012.jpg --max-disparity 0.5 -w ws
     """,
-    ("refine", "range"),
+    ("refine", "range", "ray"),
 )
 
 
@@ -183,6 +183,7 @@ def fuse(workspace: Path, output: Path | None, backend: str, as_json: bool, **kw
 @settings_options(DepthOptions)
 @settings_options(DepthOptions, group="refine")
 @settings_options(DepthOptions, group="range")
+@settings_options(DepthOptions, group="ray")
 @settings_options(FuseOptions)
 @overwrite_option
 @json_option
@@ -208,6 +209,31 @@ def run(
         overwrite,
     )
     emit(as_json, res, [res["cloud"]])
+
+
+@command("status")
+@workspace_option
+@settings_options(DepthOptions, only=("shard",))
+@json_option
+def status(workspace: Path, shard: str | None, as_json: bool) -> None:
+    """Which views have a depth map, which are missing or failed (exit 0 either way).
+
+    Prints the missing and failed view names on stdout, so a scheduler can rerun just those.
+
+    \b
+    Examples:
+      deepmvs status -w ws
+      deepmvs status -w ws | deepmvs depth --ref - -w ws        (finish what is left)
+      deepmvs status -w ws --shard 3/8 --json
+    """
+    from ..status import workspace_status
+
+    st = workspace_status(Workspace(workspace), shard)
+    console.info(
+        f"status: {len(st.done)} of {st.views} views done, {len(st.missing)} missing, {len(st.failed)} failed"
+        + (f"; consistency pending for {len(st.consistency_pending)}" if st.consistency_pending else "")
+    )
+    emit(as_json, {**vars(st), "complete": st.complete}, st.missing + st.failed)
 
 
 @command("synth")
@@ -257,4 +283,4 @@ def demo(out: Path, device: str, overwrite: bool) -> None:
     click.echo(res["cloud"])
 
 
-COMMANDS = [sfm, select, sweep, infer, refine, depth, fuse, run, synth, demo]
+COMMANDS = [sfm, select, sweep, infer, refine, depth, fuse, run, status, synth, demo]
