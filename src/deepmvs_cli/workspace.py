@@ -150,7 +150,7 @@ _HELD: set[str] = set()  # resolved lock paths this process holds: the lock is r
 
 
 @contextlib.contextmanager
-def workspace_lock(root: Path, step: str, create: bool = True) -> Iterator[None]:
+def workspace_lock(root: Path, step: str, create: bool = True, shared: bool = False) -> Iterator[None]:
     """Exclusive advisory lock (``flock``) on ``root/.deepmvs.lock`` while ``step`` writes the workspace.
 
     A second deepmvs writing the same workspace (two ``depth --all`` with different options, ``fuse``
@@ -158,6 +158,9 @@ def workspace_lock(root: Path, step: str, create: bool = True) -> Iterator[None]
     in one process (``run`` chains the steps); the lock dies with its process (kill -9 included), so
     it never needs cleaning. Where ``fcntl`` is missing (Windows) no lock is taken, nor where ``root``
     does not exist and ``create`` is false (the step then reports the missing workspace itself).
+
+    ``shared``: the parts of a job array (``depth --shard I/N``) write disjoint maps, so they share the
+    lock with each other, and still exclude every other writer (and are excluded by them).
     """
     try:
         import fcntl
@@ -177,7 +180,7 @@ def workspace_lock(root: Path, step: str, create: bool = True) -> Iterator[None]
         return
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
     except OSError:
         try:
             holder = os.read(fd, 200).decode("utf-8", "replace").strip() or "another process"
@@ -187,13 +190,15 @@ def workspace_lock(root: Path, step: str, create: bool = True) -> Iterator[None]
             f"{root} is in use ({holder}); wait for it to finish or use another workspace"
         ) from None
     try:
-        os.ftruncate(fd, 0)
-        os.write(fd, f"deepmvs pid {os.getpid()} running {step}".encode())
+        if not shared:  # shared holders would overwrite each other's note: the exclusive one tells
+            os.ftruncate(fd, 0)
+            os.write(fd, f"deepmvs pid {os.getpid()} running {step}".encode())
     except OSError:
         pass  # the lock holds even if its note cannot be written (full disk)
     _HELD.add(key)
     try:
-        clean_stale(root)
+        if not shared:  # another part may be writing its temporary files right now
+            clean_stale(root)
         yield
     finally:
         _HELD.discard(key)
@@ -232,7 +237,8 @@ def clean_stale(root: Path, min_age: float = 120.0) -> list[Path]:
 
 def locked(step: str, create: bool = False):  # noqa: ANN201 - decorator
     """Decorator: run a stage function under :func:`workspace_lock` of its :class:`Workspace` argument
-    (``create``: the step makes the workspace folder, as ``sfm`` does)."""
+    (``create``: the step makes the workspace folder, as ``sfm`` does); shared when its options name a
+    ``shard``."""
     import functools
 
     def wrap(fn):  # noqa: ANN001, ANN202
@@ -241,7 +247,8 @@ def locked(step: str, create: bool = False):  # noqa: ANN201 - decorator
             ws = next((a for a in (*args, *kwargs.values()) if isinstance(a, Workspace)), None)
             if ws is None:
                 return fn(*args, **kwargs)
-            with workspace_lock(ws.root, step, create):
+            shared = any(getattr(a, "shard", None) for a in (*args, *kwargs.values()))  # job-array parts
+            with workspace_lock(ws.root, step, create, shared=shared):
                 return fn(*args, **kwargs)
 
         return inner
