@@ -1,26 +1,37 @@
-"""Seconds per stage for one 640x480 reference with 4 neighbours (synthetic scene, CPU by default).
+"""Seconds per stage of ``deepmvs depth`` for one 640x480 reference with 4 neighbours, D = 100 planes
+(synthetic scene, CPU by default), classical matcher with its default refinement.
 
-Usage: .venv/bin/python benchmarks/stages.py [--device cpu|cuda] [--repeats 2]
-Stages: sfm (pycolmap on the 5 images), sweep (warping all N x D planes), infer (the classical
-matcher on the materialised volumes), aggregate (guided cost filter), refine (DenseCRF, D = 100),
-fuse (the 5 views' depth maps).
+Usage: .venv/bin/python benchmarks/stages.py [--device cpu|cuda] [--repeats 3] [--no-sfm]
+
+Prints two tables:
+- the stages as ``run_depth`` runs them (``prepare_sweep`` = reading the images and setting up the
+  sweep, the matcher on its grid, the guided aggregation, the DenseCRF + sub-plane refinement, writing
+  the map), each the best of ``--repeats``, plus the end-to-end wall time of ``run_depth`` for the one
+  reference (``deepmvs depth --ref view_002.png``, consistency off: no neighbour has a map);
+- a single-thread profile of the CPU matcher's pieces (OpenCV warps and validity masks, the integer
+  box sums, the ZNCC arithmetic, the top-k over neighbours), from cProfile (CPU seconds, one thread).
+
+The machine line gives the CPU count and the load average at the start: numbers taken while another
+process uses the cores are not comparable.
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import os
 import platform
+import pstats
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
 from deepmvs_cli.aggregate import aggregate_log_probs
 from deepmvs_cli.crf import refine
-from deepmvs_cli.depth import DepthOptions, prepare_sweep, run_depth
-from deepmvs_cli.fuse import FuseOptions, run_fuse
+from deepmvs_cli.depth import DepthOptions, prepare_sweep, run_depth, write_depth
 from deepmvs_cli.matching import ClassicalMatcher
 from deepmvs_cli.select_views import run_select
 from deepmvs_cli.sfm import SfmOptions, run_sfm
@@ -28,61 +39,116 @@ from deepmvs_cli.sparse import read_model
 from deepmvs_cli.synth import make_scene, write_scene
 from deepmvs_cli.workspace import Workspace
 
+# cProfile rows (C functions called from Python) -> matcher pieces
+PIECES = {
+    "warpPerspective": "warps (cv2.warpPerspective)",
+    "valid_mask": "validity masks",
+    "boxFilter": "ZNCC box sums (integer)",
+    "multiply": "ZNCC arithmetic",
+    "subtract": "ZNCC arithmetic",
+    "add": "ZNCC arithmetic",
+    "divide": "ZNCC arithmetic",
+    "sqrt": "ZNCC arithmetic",
+    "max": "ZNCC arithmetic",
+    "compare": "ZNCC arithmetic",
+    "copyTo": "ZNCC arithmetic",
+    "_insert_top": "top-k over neighbours",
+    "_top_mean": "top-k over neighbours",
+}
+
+
+def _sync(dev: torch.device) -> None:
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def matcher_profile(sweep, matcher: ClassicalMatcher) -> dict[str, float]:  # noqa: ANN001
+    """CPU seconds per matcher piece, one thread (cProfile sees the calling thread only)."""
+    prof = cProfile.Profile()
+    prof.enable()
+    replace(matcher, threads=1).grid_scores(sweep)
+    prof.disable()
+    st = pstats.Stats(prof)
+    out: dict[str, float] = {}
+    total = 0.0
+    for (_, _, fn), (_, _, tt, ct, _) in st.stats.items():  # type: ignore[attr-defined]
+        key = next((v for k, v in PIECES.items() if fn == k or fn.endswith(f"'{k}'>") or k in fn), None)
+        if key is None:
+            continue
+        # Python helpers: their own time plus the numpy calls inside them (cumulative)
+        t = ct if fn in ("_insert_top", "_top_mean", "valid_mask") else tt
+        out[key] = out.get(key, 0.0) + t
+        total += t
+    out["total (one thread, profiled)"] = sum(
+        v for (_, _, fn), (_, _, tt, ct, _) in st.stats.items() if fn == "grid_scores" for v in [ct]
+    )
+    return out
+
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     dev = torch.device(args.device)
+    load = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         scene_dir = Path(tmp) / "scene"
         write_scene(make_scene(seed=0, num_views=5, width=640, height=480), scene_dir)
         ws = Workspace(Path(tmp) / "ws")
-        t = {}
         t0 = time.perf_counter()
         run_sfm(scene_dir / "images", ws, SfmOptions(camera_model="PINHOLE", single_camera=True))
-        t["sfm (5 images)"] = [time.perf_counter() - t0]
+        t_sfm = time.perf_counter() - t0
         doc = run_select(ws)
         entry = next(e for e in doc["views"] if e["name"] == "view_002.png")
         model = read_model(ws.sparse_dir)
-        opts = DepthOptions(image_height=480, device=args.device, num_neighbors=4)
+        opts = DepthOptions(image_height=480, device=args.device, num_neighbors=4, consistency=False)
         matcher = ClassicalMatcher()
+        t: dict[str, list[float]] = {}
+
+        def add(k: str, v: float) -> None:
+            t.setdefault(k, []).append(v)
+
         for _ in range(args.repeats):
-            sweep = prepare_sweep(ws, model, entry, opts)
-            if dev.type == "cuda":
-                torch.cuda.synchronize()
             t0 = time.perf_counter()
-            sweep.stored = [sweep.warp(n) for n in range(sweep.num_neighbors)]
-            if dev.type == "cuda":
-                torch.cuda.synchronize()
+            sweep = prepare_sweep(ws, model, entry, opts)
+            _sync(dev)
             t1 = time.perf_counter()
-            lp = matcher(sweep)
-            if dev.type == "cuda":
-                torch.cuda.synchronize()
+            lp = matcher.grid_log_probs(sweep)
+            _sync(dev)
             t2 = time.perf_counter()
-            lpa = aggregate_log_probs(lp, sweep.ref_rgb, "guided")
-            if dev.type == "cuda":
-                torch.cuda.synchronize()
-            ta = time.perf_counter()
-            refine(lpa, sweep.ref_rgb, sweep.max_disparity)
+            lpa = aggregate_log_probs(lp, sweep.ref_rgb, opts.aggregate)
+            _sync(dev)
             t3 = time.perf_counter()
-            t.setdefault("sweep (4 nbrs x 100 planes)", []).append(t1 - t0)
-            t.setdefault("infer (classical)", []).append(t2 - t1)
-            t.setdefault("aggregate (guided filter)", []).append(ta - t2)
-            t.setdefault("refine (DenseCRF)", []).append(t3 - ta)
-            del sweep
-        run_depth(ws, [], True, opts)
-        t0 = time.perf_counter()
-        run_fuse(ws, None, FuseOptions())
-        t["fuse (5 depth maps)"] = [time.perf_counter() - t0]
+            res = refine(lpa, sweep.ref_rgb, sweep.max_disparity, opts.use_crf, opts.subplane, opts.crf)
+            t4 = time.perf_counter()
+            write_depth(ws, entry, sweep.ref_camera, res, {"max_disparity": sweep.max_disparity})
+            t5 = time.perf_counter()
+            add("I/O: read images + sweep setup", t1 - t0)
+            add("matcher (warp + ZNCC + top-k)", t2 - t1)
+            add("guided aggregation", t3 - t2)
+            add("DenseCRF + sub-plane", t4 - t3)
+            add("I/O: write map + preview", t5 - t4)
+            add("sum of the stages", t5 - t0)
+            del sweep, lp, lpa
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            run_depth(ws, ["view_002.png"], False, replace(opts, overwrite=True))
+            add("run_depth, end to end", time.perf_counter() - t0)
+        prof = matcher_profile(prepare_sweep(ws, model, entry, opts), matcher) if dev.type == "cpu" else {}
     print(
-        f"machine: {platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
-        f"threads {torch.get_num_threads()}, device {args.device}"
+        f"machine: {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} CPUs, "
+        f"torch {torch.__version__}, torch threads {torch.get_num_threads()}, device {args.device}, "
+        f"load average at start {load:.2f}"
     )
-    print(f"{'stage':32s} {'seconds (best of runs)':>24s}")
+    print(f"sfm (5 images, once): {t_sfm:.2f} s")
+    print(f"{'stage':40s} {'seconds (best of ' + str(args.repeats) + ')':>24s}")
     for k, v in t.items():
-        print(f"{k:32s} {min(v):24.2f}")
+        print(f"{k:40s} {min(v):24.2f}")
+    if prof:
+        print(f"\n{'matcher piece (one thread, cProfile)':40s} {'CPU seconds':>24s}")
+        for k, v in prof.items():
+            print(f"{k:40s} {v:24.2f}")
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ def _sweep(device):
 
 
 def test_classical_matcher_cuda_matches_cpu():
-    a = ClassicalMatcher()(_sweep("cpu"))
+    a = ClassicalMatcher(backend="torch")(_sweep("cpu"))  # the CPU's OpenCV path: tests/test_fast_paths.py
     b = ClassicalMatcher()(_sweep("cuda")).cpu()
     assert torch.allclose(a, b, atol=1e-3)
 

@@ -19,6 +19,7 @@ filter a few OpenCV box filters per plane.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .matching import LUMA
+from .matching import LUMA, upsample_planes
 
 
 @dataclass(frozen=True)
@@ -123,58 +124,107 @@ def semi_global(
 
 @dataclass(frozen=True)
 class GuidedOptions:
+    """Attributes:
+    radius: box radius in full-resolution pixels.
+    eps: regularisation on [0, 1] intensities.
+    subsample: compute the filter's coefficients on a grid this many times coarser (the fast
+        guided filter, He and Sun 2015); a cost given on a coarser grid than the image (the classical
+        matcher's stride grid) is filtered on its own grid whatever this says.
+    """
+
     radius: int = 9
-    eps: float = 1e-3  # on [0, 1] intensities
+    eps: float = 1e-3
+    subsample: int = 1
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    rgb = np.asarray(image, dtype=np.float32)
+    return np.ascontiguousarray(rgb @ np.array(LUMA, np.float32) / 255.0)
 
 
 @torch.no_grad()
 def guided_filter_cost(
     cost: torch.Tensor, image: np.ndarray, options: GuidedOptions = GuidedOptions()
 ) -> torch.Tensor:
-    """Filter each plane of a (D, H, W) cost with a grey-level guided filter (guide: the reference).
+    """Filter each plane of a (D, h, w) cost with a grey-level guided filter (guide: the (H, W, 3)
+    reference); returns (D, H, W) at the image's resolution.
 
-    Borders are reflected, so a constant plane stays exactly constant. On the CPU each plane is
-    filtered with OpenCV box filters while it is in cache (one pass per plane, about 10x faster than
-    whole-volume torch arithmetic here); elsewhere the same formula runs on the device.
+    With (h, w) = (H, W) and ``subsample`` 1 this is He et al.'s guided filter. Otherwise it is the fast
+    guided filter: the coefficients a, b are fitted on the coarse grid (the cost, area-resized there
+    if needed, against the guide area-resized to it; radius scaled), their box means upsampled
+    bilinearly, and the output a * I + b uses the full-resolution guide I -- so a coarse cost comes
+    back at full resolution with the guide's edges. Borders are reflected, so a constant plane stays
+    exactly constant. On the CPU each plane is filtered with OpenCV box filters while it is in cache,
+    the planes spread over two threads; elsewhere the same formula runs on the device.
     """
-    k = 2 * options.radius + 1
-    rgb = np.asarray(image, dtype=np.float32)
-    grey = np.ascontiguousarray(rgb @ np.array(LUMA, np.float32) / 255.0)
-    if cost.device.type == "cpu":
+    grey = _grey(image)
+    H, W = grey.shape
+    D, h, w = cost.shape
+    if (h, w) == (H, W) and options.subsample > 1:
+        h, w = max(1, round(H / options.subsample)), max(1, round(W / options.subsample))
+    if cost.device.type != "cpu":
+        return _guided_torch(cost, grey, options, (h, w))
+    r = options.radius if (h, w) == (H, W) else max(1, int(options.radius * w / W + 0.5))
+    k = 2 * r + 1
 
-        def mean(x: np.ndarray) -> np.ndarray:
-            return cv2.boxFilter(x, -1, (k, k), normalize=True, borderType=cv2.BORDER_REFLECT_101)
+    def mean(x: np.ndarray, dst: np.ndarray | None = None) -> np.ndarray:
+        return cv2.boxFilter(x, -1, (k, k), dst=dst, normalize=True, borderType=cv2.BORDER_REFLECT_101)
 
-        mg = mean(grey)
-        vg_eps = mean(grey * grey) - mg * mg + options.eps
-        c = cost.float().contiguous().numpy()
-        out = np.empty_like(c)
-        for d in range(c.shape[0]):
-            p = c[d]
-            mp = mean(p)
-            a = (mean(p * grey) - mp * mg) / vg_eps
-            b = mp - a * mg
-            out[d] = mean(a) * grey + mean(b)
-        return torch.from_numpy(out)
-    return _guided_torch(cost, grey, options)
+    g = grey if (h, w) == (H, W) else cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA)
+    mg = mean(g)
+    vg_eps = mean(g * g) - mg * mg + options.eps
+    c = cost.float().contiguous().numpy()
+    out = np.empty((D, H, W), np.float32)
+    coarse = (h, w) != (H, W)
+
+    def plane(d: int) -> None:
+        p = c[d]
+        if p.shape != (h, w):
+            p = cv2.resize(p, (w, h), interpolation=cv2.INTER_AREA)
+        mp = mean(p)
+        a = cv2.divide(cv2.subtract(mean(cv2.multiply(p, g)), cv2.multiply(mp, mg)), vg_eps)
+        b = cv2.subtract(mp, cv2.multiply(a, mg))
+        ma, mb = mean(a, a), mean(b, b)
+        if coarse:
+            ma = cv2.resize(ma, (W, H), interpolation=cv2.INTER_LINEAR)
+            mb = cv2.resize(mb, (W, H), interpolation=cv2.INTER_LINEAR)
+        cv2.add(cv2.multiply(ma, grey, dst=ma), mb, dst=out[d])
+
+    with ThreadPoolExecutor(2) as pool:  # OpenCV releases the GIL
+        list(pool.map(plane, range(D)))
+    return torch.from_numpy(out)
 
 
-def _guided_torch(cost: torch.Tensor, grey: np.ndarray, options: GuidedOptions) -> torch.Tensor:
-    """The guided filter of :func:`guided_filter_cost` as whole-volume torch operations (GPU path)."""
-    k = 2 * options.radius + 1
-    g = torch.from_numpy(grey).to(cost.device)[None, None]
+def _guided_torch(
+    cost: torch.Tensor, grey: np.ndarray, options: GuidedOptions, hw: tuple[int, int] | None = None
+) -> torch.Tensor:
+    """The guided filter of :func:`guided_filter_cost` as whole-volume torch operations (GPU path),
+    the coefficients on the (h, w) grid ``hw`` (default: the guide's)."""
+    H, W = grey.shape
+    h, w = hw or (H, W)
+    coarse = (h, w) != (H, W)
+    r = options.radius if not coarse else max(1, int(options.radius * w / W + 0.5))
+    k = 2 * r + 1
+    G = torch.from_numpy(grey).to(cost.device)[None, None]
+    g = F.interpolate(G, size=(h, w), mode="area") if coarse else G
 
     def tmean(x: torch.Tensor) -> torch.Tensor:
-        x = F.pad(x, (options.radius,) * 4, mode="reflect")
+        x = F.pad(x, (r,) * 4, mode="reflect")
         return F.avg_pool2d(x, k, stride=1)
 
     mg_t = tmean(g)
     vg_t = tmean(g * g) - mg_t * mg_t
     pc = cost.float()[:, None]
+    if tuple(pc.shape[-2:]) != (h, w):
+        pc = F.interpolate(pc, size=(h, w), mode="area")
     mp_t = tmean(pc)
     a_t = (tmean(pc * g) - mp_t * mg_t) / (vg_t + options.eps)
     b_t = mp_t - a_t * mg_t
-    return (tmean(a_t) * g + tmean(b_t))[:, 0]
+    ma, mb = tmean(a_t), tmean(b_t)
+    if coarse:
+        ma = F.interpolate(ma, size=(H, W), mode="bilinear", align_corners=False)
+        mb = F.interpolate(mb, size=(H, W), mode="bilinear", align_corners=False)
+    return (ma * G + mb)[:, 0]
 
 
 from .settings import AGGREGATIONS  # noqa: E402 - the choices live with the options
@@ -191,16 +241,22 @@ def aggregate_log_probs(
     sgm: SGMOptions = SGM_LOGPROB,
     guided: GuidedOptions = GuidedOptions(),
 ) -> torch.Tensor:
-    """Aggregate a matcher's (D, H, W) log-probabilities; returns log-probabilities again.
+    """Aggregate a matcher's (D, h, w) log-probabilities; returns (D, H, W) log-probabilities at the
+    resolution of the (H, W, 3) ``image``.
 
     ``sgm``: the cost is -log p, the result log_softmax(-sum_r L_r / paths) (the mean path cost);
     ``guided``: each plane of log p guided-filtered, then renormalised. ``none`` returns the input.
+    A coarser (h, w) (the classical matcher's grid) is upsampled edge-aware by the guided filter, and
+    bilinearly (then renormalised) before ``sgm`` or ``none``.
     """
-    if method == "none":
-        return log_probs
-    if method == "sgm":
-        s = semi_global(-log_probs.float(), image, sgm)
-        return torch.log_softmax(-s / sgm.paths, dim=0)
+    if method not in AGGREGATIONS:
+        raise ValueError(f"unknown aggregation {method!r}; choose one of: {', '.join(AGGREGATIONS)}")
     if method == "guided":
         return torch.log_softmax(guided_filter_cost(log_probs.float(), image, guided), dim=0)
-    raise ValueError(f"unknown aggregation {method!r}; choose one of: {', '.join(AGGREGATIONS)}")
+    hw = np.asarray(image).shape[:2]
+    if tuple(log_probs.shape[-2:]) != tuple(hw):
+        log_probs = torch.log_softmax(upsample_planes(log_probs.float(), hw), dim=0)
+    if method == "none":
+        return log_probs
+    s = semi_global(-log_probs.float(), image, sgm)
+    return torch.log_softmax(-s / sgm.paths, dim=0)

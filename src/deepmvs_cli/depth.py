@@ -346,7 +346,7 @@ def run_depth(
         sweep = prepare_sweep(ws, model, entry, options)
         check_memory(entry["name"], sweep.hw, options)
         t1 = time.perf_counter()
-        lp = matcher(sweep)
+        lp = _infer(matcher, sweep)
         meta_extra: dict[str, Any] = {}
         if options.refine_range:
             narrow = narrowed_range(lp, sweep.max_disparity, options)
@@ -354,16 +354,19 @@ def run_depth(
             if narrow is not None:
                 del lp
                 sweep = sweep.with_max_disparity(narrow)
-                lp = matcher(sweep)
+                lp = _infer(matcher, sweep)
         t2 = time.perf_counter()
         lp = aggregate_log_probs(lp, sweep.ref_rgb, options.aggregate)
-        res = refine(lp, sweep.ref_rgb, sweep.max_disparity, options.use_crf, options.subplane, options.crf)
         t3 = time.perf_counter()
+        res = refine(lp, sweep.ref_rgb, sweep.max_disparity, options.use_crf, options.subplane, options.crf)
+        t4 = time.perf_counter()
         meta = {**_meta(entry, sweep, options, matcher.name), **meta_extra}
         write_depth(ws, entry, sweep.ref_camera, res, meta)
         rep.add_time("sweep_setup", t1 - t0)
         rep.add_time("infer", t2 - t1)
-        rep.add_time("refine", t3 - t2)
+        rep.add_time("aggregate", t3 - t2)
+        rep.add_time("refine", t4 - t3)
+        rep.add_time("write", time.perf_counter() - t4)
 
     rep = _run_per_ref(
         ws, "depth", refs, all_views, options, ws.depth_path, work, lambda n: restore_preview(ws, n)
@@ -482,3 +485,9 @@ def run_refine(
     return _run_per_ref(
         ws, "refine", refs, all_views, options, ws.depth_path, work, lambda n: restore_preview(ws, n)
     )
+
+def _infer(matcher, sweep: PlaneSweep) -> torch.Tensor:  # noqa: ANN001 - a Matcher
+    """The matcher's log-probabilities for ``run_depth``: on the matcher's own coarse grid where it
+    has one (the classical matcher; the aggregation brings them to full resolution), else (D, H, W)."""
+    grid = getattr(matcher, "grid_log_probs", None)
+    return grid(sweep) if grid is not None else matcher(sweep)

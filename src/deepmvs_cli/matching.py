@@ -7,6 +7,8 @@ DeepMVS network plugs into the same slot (``get_matcher("deepmvs", ...)``).
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -16,7 +18,7 @@ import torch
 import torch.nn.functional as F
 
 from .errors import InputError
-from .sweep import PlaneSweep
+from .sweep import PlaneSweep, warp_planes
 
 LUMA = (0.299, 0.587, 0.114)  # RGB -> luma weights of every ZNCC here
 
@@ -79,6 +81,155 @@ def masked_zncc(
     return torch.where(sm >= min_valid, z, torch.full_like(z, float("nan")))
 
 
+def grid_size(hw: tuple[int, int], stride: int) -> tuple[int, int]:
+    """(h, w) of the stride-``stride`` matching grid of an (H, W) image (at least 1 x 1)."""
+    return max(1, round(hw[0] / stride)), max(1, round(hw[1] / stride))
+
+
+def grid_matrix(src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> np.ndarray:
+    """(3, 3) map of array-index pixels of an (H, W) image to those of its (h, w) resize (pixel centres
+    kept: u' = (u + 0.5) w / W - 0.5, OpenCV's ``resize`` convention)."""
+    sy, sx = dst_hw[0] / src_hw[0], dst_hw[1] / src_hw[1]
+    return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+
+
+def _grid_window(window: int, stride: int) -> int:
+    """The odd window on the stride grid that covers about ``window`` full-resolution pixels."""
+    return max(3, 2 * int(round((window / stride - 1) / 2)) + 1)
+
+
+def _grey_fixed(image: torch.Tensor, hw: tuple[int, int], scale: int) -> np.ndarray:
+    """(3, H, W) image in [-0.5, 0.5] -> (h, w) uint16 luma x ``scale`` (INTER_AREA resize to the grid)."""
+    rgb = ((image.detach().cpu().float() + 0.5) * 255.0).permute(1, 2, 0).numpy()
+    g = np.ascontiguousarray(rgb @ np.array(LUMA, np.float32))
+    if g.shape != hw:
+        g = cv2.resize(g, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+    return np.clip(np.rint(g * scale), 0, 255 * scale).astype(np.uint16)
+
+
+def _luma_scale(window: int) -> int:
+    """Fixed-point scale of the CPU kernel's luma: a power of two up to 16 (1/16 grey level) such that
+    a window sum of squared values (window^2 x (255 scale)^2) stays below 2^31."""
+    s = 16
+    while s > 1 and window * window * (255 * s) ** 2 >= 2**31:
+        s //= 2
+    return s
+
+
+class _PairKernel:
+    """Masked ZNCC of one reference against warped neighbours on the CPU, one (plane, neighbour) at
+    a time: OpenCV integer box sums of fixed-point luma (exact), the score formula in float32 on
+    arrays that stay in cache. The same statistic as :func:`masked_zncc` (window sums over the valid
+    samples only), up to the fixed-point luma (1/16 grey level at the default window) and OpenCV's
+    1/32-pixel bilinear weights. Not thread-safe (it reuses its buffers): one kernel per thread."""
+
+    def __init__(self, ref: np.ndarray, window: int, min_valid: float, var_floor: float) -> None:
+        self.h, self.w = h, w = ref.shape
+        self.k = window
+        self.r = ref  # uint16 fixed-point luma
+        self.rr = cv2.multiply(ref, ref, dtype=cv2.CV_32S)
+        self.min_count = min_valid * window * window
+        self.floor = float(var_floor) * (255.0 * _luma_scale(window)) ** 2  # var_floor: [-0.5, 0.5] units
+        self.wp = np.zeros((h, w), np.uint16)
+        self.mask = np.empty((h, w), np.uint8)
+        self.u16 = np.empty((h, w), np.uint16)
+        self.s32 = np.empty((h, w), np.int32)
+        self.f = [np.empty((h, w), np.float32) for _ in range(9)]
+
+    def _sum(self, x: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        return cv2.boxFilter(
+            x, cv2.CV_32F, (self.k, self.k), dst=dst, normalize=False, borderType=cv2.BORDER_CONSTANT
+        )
+
+    def score(self, nbr: np.ndarray, hom: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Write into ``out`` (h, w) float32 the ZNCC of the reference with ``nbr`` (uint16 fixed-point luma)
+        warped by ``hom`` (reference grid pixel -> neighbour grid pixel); -inf where fewer than
+        ``min_valid`` of the window's samples fall inside the neighbour (in front of it)."""
+        h, w = self.h, self.w
+        wp, mask, u16, s32 = self.wp, self.mask, self.u16, self.s32
+        sm, sr, srr, sw, sww, srw, t1, t2, t3 = self.f
+        cv2.warpPerspective(nbr, hom, (w, h), dst=u16, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        valid_mask(hom, (h, w), nbr.shape, out=mask)
+        wp.fill(0)
+        cv2.copyTo(u16, mask, dst=wp)
+        self._sum(mask, sm)
+        u16.fill(0)
+        self._sum(cv2.copyTo(self.r, mask, dst=u16), sr)
+        s32.fill(0)
+        self._sum(cv2.copyTo(self.rr, mask, dst=s32), srr)
+        self._sum(wp, sw)
+        self._sum(cv2.multiply(wp, wp, dst=s32, dtype=cv2.CV_32S), sww)
+        self._sum(cv2.multiply(self.r, wp, dst=s32, dtype=cv2.CV_32S), srw)
+        # z = (srw sm - sr sw) / sqrt((var_r + f)(var_w + f)), the variances times sm^2
+        cv2.multiply(sm, sm, dst=t3, scale=self.floor)
+        cv2.subtract(cv2.multiply(srr, sm, dst=t1), cv2.multiply(sr, sr, dst=t2), dst=t1)
+        cv2.add(cv2.max(t1, 0.0, dst=t1), t3, dst=t1)  # (var_r + f) sm^2
+        cv2.subtract(cv2.multiply(sww, sm, dst=t2), cv2.multiply(sw, sw, dst=srr), dst=t2)
+        cv2.add(cv2.max(t2, 0.0, dst=t2), t3, dst=t2)  # (var_w + f) sm^2
+        cv2.sqrt(cv2.multiply(t1, t2, dst=t1), dst=t1)
+        cv2.subtract(cv2.multiply(srw, sm, dst=t2), cv2.multiply(sr, sw, dst=t3), dst=t2)
+        cv2.divide(t2, t1, dst=out)
+        out[sm < self.min_count] = -np.inf
+        return out
+
+
+def valid_mask(
+    hom: np.ndarray, hw: tuple[int, int], src_hw: tuple[int, int], out: np.ndarray | None = None
+) -> np.ndarray:
+    """(h, w) uint8 1/0: the reference pixels p whose ``hom @ p`` is in front (w > 1e-9) and inside the
+    (Hn, Wn) source, 0 <= x <= Wn - 1 and 0 <= y <= Hn - 1 -- :func:`sweep.warp_planes`' validity.
+
+    In front, each bound is a linear inequality in p, so the set is a convex polygon; it is filled one
+    row interval at a time (no per-pixel projection).
+    """
+    h, w = hw
+    Hn, Wn = src_hw[:2]
+    h0, h1, h2 = np.asarray(hom, np.float64)
+    rows = [h2 - np.array([0.0, 0.0, 1e-9]), h0, (Wn - 1) * h2 - h0, h1, (Hn - 1) * h2 - h1]
+    v = np.arange(h, dtype=np.float64)
+    lo = np.zeros(h)
+    hi = np.full(h, w - 1.0)
+    for a, b, c in rows:  # a u + b v + c >= 0
+        rhs = -(b * v + c)
+        if a > 0:
+            lo = np.maximum(lo, rhs / a)
+        elif a < 0:
+            hi = np.minimum(hi, rhs / a)
+        else:
+            hi = np.where(rhs <= 0, hi, -1.0)
+    lo_i = np.ceil(lo).astype(np.int64)
+    hi_i = np.floor(hi).astype(np.int64)
+    if out is None:
+        out = np.empty((h, w), np.uint8)
+    u = np.arange(w)
+    np.logical_and(u[None] >= lo_i[:, None], u[None] <= hi_i[:, None], out=out.view(bool))
+    return out
+
+
+def _insert_top(top: list[np.ndarray], z: np.ndarray) -> None:
+    """Insert z into the per-pixel descending top-k lists ``top`` (in place)."""
+    for t in top:
+        hi = np.maximum(t, z)
+        np.minimum(t, z, out=z)
+        t[...] = hi
+
+
+def _top_mean(top: list[np.ndarray] | torch.Tensor) -> np.ndarray | torch.Tensor:
+    """Mean of the finite entries of the top-k stack, 0 where there is none."""
+    if isinstance(top, torch.Tensor):
+        finite = torch.isfinite(top)
+        count = finite.sum(0)
+        total = torch.where(finite, top, torch.zeros_like(top)).sum(0)
+        return torch.where(count > 0, total / count.clamp_min(1), torch.zeros_like(total))
+    total = np.zeros_like(top[0])
+    count = np.zeros_like(top[0])
+    for t in top:
+        f = np.isfinite(t)
+        total += np.where(f, t, 0.0)
+        count += f
+    return np.where(count > 0, total / np.maximum(count, 1), 0.0).astype(np.float32)
+
+
 @dataclass
 class ClassicalMatcher:
     """Windowed ZNCC with visibility masks, aggregated over neighbours by the mean of the top-k scores.
@@ -90,6 +241,14 @@ class ClassicalMatcher:
     not depend on the order of the neighbours and tolerates occlusion in the others. A plane no
     neighbour can vote on gets the neutral score 0. Scores become a distribution by
     ``log_softmax(score / temperature)``.
+
+    The scores are computed on a grid ``stride`` times coarser than the sweep (luma averaged over
+    stride x stride pixels, the window scaled to cover the same ``window`` full-resolution pixels):
+    :meth:`grid_log_probs` returns them there, for the guided aggregation to upsample edge-aware
+    (:func:`deepmvs_cli.aggregate.guided_filter_cost`); calling the matcher upsamples them bilinearly
+    to the sweep's (D, H, W). On the CPU (``backend="auto"`` or ``"opencv"``) each (plane, neighbour)
+    is an OpenCV warp of the 8-bit luma plus integer box sums, spread over two threads; ``"torch"``
+    (and any CUDA sweep) runs :func:`masked_zncc` on batches of planes on the sweep's device.
     """
 
     window: int = 15
@@ -98,41 +257,149 @@ class ClassicalMatcher:
     min_valid: float = 0.5
     var_floor: float = 1e-4
     chunk: int = 10
+    stride: int = 2
+    backend: str = "auto"
+    threads: int = 2
     name: str = "classical"
 
     def zncc(self, ref: torch.Tensor, warped: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """ref (1, 1, H, W), warped (P, 1, H, W), valid (P, 1, H, W) -> (P, H, W), NaN where not scored."""
         return masked_zncc(ref, warped, valid, self.window, self.min_valid, self.var_floor)
 
+    def _k(self, n: int) -> int:
+        return max(1, min(self.top_k, (n + 1) // 2))
+
+    def _use_opencv(self, sweep: PlaneSweep) -> bool:
+        if self.backend not in ("auto", "opencv", "torch"):
+            raise InputError(f"unknown classical backend {self.backend!r}; choose auto, opencv or torch")
+        if sweep.stored is not None or self.backend == "torch":
+            return False
+        return sweep.ref_image.device.type == "cpu"
+
     @torch.no_grad()
-    def scores(self, sweep: PlaneSweep) -> torch.Tensor:
-        """(D, H, W) aggregated ZNCC scores."""
+    def grid_scores(self, sweep: PlaneSweep) -> torch.Tensor:
+        """(D, h, w) aggregated ZNCC scores on the stride grid (:func:`grid_size` of the sweep)."""
+        if sweep.num_neighbors == 0:
+            raise InputError("the classical matcher needs at least one neighbour view")
+        if self._use_opencv(sweep):
+            return torch.from_numpy(self._scores_opencv(sweep))
+        return self._scores_torch(sweep)
+
+    def _scores_opencv(self, sweep: PlaneSweep) -> np.ndarray:
+        D, N = sweep.num_planes, sweep.num_neighbors
+        hw = grid_size(sweep.hw, self.stride)
+        win = _grid_window(self.window, self.stride) if self.stride > 1 else self.window
+        q = _luma_scale(win)
+        ref = _grey_fixed(sweep.ref_image, hw, q)
+        local = threading.local()
+        Sr = grid_matrix(sweep.hw, hw)
+        nbrs, homs = [], []
+        for n in range(N):
+            nhw = tuple(int(s) for s in sweep.nbr_images[n].shape[-2:])
+            ghw = grid_size(nhw, self.stride)
+            nbrs.append(_grey_fixed(sweep.nbr_images[n], ghw, q))
+            Sn = grid_matrix(nhw, ghw)
+            homs.append(Sn[None] @ sweep.homographies[n].double().numpy() @ np.linalg.inv(Sr)[None])
+        k = self._k(N)
+        out = np.empty((D, *hw), np.float32)
+
+        def planes(d: int) -> None:
+            if not hasattr(local, "kern"):
+                local.kern = _PairKernel(ref, win, self.min_valid, self.var_floor)
+                local.z = np.empty(hw, np.float32)
+                local.top = [np.empty(hw, np.float32) for _ in range(k)]
+            for t in local.top:
+                t.fill(-np.inf)
+            for n in range(N):
+                _insert_top(local.top, local.kern.score(nbrs[n], homs[n][d], local.z))
+            out[d] = _top_mean(local.top)
+
+        threads = max(1, min(self.threads, D))
+        if threads == 1:
+            for d in range(D):
+                planes(d)
+        else:
+            with ThreadPoolExecutor(threads) as pool:  # OpenCV and numpy release the GIL
+                list(pool.map(planes, range(D)))
+        return out
+
+    def _scores_torch(self, sweep: PlaneSweep) -> torch.Tensor:
         D = sweep.num_planes
         H, W = sweep.hw
         N = sweep.num_neighbors
-        if N == 0:
-            raise InputError("the classical matcher needs at least one neighbour view")
         dev = sweep.ref_image.device
-        ref = luma(sweep.ref_image[None])
-        k = max(1, min(self.top_k, (N + 1) // 2))
-        top = torch.full((k, D, H, W), float("-inf"), device=dev)
+        s = self.stride
+        hw = grid_size((H, W), s)
+        win = _grid_window(self.window, s) if s > 1 else self.window
+        ref = _grid_luma(luma(sweep.ref_image[None]), hw)
+        k = self._k(N)
+        top = torch.full((k, D, *hw), float("-inf"), device=dev)
         for n in range(N):
+            if sweep.stored is None and s > 1:
+                img = sweep.nbr_images[n]
+                nhw = tuple(int(x) for x in img.shape[-2:])
+                ghw = grid_size(nhw, s)
+                nl = _grid_luma(luma(img[None]), ghw)[0]
+                Sn = torch.from_numpy(grid_matrix(nhw, ghw))
+                Sr_inv = torch.from_numpy(np.linalg.inv(grid_matrix((H, W), hw)))
+                hom = Sn[None] @ sweep.homographies[n].double().cpu() @ Sr_inv[None]
             for p0 in range(0, D, self.chunk):
                 sl = slice(p0, min(D, p0 + self.chunk))
-                warped, valid = sweep.warp(n, sl)
-                z = self.zncc(ref, luma(warped), valid)
+                if sweep.stored is None and s > 1:
+                    wl, valid = warp_planes(nl, hom[sl], hw)
+                else:
+                    warped, valid = sweep.warp(n, sl)
+                    wl = luma(warped)
+                    if s > 1:  # a stored volume: average the valid samples onto the grid
+                        wl, valid = _grid_masked(wl, valid, hw)
+                z = masked_zncc(ref, wl, valid, win, self.min_valid, self.var_floor)
                 z = torch.nan_to_num(z, nan=float("-inf"))
                 for j in range(k):  # insert into the sorted top-k (cheaper than topk for small k)
                     hi = torch.maximum(top[j, sl], z)
                     z = torch.minimum(top[j, sl], z)
                     top[j, sl] = hi
-        finite = torch.isfinite(top)
-        count = finite.sum(0)
-        total = torch.where(finite, top, torch.zeros_like(top)).sum(0)
-        return torch.where(count > 0, total / count.clamp_min(1), torch.zeros_like(total))
+        return _top_mean(top)
+
+    def grid_log_probs(self, sweep: PlaneSweep) -> torch.Tensor:
+        """(D, h, w) log-probabilities on the stride grid."""
+        return torch.log_softmax(self.grid_scores(sweep) / self.temperature, dim=0)
+
+    def scores(self, sweep: PlaneSweep) -> torch.Tensor:
+        """(D, H, W) aggregated ZNCC scores at the sweep resolution (bilinear from the grid)."""
+        return upsample_planes(self.grid_scores(sweep), sweep.hw)
 
     def __call__(self, sweep: PlaneSweep) -> torch.Tensor:
         return torch.log_softmax(self.scores(sweep) / self.temperature, dim=0)
+
+
+def _grid_luma(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+    """(M, 1, H, W) -> (M, 1, h, w) area-averaged (the INTER_AREA resize of the OpenCV path)."""
+    if tuple(x.shape[-2:]) == hw:
+        return x
+    return F.interpolate(x, size=hw, mode="area")
+
+
+def _grid_masked(
+    x: torch.Tensor, valid: torch.Tensor, hw: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Area-average valid samples onto the grid; a grid pixel is valid if all its samples are."""
+    m = valid.to(x.dtype)
+    mm = _grid_luma(m, hw)
+    v = mm > 0.999
+    return torch.where(v, _grid_luma(x * m, hw) / mm.clamp_min(1e-6), torch.zeros_like(mm)), v
+
+
+def upsample_planes(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+    """(D, h, w) -> (D, H, W) bilinear, pixel centres kept (OpenCV ``resize`` / ``align_corners=False``)."""
+    if tuple(x.shape[-2:]) == tuple(hw):
+        return x
+    if x.device.type == "cpu" and x.dtype == torch.float32:
+        a = x.contiguous().numpy()
+        out = np.empty((a.shape[0], *hw), np.float32)
+        for d in range(a.shape[0]):
+            cv2.resize(a[d], (hw[1], hw[0]), dst=out[d], interpolation=cv2.INTER_LINEAR)
+        return torch.from_numpy(out)
+    return F.interpolate(x[None], size=hw, mode="bilinear", align_corners=False)[0]
 
 
 METHODS = ("classical", "deepmvs")

@@ -49,6 +49,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .matching import luma, masked_zncc
+from .sweep import warp_stack  # the one warp (also the classical matcher's device path)
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -284,42 +285,6 @@ def translation_matrix(
 ) -> Tensor:
     """(3, 3) pixel translation (u, v) -> (u + dx, v + dy); ``H @ T(x0, y0)`` is H for a crop at (x0, y0)."""
     return torch.tensor([[1.0, 0.0, dx], [0.0, 1.0, dy], [0.0, 0.0, 1.0]], dtype=dtype, device=device)
-
-
-def warp_stack(images: Tensor, homographies: Tensor, out_hw: tuple[int, int]) -> tuple[Tensor, Tensor]:
-    """Warp each image onto its P planes (differentiable in ``images``), like :func:`sweep.warp_planes`.
-
-    Args:
-        images: (M, C, Hn, Wn) neighbour images or feature maps.
-        homographies: (M, P, 3, 3) output pixel -> image pixel (array-index convention, same grid as
-            ``images``); computed in float32 at least.
-        out_hw: (h, w) of the output grid.
-    Returns:
-        warped (M, C, P, h, w) with exact zeros where invalid, valid (M, 1, P, h, w) float {0, 1}
-        (inside the image, bilinear support within [0, Wn-1] x [0, Hn-1], and in front: w > 1e-9).
-    The P planes are sampled as one tall grid, so the image is never copied P times.
-    """
-    M, C, Hn, Wn = images.shape
-    P = homographies.shape[1]
-    h, w = out_hw
-    dev = images.device
-    cdt = torch.float64 if homographies.dtype == torch.float64 else torch.float32
-    v, u = torch.meshgrid(
-        torch.arange(h, device=dev, dtype=cdt), torch.arange(w, device=dev, dtype=cdt), indexing="ij"
-    )
-    pix = torch.stack([u, v, torch.ones_like(u)], dim=0).reshape(3, -1)  # (3, hw)
-    q = homographies.to(device=dev, dtype=cdt) @ pix  # (M, P, 3, hw)
-    z = q[:, :, 2]
-    front = z > 1e-9
-    z_safe = torch.where(front, z, torch.ones_like(z))
-    x, y = q[:, :, 0] / z_safe, q[:, :, 1] / z_safe
-    inside = front & (x >= 0) & (x <= Wn - 1) & (y >= 0) & (y <= Hn - 1)
-    gx = torch.where(inside, 2.0 * x / max(Wn - 1, 1) - 1.0, torch.full_like(x, -2.0))
-    gy = torch.where(inside, 2.0 * y / max(Hn - 1, 1) - 1.0, torch.full_like(y, -2.0))
-    grid = torch.stack([gx, gy], dim=-1).to(images.dtype).reshape(M, P * h, w, 2)
-    out = F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-    valid = inside.to(images.dtype).reshape(M, 1, P, h, w)
-    return out.reshape(M, C, P, h, w) * valid, valid
 
 
 def crop_neighbors(

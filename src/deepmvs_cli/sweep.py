@@ -68,42 +68,66 @@ def resize_to_height(image: np.ndarray, camera: Camera, height: int) -> tuple[np
     return out, camera.resized(new_w, height)
 
 
+def warp_stack(
+    images: torch.Tensor, homographies: torch.Tensor, out_hw: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Warp each image onto its P planes (differentiable in ``images``): the one torch warp of the
+    project (:func:`warp_planes`, the classical matcher's device path and the network use it).
+
+    Args:
+        images: (M, C, Hn, Wn) neighbour images or feature maps.
+        homographies: (M, P, 3, 3) output pixel -> image pixel (array-index convention, same grid as
+            ``images``); computed in float32 at least.
+        out_hw: (h, w) of the output grid.
+    Returns:
+        warped (M, C, P, h, w) with exact zeros where invalid, valid (M, 1, P, h, w) float {0, 1}
+        (inside the image, bilinear support within [0, Wn-1] x [0, Hn-1], and in front: w > 1e-9).
+    The P planes are sampled as one tall grid, so the image is never copied P times.
+    """
+    M, C, Hn, Wn = images.shape
+    P = homographies.shape[1]
+    h, w = out_hw
+    dev = images.device
+    cdt = torch.float64 if homographies.dtype == torch.float64 else torch.float32
+    v, u = torch.meshgrid(
+        torch.arange(h, device=dev, dtype=cdt), torch.arange(w, device=dev, dtype=cdt), indexing="ij"
+    )
+    pix = torch.stack([u, v, torch.ones_like(u)], dim=0).reshape(3, -1)  # (3, hw)
+    q = homographies.to(device=dev, dtype=cdt) @ pix  # (M, P, 3, hw)
+    z = q[:, :, 2]
+    front = z > 1e-9
+    z_safe = torch.where(front, z, torch.ones_like(z))
+    x, y = q[:, :, 0] / z_safe, q[:, :, 1] / z_safe
+    inside = front & (x >= 0) & (x <= Wn - 1) & (y >= 0) & (y <= Hn - 1)
+    gx = torch.where(inside, 2.0 * x / max(Wn - 1, 1) - 1.0, torch.full_like(x, -2.0))
+    gy = torch.where(inside, 2.0 * y / max(Hn - 1, 1) - 1.0, torch.full_like(y, -2.0))
+    grid = torch.stack([gx, gy], dim=-1).to(images.dtype).reshape(M, P * h, w, 2)
+    out = F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    valid = inside.to(images.dtype).reshape(M, 1, P, h, w)
+    return out.reshape(M, C, P, h, w) * valid, valid
+
+
 def warp_planes(
     image: torch.Tensor, homographies: torch.Tensor, out_hw: tuple[int, int], rows: slice | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Warp a neighbour image onto reference-view planes (vectorised over planes and pixels).
+    """Warp one neighbour image onto reference-view planes (:func:`warp_stack`, planes first).
 
     Args:
-        image: (3, Hn, Wn) neighbour image in [-0.5, 0.5].
+        image: (C, Hn, Wn) neighbour image in [-0.5, 0.5] (or its luma, C = 1).
         homographies: (P, 3, 3) reference pixel -> neighbour pixel (array-index convention).
         out_hw: (H, W) of the reference image.
         rows: optional row range of the reference image to produce (for tiles / chunks).
     Returns:
-        warped (P, 3, h, W) with exact zeros where invalid, valid (P, 1, h, W) bool.
+        warped (P, C, h, W) with exact zeros where invalid, valid (P, 1, h, W) bool.
     """
     H, W = out_hw
     r0, r1 = (0, H) if rows is None else (rows.start or 0, H if rows.stop is None else rows.stop)
-    dev, dt = image.device, image.dtype
-    v, u = torch.meshgrid(
-        torch.arange(r0, r1, device=dev, dtype=dt), torch.arange(W, device=dev, dtype=dt), indexing="ij"
-    )
-    pix = torch.stack([u, v, torch.ones_like(u)], dim=0).reshape(3, -1)  # (3, hW)
-    q = homographies.to(device=dev, dtype=dt) @ pix  # (P, 3, hW)
-    w = q[:, 2]
-    front = w > 1e-9
-    w_safe = torch.where(front, w, torch.ones_like(w))
-    x, y = q[:, 0] / w_safe, q[:, 1] / w_safe
-    Hn, Wn = image.shape[-2:]
-    inside = front & (x >= 0) & (x <= Wn - 1) & (y >= 0) & (y <= Hn - 1)
-    gx = torch.where(inside, 2.0 * x / max(Wn - 1, 1) - 1.0, torch.full_like(x, -2.0))
-    gy = torch.where(inside, 2.0 * y / max(Hn - 1, 1) - 1.0, torch.full_like(y, -2.0))
-    grid = torch.stack([gx, gy], dim=-1).reshape(-1, r1 - r0, W, 2)
-    P = homographies.shape[0]
-    out = F.grid_sample(
-        image[None].expand(P, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros", align_corners=True
-    )
-    valid = inside.reshape(P, 1, r1 - r0, W)
-    return out * valid, valid
+    hom = homographies
+    if r0:
+        shift = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, float(r0)], [0.0, 0.0, 1.0]], dtype=hom.dtype)
+        hom = hom @ shift.to(hom.device)
+    out, valid = warp_stack(image[None], hom[None], (r1 - r0, W))
+    return out[0].transpose(0, 1), valid[0].transpose(0, 1) > 0
 
 
 @dataclass

@@ -1,0 +1,117 @@
+"""The CPU fast paths of the classical pipeline against their reference definitions (the torch path
+that also runs on CUDA, pydensecrf's own inference, the exact guided filter)."""
+
+import numpy as np
+import pytest
+import torch
+
+from deepmvs_cli.aggregate import GuidedOptions, _grey, _guided_torch, guided_filter_cost
+from deepmvs_cli.camera import Camera
+from deepmvs_cli.crf import CRFOptions, dense_crf, dense_crf_reference
+from deepmvs_cli.matching import (
+    ClassicalMatcher,
+    _grey_fixed,
+    _luma_scale,
+    _PairKernel,
+    luma,
+    masked_zncc,
+    valid_mask,
+)
+from deepmvs_cli.sweep import build_sweep, sweep_homographies, warp_planes
+from helpers import pinhole, render_plane, rot_y, texture
+
+
+def _scene(planes: int = 24):
+    tex = texture(np.random.default_rng(7))
+    ref = Camera(pinhole(), np.c_[np.eye(3), np.zeros(3)], 160, 120)
+    nbrs = [
+        Camera(pinhole(), np.c_[rot_y(a), [tx, ty, 0.0]], 160, 120)
+        for a, tx, ty in [(0.04, -0.3, 0.05), (-0.03, 0.25, -0.1), (0.02, 0.0, 0.3)]
+    ]
+    imgs = [render_plane(c, 2.5, tex) for c in [ref, *nbrs]]
+    return build_sweep(imgs[0], ref, imgs[1:], nbrs, 1.0, planes, None)
+
+
+def test_opencv_zncc_kernel_matches_masked_zncc():
+    sw = _scene()
+    H, W = sw.hw
+    q = _luma_scale(15)
+    kern = _PairKernel(_grey_fixed(sw.ref_image, (H, W), q), 15, 0.5, 1e-4)
+    nbr = _grey_fixed(sw.nbr_images[0], (H, W), q)
+    ref = luma(sw.ref_image[None])
+    for d in (0, 9, 23):
+        got = kern.score(nbr, sw.homographies[0][d].numpy(), np.empty((H, W), np.float32))
+        warped, valid = sw.warp(0, slice(d, d + 1))
+        assert np.array_equal(kern.mask > 0, valid[0, 0].numpy())  # the same validity, exactly
+        want = torch.nan_to_num(masked_zncc(ref, luma(warped), valid, 15)[0], nan=-np.inf).numpy()
+        assert np.array_equal(np.isfinite(got), np.isfinite(want))
+        ok = np.isfinite(want)
+        assert ok.mean() > 0.3
+        np.testing.assert_allclose(got[ok], want[ok], atol=0.02)  # fixed-point luma, 1/32 px weights
+        assert np.abs(got[ok] - want[ok]).mean() < 2e-3
+
+
+def test_valid_mask_matches_the_torch_warp_including_behind_the_camera():
+    ref = Camera(pinhole(), np.c_[np.eye(3), np.zeros(3)], 160, 120)
+    side = Camera(pinhole(), np.c_[rot_y(1.2), [0.5, 0.0, 0.0]], 160, 120)  # sees part of it from behind
+    for cam in (ref, side):
+        Hs = sweep_homographies(ref, cam, np.array([0.0, 0.3, 2.0]))
+        _, valid = warp_planes(torch.zeros(1, 120, 160), torch.from_numpy(Hs), (120, 160))
+        for d in range(3):
+            got = valid_mask(Hs[d], (120, 160), (120, 160)) > 0
+            assert (got != valid[d, 0].numpy()).sum() <= 2  # float32 torch vs float64 bounds
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_opencv_and_torch_matchers_agree(stride):
+    sw = _scene()
+    a = ClassicalMatcher(stride=stride).grid_scores(sw)
+    b = ClassicalMatcher(stride=stride, backend="torch").grid_scores(sw)
+    assert a.shape == b.shape == (24, *(np.array(sw.hw) // stride))
+    assert (a - b).abs().max() < 0.03 and (a - b).abs().mean() < 2e-3
+    assert (a.argmax(0) == b.argmax(0)).float().mean() > 0.97
+
+
+def test_a_coarse_grid_still_finds_the_plane():
+    sw = _scene(64)
+    lp = ClassicalMatcher()(sw)  # stride 2 grid, upsampled to the sweep
+    assert lp.shape == (64, 120, 160)
+    true = round(1 / 2.5 / 1.0 * 63)
+    assert (lp.argmax(0)[10:-10, 10:-10] - true).abs().le(1).float().mean() > 0.95
+
+
+def test_moment_mean_field_is_pydensecrf_inference():
+    rng = np.random.default_rng(0)
+    H, W, D = 40, 56, 16
+    img = rng.integers(0, 256, size=(H, W, 3), dtype=np.uint8)
+    img[:, 28:] //= 3
+    lp = torch.log_softmax(torch.from_numpy(rng.standard_normal((D, H, W)).astype(np.float32) * 2), 0)
+    for opts in (CRFOptions(), CRFOptions(iterations=2, compat_sigma=3.0)):
+        want = dense_crf_reference(lp, img, opts)
+        got = dense_crf(lp, img, opts)
+        np.testing.assert_allclose(got, want, atol=1e-5)
+    coarse = dense_crf(lp, img, CRFOptions(), stride=2)
+    assert (coarse.argmax(0) == dense_crf_reference(lp, img).argmax(0)).mean() > 0.95
+
+
+def test_fast_guided_filter_cpu_matches_torch_and_keeps_constants():
+    rng = np.random.default_rng(5)
+    image = rng.integers(0, 256, size=(40, 60, 3), dtype=np.uint8)
+    coarse = torch.from_numpy(rng.standard_normal((3, 20, 30)).astype(np.float32))
+    o = GuidedOptions(radius=4, eps=1e-3)
+    cpu = guided_filter_cost(coarse, image, o)
+    assert cpu.shape == (3, 40, 60)
+    dev = _guided_torch(coarse, _grey(image), o, (20, 30))
+    np.testing.assert_allclose(dev.numpy(), cpu.numpy(), atol=5e-4)
+    const = guided_filter_cost(torch.full((2, 20, 30), 0.7), image, o)
+    np.testing.assert_allclose(const.numpy(), 0.7, atol=1e-5)
+    full = torch.from_numpy(rng.standard_normal((2, 40, 60)).astype(np.float32))
+    sub = guided_filter_cost(full, image, GuidedOptions(radius=4, subsample=2))
+    assert sub.shape == (2, 40, 60) and torch.isfinite(sub).all()
+
+
+def test_warp_rows_are_the_rows_of_the_full_warp():
+    sw = _scene(4)
+    full, vf = warp_planes(sw.nbr_images[0], sw.homographies[0], sw.hw)
+    part, vp = warp_planes(sw.nbr_images[0], sw.homographies[0], sw.hw, slice(30, 70))
+    assert torch.allclose(part, full[:, :, 30:70], atol=1e-6) and torch.equal(vp, vf[:, :, 30:70])
