@@ -67,7 +67,9 @@ def test_report_numbers(tiny, tmp_path):
     assert res.completeness["at"]["1%"] == pytest.approx(1.0)
     assert res.completeness["scale"] == pytest.approx(1.0, abs=1e-4)
     assert not res.cloud_rendered
-    assert "Cloud rendering skipped" in ws.report_index_path.read_text()
+    page = ws.report_index_path.read_text()
+    assert "Cloud rendering skipped" in page
+    assert "Is the confidence honest?" in page and ws.report_asset_path("sparsification.png").is_file()
 
 
 def test_completeness_scale_and_missing_predictions(tmp_path, tiny):
@@ -91,6 +93,12 @@ def test_completeness_scale_and_missing_predictions(tmp_path, tiny):
     assert len(raw["all"]) == len(THRESHOLDS) and raw["all"] == sorted(raw["all"])
     with pytest.raises(InputError, match="no GT depth"):
         depth_completeness(ws, [name], tmp_path, "median")
+    # sparsification: confident on the answered pixels only -> the most confident half has no missing
+    # answers and a far lower error than all pixels (whose missing quarter counts as 100 %)
+    conf = np.where(disp > 0, 0.9, 0.1).astype(np.float32)
+    write_npz(ws.depth_path(name), **{**arrays, "disparity": disp, "confidence": conf})
+    sp = depth_completeness(ws, [name], gt, "median")["sparsification"]
+    assert sp[4] < 0.5 * sp[-1] and sp[-1] == pytest.approx(1 - expect, abs=0.02)
 
 
 def test_report_on_a_bare_workspace(tmp_path, tiny):

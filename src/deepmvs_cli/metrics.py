@@ -74,17 +74,22 @@ def sparsification(
     to sampling. An honest confidence gives a curve that rises towards f = 1 (the full abs_rel).
     """
     mask, p, g = scored_pixels(pred, gt, min_depth, max_depth)
-    if len(g) == 0:
+    return sparsification_of_errors(np.abs(p - g) / g, confidence[mask], fractions)
+
+
+def sparsification_of_errors(
+    err: np.ndarray, confidence: np.ndarray, fractions: tuple[float, ...] = SPARSIFICATION_FRACTIONS
+) -> list[float]:
+    """Mean of ``err`` over the most confident ``f`` of the pixels, for each ``f`` (1-D arrays of the
+    same pixels; NaN confidence ranks last; ties keep pixel order)."""
+    if len(err) == 0:
         return [float("nan")] * len(fractions)
-    err = np.abs(p - g) / g
-    c = np.nan_to_num(confidence[mask].astype(np.float64), nan=-1.0)
+    c = np.nan_to_num(np.asarray(confidence, np.float64), nan=-1.0)
     order = np.argsort(-c, kind="stable")
-    cum = np.cumsum(err[order])
-    out = []
-    for f in fractions:
-        n = max(1, int(round(f * len(g))))
-        out.append(float(cum[n - 1] / n))
-    return out
+    cum = np.cumsum(np.asarray(err, np.float64)[order])
+    return [
+        float(cum[max(1, int(round(f * len(err)))) - 1] / max(1, int(round(f * len(err))))) for f in fractions
+    ]
 
 
 def sim3_from_centers(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:

@@ -36,7 +36,7 @@ from .datasets import GT_FILE_NAMES, gt_path, load_gt_depth
 from .depthmap import disparity_preview
 from .errors import DeepMVSError, InputError
 from .images import try_read_rgb
-from .metrics import fraction_below
+from .metrics import SPARSIFICATION_FRACTIONS, fraction_below, sparsification_of_errors
 from .preview import (
     DepthView,
     RenderOptions,
@@ -164,18 +164,16 @@ def depth_completeness(
         disp = dv.disparity.astype(np.float64)
         pred = np.where(disp > 0, 1.0 / np.maximum(disp, 1e-300), np.inf)
         valid = np.isfinite(gt) & (gt > 0)
-        pairs.append((name, gt[valid], pred[valid]))
+        pairs.append((name, gt[valid], pred[valid], dv.confidence[valid]))
     if not pairs:
-        raise InputError(
-            f"no GT depth for any depth map in {gt_dir}: expected files named {GT_FILE_NAMES}"
-        )
+        raise InputError(f"no GT depth for any depth map in {gt_dir}: expected files named {GT_FILE_NAMES}")
     scale = 1.0
     if scale_mode == "median":
-        ratios = np.concatenate([g[np.isfinite(p)] / p[np.isfinite(p)] for _, g, p in pairs])
+        ratios = np.concatenate([g[np.isfinite(p)] / p[np.isfinite(p)] for _, g, p, _ in pairs])
         if len(ratios):
             scale = float(np.median(ratios))
     curves, errs_all = {}, []
-    for name, g, p in pairs:
+    for name, g, p, _ in pairs:
         err = np.abs(scale * p - g) / g  # inf where no prediction
         errs_all.append(err)
         curves[name] = _fractions(err)
@@ -183,8 +181,12 @@ def depth_completeness(
     at = {f"{100 * t:g}%": float(np.mean(all_err < t)) if len(all_err) else 0.0 for t in (0.01, 0.05, 0.1)}
     per_view_at = {
         name: {f"{100 * t:g}%": float(np.mean(e < t)) if len(e) else 0.0 for t in (0.01, 0.05, 0.1)}
-        for (name, _, _), e in zip(pairs, errs_all, strict=True)
+        for (name, _, _, _), e in zip(pairs, errs_all, strict=True)
     }
+    # sparsification: relative error (capped at 1: a missing answer counts as 100 %) of the most
+    # confident fraction of the GT pixels; an honest confidence gives a curve rising to the right
+    conf_all = np.concatenate([c for _, _, _, c in pairs])
+    spars = sparsification_of_errors(np.minimum(all_err, 1.0), conf_all)
     return {
         "thresholds": [float(t) for t in THRESHOLDS],
         "views": curves,
@@ -195,6 +197,8 @@ def depth_completeness(
         "at": at,
         "per_view_at": per_view_at,
         "missing_gt": [n for n in names if n not in curves],
+        "sparsification_fractions": list(SPARSIFICATION_FRACTIONS),
+        "sparsification": spars,
     }
 
 
@@ -432,7 +436,20 @@ def build_report(ws: Workspace, options: ReportOptions = ReportOptions()) -> Rep
             href = save("completeness.png", plot_curves(comp["thresholds"], curves))
             path, _ = asset("completeness.json")
             path.write_text(json.dumps(comp, indent=1) + "\n")
-            comp_html = _completeness_section(comp, href, options)
+            from .eval import plot_lines
+
+            fr = comp["sparsification_fractions"]
+            sp_path, sp_href = asset("sparsification.png")
+            plot_lines(
+                {"most confident pixels": comp["sparsification"]},
+                fr,
+                sp_path,
+                "sparsification: error of the most confident pixels",
+                "fraction of pixels kept (most confident first)",
+                "mean relative depth error (capped at 1)",
+                max(max(comp["sparsification"]) * 1.15, 1e-3),
+            )
+            comp_html = _completeness_section(comp, href, options) + _sparsification_section(comp, sp_href)
 
         page = _page(
             _PageParts(
@@ -634,6 +651,21 @@ def _completeness_section(comp: dict, href: str, options: ReportOptions) -> str:
         f'<img src="{href}" alt="completeness curve" style="max-width:100%;width:900px">'
         f'<table style="margin-top:8px"><tr><th>view</th>{heads}</tr>'
         f"<tr><td><b>all views</b></td>{cells}</tr>{rows}</table>{missing}"
+    )
+
+
+def _sparsification_section(comp: dict, href: str) -> str:
+    fr, ys = comp["sparsification_fractions"], comp["sparsification"]
+    heads = "".join(f'<th class="num">{100 * f:.0f} %</th>' for f in fr)
+    cells = "".join(f'<td class="num">{y:.3f}</td>' for y in ys)
+    ratio = ys[fr.index(0.5)] / ys[-1] if 0.5 in fr and ys[-1] > 0 else float("nan")
+    return (
+        '<h3>Is the confidence honest?</h3><p class="muted">Mean relative depth error of the most '
+        "confident fraction of the GT pixels (a missing answer counts as 100 %): an honest confidence "
+        f"gives a curve that rises to the right. The most confident half has {ratio:.2f}x the error of "
+        "all pixels.</p>"
+        f'<img src="{href}" alt="sparsification curve" style="max-width:100%;width:720px">'
+        f'<table style="margin-top:8px"><tr><th>kept</th>{heads}</tr><tr><td>error</td>{cells}</tr></table>'
     )
 
 
