@@ -13,7 +13,7 @@ from deepmvs_cli import weights as W
 from deepmvs_cli.camera import Camera
 from deepmvs_cli.deep_matcher import DeepMVSMatcher, axis_tiles
 from deepmvs_cli.errors import InputError
-from deepmvs_cli.matching import get_matcher
+from deepmvs_cli.matchers import get_matcher
 from deepmvs_cli.network import (
     PRESETS,
     ModelConfig,

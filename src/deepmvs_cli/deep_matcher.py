@@ -35,6 +35,7 @@ from typing import Any
 
 import torch
 
+from .devices import resolve_device
 from .errors import InputError
 from .network import PRESETS, VGG_INPUTS, DeepMVSNet, translation_matrix, warp_stack
 from .sweep import PlaneSweep
@@ -54,22 +55,8 @@ def shipped_weights(preset: str = "lite") -> Path | None:
 
 
 def _device(device: str | torch.device | None) -> torch.device | None:
-    if device is None:
-        return None
-    if isinstance(device, torch.device):
-        dev = device
-    elif device == "auto":
-        dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    else:
-        try:
-            dev = torch.device(device)
-        except RuntimeError as e:
-            raise InputError(f"unknown device {device!r}; choose auto, cpu or cuda") from e
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise InputError(
-            "--device cuda was requested but torch sees no CUDA device; use --device cpu or auto"
-        )
-    return dev
+    """None (the sweep's device, decided per call) or :func:`devices.resolve_device`."""
+    return None if device is None else resolve_device(device)
 
 
 def axis_tiles(length: int, tile: int, stride: int, multiple: int = 16) -> list[tuple[int, int, int, int]]:

@@ -12,6 +12,7 @@ metadata; plus a colour-mapped ``.png`` preview beside it.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -38,29 +39,18 @@ from .depthmap import (  # disparity_preview, restore_preview, write_depth: re-e
     write_arrays,
     write_depth,
 )
+from .devices import resolve_device  # also re-exported (old home)
 from .errors import DeepMVSError, InputError, PipelineError, WorkspaceError
 from .images import read_rgb, workspace_rgb  # noqa: F401 - read_rgb re-exported (old name)
-from .matching import get_matcher
-from .select_views import load_views, max_disparity_from_baseline
+from .matchers import get_matcher
+from .select_views import load_views, max_disparity_from_baseline, parse_shard, shard_entries
 from .settings import AGGREGATIONS, DepthOptions
 from .sparse import SparseModel, read_model
+from .status import consistency_pending
 from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, normalize_image
 from .workspace import Workspace, locked, write_npz
 
 SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
-
-
-def resolve_device(name: str) -> torch.device:
-    """``auto`` -> CUDA when available, else CPU. ``cuda`` without a GPU is an input error."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise InputError(
-            "--device cuda was requested but torch sees no CUDA device; use --device cpu or auto"
-        )
-    if name not in ("cpu", "cuda"):
-        raise InputError(f"unknown device {name!r}; choose auto, cpu or cuda")
-    return torch.device(name)
 
 
 def resolve_refs(views: dict[str, Any], refs: list[str], all_views: bool) -> list[dict[str, Any]]:
@@ -255,6 +245,36 @@ class StageReport:
         self.timings[key] = self.timings.get(key, 0.0) + seconds
 
 
+def run_view(work, model: SparseModel, entry: Any, rep: StageReport) -> None:  # noqa: ANN001
+    """``work(model, entry, rep)`` for one view, allocation failures turned into one PipelineError line
+    (the local loop and the Ray tasks both run views through this)."""
+    try:
+        work(model, entry, rep)
+    except (MemoryError, RuntimeError) as exc:  # torch / numpy allocation failures
+        if not isinstance(exc, MemoryError) and "memory" not in str(exc).lower():
+            raise
+        first = (str(exc).splitlines() or ["MemoryError"])[0][:120]
+        raise PipelineError(
+            f"{entry['name']}: out of memory ({first}); "
+            "use a smaller --image-height or fewer --num-disparities / --neighbors"
+        ) from exc
+
+
+def _local_view(  # noqa: ANN201 - (name, timings, error, is an input error)
+    work, model: SparseModel, entry: Any, single: bool = False  # noqa: ANN001
+):
+    """One view in this process: (name, timings, error or None, is an input error). A single view
+    re-raises (its traceback chain intact)."""
+    rep = StageReport()
+    try:
+        run_view(work, model, entry, rep)
+    except DeepMVSError as exc:
+        if single:
+            raise
+        return entry["name"], rep.timings, str(exc), isinstance(exc, InputError)
+    return entry["name"], rep.timings, None, False
+
+
 def _run_per_ref(
     ws: Workspace,
     step: str,
@@ -272,9 +292,14 @@ def _run_per_ref(
         raise InputError(f"unknown aggregation {options.aggregate!r}; choose one of: {choices}")
     views = load_views(ws)
     entries = resolve_refs(views, refs, all_views)
+    shard = parse_shard(options.shard) if options.shard else None
+    if shard is not None:
+        entries = shard_entries(entries, shard)
+        console.info(f"{step}: shard {shard[0]}/{shard[1]}: {len(entries)} view(s)")
     model = read_model(ws.sparse_dir)
     rep = StageReport()
     errors: list[DeepMVSError] = []
+    todo = []
     with console.progress() as prog:
         task = prog.add_task(step, total=len(entries))
         for entry in entries:
@@ -283,30 +308,31 @@ def _run_per_ref(
                 if on_skip is not None:
                     on_skip(entry["name"])
                 prog.advance(task)
-                continue
-            try:
-                try:
-                    work(model, entry, rep)
-                except (MemoryError, RuntimeError) as exc:  # torch / numpy allocation failures
-                    if not isinstance(exc, MemoryError) and "memory" not in str(exc).lower():
-                        raise
-                    first = (str(exc).splitlines() or ["MemoryError"])[0][:120]
-                    raise PipelineError(
-                        f"{entry['name']}: out of memory ({first}); "
-                        "use a smaller --image-height or fewer --num-disparities / --neighbors"
-                    ) from exc
-                rep.done.append(entry["name"])
-            except DeepMVSError as exc:
+            else:
+                todo.append(entry)
+        if options.ray:
+            from .distributed import run_views_on_ray
+
+            view = functools.partial(_local_view, work, model, single=False)
+            results = run_views_on_ray(view, todo, options.ray, options.ray_cpus, options.ray_gpus)
+        else:
+            results = (_local_view(work, model, e, len(entries) == 1) for e in todo)
+        for name, timings, error, input_error in results:
+            for k, v in timings.items():
+                rep.add_time(k, v)
+            if error is None:
+                rep.done.append(name)
+            else:
                 if len(entries) == 1:
-                    raise
-                console.warn(str(exc))
-                rep.failed.append(entry["name"])
-                errors.append(exc)
+                    raise (InputError if input_error else PipelineError)(error)
+                console.warn(error)
+                rep.failed.append(name)
+                errors.append((InputError if input_error else PipelineError)(error))
             prog.advance(task)
     if rep.skipped:
         console.info(f"{step}: skipped {len(rep.skipped)} finished view(s) (use --overwrite to redo)")
     ws.write_log(
-        step,
+        step if shard is None else f"{step}.shard-{shard[0]}-of-{shard[1]}",
         asdict(options),
         rep.timings,
         refs=[e["name"] for e in entries],
@@ -371,9 +397,12 @@ def run_depth(
     rep = _run_per_ref(
         ws, "depth", refs, all_views, options, ws.depth_path, work, lambda n: restore_preview(ws, n)
     )
-    if options.consistency and rep.done:
+    # a shard's neighbours may still be computing elsewhere: the job array's final `depth --all`
+    # (everything skipped) folds the consistency into every map still missing some of it
+    pending = [] if options.shard else consistency_pending(ws, rep.skipped)
+    if options.consistency and not options.shard and (rep.done or pending):
         t0 = time.perf_counter()
-        updated = update_consistency(ws, rep.done, options.num_neighbors)
+        updated = update_consistency(ws, rep.done + pending, options.num_neighbors)
         rep.add_time("consistency", time.perf_counter() - t0)
         if updated:
             console.info(f"depth: multi-view consistency folded into the confidence of {len(updated)} map(s)")
@@ -485,6 +514,7 @@ def run_refine(
     return _run_per_ref(
         ws, "refine", refs, all_views, options, ws.depth_path, work, lambda n: restore_preview(ws, n)
     )
+
 
 def _infer(matcher, sweep: PlaneSweep) -> torch.Tensor:  # noqa: ANN001 - a Matcher
     """The matcher's log-probabilities for ``run_depth``: on the matcher's own coarse grid where it

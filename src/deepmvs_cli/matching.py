@@ -2,7 +2,7 @@
 
 A matcher is any callable ``matcher(sweep) -> (D, H, W) log-probabilities`` (float32 tensor) that
 treats its neighbours as an unordered set. ``classical`` (here) is a photometric ZNCC matcher; the
-DeepMVS network plugs into the same slot (``get_matcher("deepmvs", ...)``).
+DeepMVS network plugs into the same slot (:func:`deepmvs_cli.matchers.get_matcher` picks one by name).
 """
 
 from __future__ import annotations
@@ -400,17 +400,3 @@ def upsample_planes(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
             cv2.resize(a[d], (hw[1], hw[0]), dst=out[d], interpolation=cv2.INTER_LINEAR)
         return torch.from_numpy(out)
     return F.interpolate(x[None], size=hw, mode="bilinear", align_corners=False)[0]
-
-
-METHODS = ("classical", "deepmvs")
-
-
-def get_matcher(method: str, **options: object) -> Matcher:
-    """Look up a matcher by name. Unknown names raise :class:`InputError` listing the known ones."""
-    if method == "classical":
-        return ClassicalMatcher(**options)  # type: ignore[arg-type]
-    if method == "deepmvs":  # lazy: the network code is only imported when asked for
-        from .deep_matcher import DeepMVSMatcher
-
-        return DeepMVSMatcher(**options)  # type: ignore[arg-type]
-    raise InputError(f"unknown method {method!r}; choose one of: {', '.join(METHODS)}")

@@ -235,7 +235,7 @@ class DepthOptions:
     consistency: bool = True  # fold multi-view consistency into the confidence where neighbours have maps
 
     def matcher_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments of ``matching.get_matcher(self.method, ...)``."""
+        """Keyword arguments of ``matchers.get_matcher(self.method, ...)``."""
         if self.method != "deepmvs":
             return dict(self.method_options)
         base = {"model": self.model, "mode": self.mode, "device": self.device}
@@ -270,6 +270,13 @@ class FuseOptions:
         "--fallback-neighbors",
         min=1,
         help="Without views.json: each view is checked against this many nearest cameras (all if fewer).",
+    )
+    normals: str = cli_field(
+        "auto",
+        "--normals",
+        choices=("auto", "cloud", "view"),
+        help="cloud: k nearest fused points (slow on big clouds); view: each depth map's own, as it is "
+        "fused (fast); auto: cloud when it fits in half of --max-memory, else view.",
     )
     threads: int = 0  # neighbour checks run in parallel on this many threads (0: one per core)
     max_normal_error: float = cli_field(

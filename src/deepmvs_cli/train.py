@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from . import console
+from .devices import resolve_device
 from .errors import InputError
 from .train_config import PRESETS, TrainConfig  # noqa: F401 - re-exported
 from .train_data import (
@@ -472,8 +473,6 @@ class _Run:
     ) -> _Run:
         """Validate the settings, build (or resume) the model and optimizer, the validation sets and the
         log."""
-        from .depth import resolve_device
-
         config.validate()
         out.mkdir(parents=True, exist_ok=True)
         run = cls(config, out)

@@ -1,0 +1,73 @@
+"""Running the per-view work of the dense stages as Ray tasks (``deepmvs depth --all --ray auto``).
+
+Ray (``pip install deepmvs-cli[ray]``) is the engine: scheduling, retries of tasks whose worker died,
+resources per task. This module only maps "one view" to "one task": the driver (the ``deepmvs``
+process) holds the workspace lock and submits one task per view that is not done; each task runs
+exactly the code the local loop runs for that view, writing its map atomically into the workspace,
+which every Ray node must see at the same path (shared storage). A task killed mid-view leaves no
+partial map (maps are renamed into place only when complete) and Ray reruns it; a rerun of the
+command redoes whatever is still missing. The multi-view consistency pass runs in the driver after
+all tasks, as in the local loop, so the maps equal the serial run's bit for bit.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator
+from typing import Any
+
+from . import console
+from .errors import InputError
+
+#: How often Ray retries a task whose worker process died (a task that raised is not retried).
+TASK_RETRIES = 3
+
+
+def _connect(address: str) -> Any:
+    try:
+        import ray
+    except ImportError as exc:
+        raise InputError(
+            "--ray needs Ray: pip install 'deepmvs-cli[ray]' (or pip install ray), or drop --ray"
+        ) from exc
+    if not ray.is_initialized():
+        kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+        if address == "auto" and not os.environ.get("RAY_ADDRESS"):
+            # no cluster named: join one running on this machine, else start a local one
+            try:
+                ray.init(address="auto", **kw)
+            except (ConnectionError, RuntimeError):
+                ray.init(**kw)
+        else:
+            ray.init(address=None if address == "auto" else address, **kw)
+    return ray
+
+
+TaskResult = tuple[str, dict[str, float], str | None, bool]  # name, timings, error, is an input error
+
+
+def _task(view: Callable[[Any], TaskResult], entry: Any, threads: int) -> TaskResult:
+    """One view in a Ray worker: ``view(entry)`` with this worker's thread budget."""
+    import cv2
+    import torch
+
+    torch.set_num_threads(threads)  # workers sharing a node must not fight over its cores
+    cv2.setNumThreads(threads)
+    return view(entry)
+
+
+def run_views_on_ray(
+    view: Callable[[Any], TaskResult], entries: list[Any], address: str, cpus: float, gpus: float
+) -> Iterator[TaskResult]:
+    """Run ``view(entry)`` (the local loop's per-view function: it computes and writes one map, and
+    returns (name, timings, error, is_input_error)) for every entry as a Ray task; yields the results
+    as tasks finish."""
+    ray = _connect(address)
+    remote = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=TASK_RETRIES)(_task)
+    view_ref = ray.put(view)  # shipped once (with the model and the matcher), not once per task
+    threads = max(1, int(cpus))
+    pending = [remote.remote(view_ref, e, threads) for e in entries]
+    console.info(f"ray: {len(pending)} view task(s), {cpus:g} CPU / {gpus:g} GPU each")
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        yield ray.get(ready[0])
