@@ -1,4 +1,4 @@
-"""The depth stage: the two-pass disparity range (``refine_range``), the baseline range fallback,
+"""The depth stage: the two-pass disparity range (``two_pass_range``), the baseline range fallback,
 cost aggregation."""
 
 import dataclasses
@@ -20,7 +20,7 @@ def _log_probs(labels: np.ndarray, D: int) -> torch.Tensor:
 
 
 def test_narrowed_range_follows_the_answered_planes():
-    opt = DepthOptions(refine_range=True)
+    opt = DepthOptions(two_pass_range=True)
     D = 100
     labels = np.random.default_rng(0).integers(5, 11, (40, 50))  # the scene in planes 5..10 of 0..99
     labels[:10] = 0  # sky: no evidence of the near end
@@ -32,7 +32,7 @@ def test_narrowed_range_follows_the_answered_planes():
     assert narrowed_range(_log_probs(np.zeros((40, 50), np.int64), D), 2.0, opt) is None  # all sky
 
 
-def test_refine_range_resweeps_a_wide_range_at_the_finer_step(posed_ws):
+def test_two_pass_range_resweeps_a_wide_range_at_the_finer_step(posed_ws):
     ws = posed_ws
     run_select(ws, SelectOptions())
     errs = {}
@@ -42,7 +42,7 @@ def test_refine_range_resweeps_a_wide_range_at_the_finer_step(posed_ws):
             max_disparity=3.0,
             num_disparities=48,
             image_height=0,
-            refine_range=rr,
+            two_pass_range=rr,
             overwrite=True,
             subplane=False,
         )

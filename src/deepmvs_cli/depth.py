@@ -96,7 +96,8 @@ def _max_disparity(entry: dict[str, Any], options: DepthOptions, ref: Camera, nb
         console.warn(
             f"image {entry['name']} (id {entry['id']}) sees too few sparse points for its disparity range; "
             f"using {fallback:.4g} from the neighbours' baseline (nothing nearer than "
-            f"{1 / fallback:.4g} model units); pass --max-disparity to set it, or --refine-range to narrow it"
+            f"{1 / fallback:.4g} model units); pass --max-disparity to set it, "
+            "or --two-pass-range to narrow it"
         )
         return fallback
     v = entry["max_disparity"]
@@ -149,7 +150,7 @@ def check_memory(name: str, hw: tuple[int, int], options: DepthOptions) -> None:
 
 
 def narrowed_range(log_probs: torch.Tensor, max_disparity: float, options: DepthOptions) -> float | None:
-    """The second-pass max disparity of :attr:`DepthOptions.refine_range`, or None to keep the range.
+    """The second-pass max disparity of :attr:`DepthOptions.two_pass_range`, or None to keep the range.
 
     From the argmax of the first pass: ``margin x`` the ``quantile`` of its non-zero disparities (zero =
     sky / infinity is no evidence of the near end), kept only when below 0.8 x the first range.
@@ -159,8 +160,8 @@ def narrowed_range(log_probs: torch.Tensor, max_disparity: float, options: Depth
     pos = labels[labels > 0]
     if pos.size < 0.05 * labels.size:
         return None
-    top = float(np.quantile(pos, options.refine_range_quantile)) + 1.0  # the next plane up
-    new = min(max_disparity, options.refine_range_margin * top * max_disparity / (D - 1))
+    top = float(np.quantile(pos, options.two_pass_quantile)) + 1.0  # the next plane up
+    new = min(max_disparity, options.two_pass_margin * top * max_disparity / (D - 1))
     return new if new < 0.8 * max_disparity else None
 
 
@@ -374,7 +375,7 @@ def run_depth(
         t1 = time.perf_counter()
         lp = _infer(matcher, sweep)
         meta_extra: dict[str, Any] = {}
-        if options.refine_range:
+        if options.two_pass_range:
             narrow = narrowed_range(lp, sweep.max_disparity, options)
             meta_extra["first_max_disparity"] = sweep.max_disparity
             if narrow is not None:

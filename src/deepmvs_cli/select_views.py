@@ -41,7 +41,7 @@ def max_disparity_from_depths(
 
 # Fallback range when a view has too few sparse points: nothing nearer than this many baselines (median
 # distance to the neighbours used). On the DeMoN dev pairs the 5th-percentile GT depth is 1.5 to 33
-# baselines, so 1 covers them all (at the cost of planes when the scene is far; --refine-range narrows).
+# baselines, so 1 covers them all (at the cost of planes when the scene is far; --two-pass-range narrows).
 FALLBACK_MIN_DEPTH_BASELINES = 1.0
 
 

@@ -204,9 +204,10 @@ class DepthOptions:
     # Two-pass range: after a first pass over [0, max], sweep again over [0, margin x the quantile of the
     # first pass's answered disparities] when that is much narrower (a coarse-to-fine search, like
     # cascade MVS networks): a wide user-fixed range then gets the plane density of a tight one.
-    refine_range: bool = cli_field(
+    two_pass_range: bool = cli_field(
         False,
-        "--refine-range/--no-refine-range",
+        "--two-pass-range/--one-pass-range",
+        "--refine-range/--no-refine-range",  # the old spelling
         group="range",
         help="Second pass over the disparity range the first pass answered (when much narrower).",
     )
@@ -229,8 +230,8 @@ class DepthOptions:
         1.0, "--ray-cpus", min=0, min_open=True, group="ray", help="CPUs per Ray task (its torch threads)."
     )
     ray_gpus: float = cli_field(0.0, "--ray-gpus", min=0, group="ray", help="GPUs per Ray task (e.g. 1).")
-    refine_range_quantile: float = 0.98
-    refine_range_margin: float = 1.25
+    two_pass_quantile: float = 0.98
+    two_pass_margin: float = 1.25
     memory_guard: bool = True  # refuse maps estimated not to fit in the available memory
     consistency: bool = True  # fold multi-view consistency into the confidence where neighbours have maps
 

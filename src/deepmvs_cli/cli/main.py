@@ -1,8 +1,9 @@
 """The ``deepmvs`` command group: global options, and every command registered once, here.
 
-Command modules (:mod:`.stages`, :mod:`.exports`, :mod:`.learn`, :mod:`.view`) define plain click
-commands; this module adds them to the group. Nothing imports this module back (no import circle),
-and no command module imports torch at import time (``deepmvs --help`` stays fast).
+Command modules (:mod:`.stages`, :mod:`.exports`, :mod:`.training`, :mod:`.evaluation`,
+:mod:`.view`) define plain click commands; this module adds them to the group. Nothing imports
+this module back (no import circle), and no command module imports torch at import time
+(``deepmvs --help`` stays fast).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from pathlib import Path
 import click
 
 from .. import __version__, console
-from . import exports, learn, stages, view
+from . import evaluation, exports, stages, training, view
 from .base import CONFIG_NAME, DeepMVSGroup, on_sigterm
 
 
@@ -44,7 +45,8 @@ def cli(ctx: click.Context, quiet: bool, verbose: bool, config: Path | None) -> 
     ctx.obj = {"config": config}
 
 
-for _command in [*stages.COMMANDS, *exports.COMMANDS, *learn.COMMANDS, *view.COMMANDS]:
+_MODULES = (stages, exports, training, evaluation, view)
+for _command in [c for m in _MODULES for c in m.COMMANDS]:
     cli.add_command(_command)
 
 
