@@ -61,6 +61,15 @@ def load_gt_depth(path: Path) -> np.ndarray:
     return a.astype(np.float32)
 
 
+def read_gt_depth(gt_dir: Path, name: str) -> np.ndarray:
+    """The GT depth map of image ``name`` (:func:`gt_path`, :func:`load_gt_depth`); InputError when
+    ``gt_dir`` has none."""
+    p = gt_path(gt_dir, name)
+    if p is None:
+        raise InputError(f"{gt_dir}: no GT depth map for {name} ({GT_FILE_NAMES})")
+    return load_gt_depth(p)
+
+
 def load_demon_sample(folder: Path) -> PosedSample:
     """A DPSNet/DeMoN-format two-view sample: ``0000.jpg``, ``0001.jpg``, ``000{0,1}.npy`` depth,
     ``cam.txt`` (3 x 3 K, shared) and ``poses.txt`` (one row-major 3 x 4 ``cam_from_world`` a line).

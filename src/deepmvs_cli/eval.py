@@ -395,7 +395,7 @@ def evaluate_workspace(
     ``work/<method>``, which shares the workspace's images and model) for the images that have GT.
     Rephotography uses each reference's first ``depth.num_neighbors`` neighbours of ``views.json``.
     """
-    from .datasets import GT_FILE_NAMES, gt_path, load_gt_depth
+    from .datasets import GT_FILE_NAMES, gt_path, read_gt_depth
     from .depth import run_depth
     from .images import workspace_rgb
     from .select_views import load_views, run_select
@@ -438,7 +438,7 @@ def evaluate_workspace(
     for label, w in runs:
         for name in names:
             disp, cam, conf = _read_prediction(w, name)
-            gt = load_gt_depth(gt_path(gt_dir, name))
+            gt = read_gt_depth(gt_dir, name)
             if (
                 abs(gt.shape[0] / gt.shape[1] - disp.shape[0] / disp.shape[1])
                 > 0.02 * gt.shape[0] / gt.shape[1]
@@ -517,6 +517,7 @@ def evaluate_against_synth(
     """
     import open3d as o3d
 
+    from .datasets import read_gt_depth
     from .metrics import backproject_depth, cloud_accuracy_completeness, sim3_from_centers
     from .sparse import read_model
 
@@ -531,10 +532,7 @@ def evaluate_against_synth(
     pcd = o3d.io.read_point_cloud(str(cloud))
     pts = (s * np.asarray(pcd.points) @ R.T) + t
     gt_pts = np.concatenate(
-        [
-            backproject_depth(np.load(scene_dir / "depth" / f"{v.name}.npy"), v.camera, stride=4)
-            for v in gt.views
-        ]
+        [backproject_depth(read_gt_depth(scene_dir / "depth", v.name), v.camera, stride=4) for v in gt.views]
     )
     extent = float(np.linalg.norm(gt_pts.max(0) - gt_pts.min(0)))
     res = cloud_accuracy_completeness(pts, gt_pts, tolerance_rel * extent)
@@ -559,6 +557,7 @@ def evaluate_posed_sample(
 
     from .datasets import load_demon_sample, write_posed_workspace
     from .depth import run_depth
+    from .depthmap import DepthMap
     from .select_views import run_select
 
     sample = load_demon_sample(sample_dir)
@@ -569,8 +568,8 @@ def evaluate_posed_sample(
     t0 = time.perf_counter()
     run_depth(ws, [sample.names[0]], False, dataclasses.replace(depth_options, overwrite=True))
     seconds = time.perf_counter() - t0
-    with np.load(ws.depth_path(sample.names[0])) as z:
-        disp, conf = z["disparity"], z["confidence"]
+    dm = DepthMap.load(ws.depth_path(sample.names[0]))
+    disp, conf = dm.disparity, dm.confidence
     m = image_metrics(disp, sample.depths[0], min_depth=min_depth, max_depth=max_depth, confidence=conf)
     m["seconds"] = seconds
     return m

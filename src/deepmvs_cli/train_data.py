@@ -53,7 +53,12 @@ import torch  # noqa: E402
 from torch.utils.data import IterableDataset, get_worker_info  # noqa: E402
 
 from .camera import Camera, K_from_colmap  # noqa: E402
-from .datasets import GT_FILE_NAMES, gt_path, load_gt_depth  # noqa: E402 - the last two re-exported (old home)
+from .datasets import (  # noqa: E402 - gt_path, load_gt_depth: re-exported (old home)
+    GT_FILE_NAMES,
+    gt_path,
+    load_gt_depth,  # noqa: F401
+    read_gt_depth,
+)
 from .errors import InputError  # noqa: E402
 from .images import read_bgr, read_exr, read_rgb, read_unchanged, try_read_rgb  # noqa: E402
 from .select_views import max_disparity_from_depths  # noqa: E402
@@ -587,7 +592,7 @@ class ColmapGTSource(_FileSource):
             v = views[k]
             c = v.camera
             rgb = read_rgb(self.ws.image_path(v.name), (c.width, c.height))
-            depth = load_gt_depth(gt_path(self.gt_dir, v.name))
+            depth = read_gt_depth(self.gt_dir, v.name)
             if depth.shape != (c.height, c.width):
                 depth = cv2.resize(depth, (c.width, c.height), interpolation=cv2.INTER_NEAREST)
             disp, valid = depth_to_disparity(depth)
