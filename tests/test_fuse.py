@@ -102,3 +102,280 @@ def test_nothing_survives_says_why(tmp_path):
 def test_fuse_without_depth_maps(tmp_path):
     with pytest.raises(WorkspaceError, match="no depth maps"):
         run_fuse(Workspace(tmp_path))
+
+
+# --- streaming fusion (bounded memory) against the in-memory algorithm it replaced ----------------
+
+
+def _reference_check(Xw, uv_i, cam_i, other, valid_other, opts):
+    """The per-neighbour check as it was before the streaming rewrite (full-size arrays)."""
+    from deepmvs_cli.fuse import _lookup
+
+    idx, uj_i, vj_i, z = _lookup(other, Xw)
+    good = valid_other[vj_i, uj_i]
+    idx, uj_i, vj_i = idx[good], uj_i[good], vj_i[good]
+    z_map = 1.0 / other.disparity[vj_i, uj_i].astype(np.float64)
+    depth_ok = np.abs(z[idx] - z_map) <= opts.max_depth_error * z_map
+    idx, uj_i, vj_i, z_map = idx[depth_ok], uj_i[depth_ok], vj_i[depth_ok], z_map[depth_ok]
+    Xo = other.camera.unproject(np.stack([uj_i, vj_i], -1), z_map)
+    back, zb = cam_i.project(Xo)
+    err = np.linalg.norm(back - uv_i[idx], axis=1)
+    reproj_ok = (zb > 0) & (err <= opts.max_reproj_error)
+    agree = np.zeros(len(Xw), dtype=bool)
+    agree[idx[reproj_ok]] = True
+    pts = np.zeros_like(Xw)
+    pts[idx[reproj_ok]] = Xo[reproj_ok]
+    rows = np.full(len(Xw), -1, np.int64)
+    cols = np.full(len(Xw), -1, np.int64)
+    rows[idx[reproj_ok]] = vj_i[reproj_ok]
+    cols[idx[reproj_ok]] = uj_i[reproj_ok]
+    return agree, pts, rows, cols
+
+
+def _reference_fuse(ws, maps, options):
+    """fuse_maps as it was before the streaming rewrite: every map in memory, view by view."""
+    import json
+
+    from deepmvs_cli.fuse import backproject
+    from deepmvs_cli.images import try_read_rgb
+
+    ids = [m.image_id for m in maps]
+    if ws.views_path.is_file():
+        doc = json.loads(ws.views_path.read_text())
+        out = {e["id"]: [n["id"] for n in e["neighbors"] if n["id"] in set(ids)] for e in doc["views"]}
+        nbrs = {i: out.get(i, [j for j in ids if j != i]) for i in ids}
+    else:
+        nbrs = {i: [j for j in ids if j != i] for i in ids}
+    by_id = {m.image_id: m for m in maps}
+    base_valid = {m.image_id: (m.disparity > 0) & (m.confidence >= options.min_confidence) for m in maps}
+    consumed = {m.image_id: np.zeros(m.disparity.shape, bool) for m in maps}
+    pts_all, col_all, cen_all = [], [], []
+    for dm in sorted(maps, key=lambda m: m.image_id):
+        i = dm.image_id
+        mask = base_valid[i] & ~consumed[i]
+        Xw, uv = backproject(dm, mask)
+        count = np.zeros(len(Xw), np.int64)
+        acc = Xw.copy()
+        hits = []
+        for j in nbrs[i]:
+            agree, pts, rows, cols = _reference_check(Xw, uv, dm.camera, by_id[j], base_valid[j], options)
+            count += agree
+            acc[agree] += pts[agree]
+            hits.append((j, agree, rows, cols))
+        keep = count >= options.min_views
+        for j, agree, rows, cols in hits:
+            sel = agree & keep
+            consumed[j][rows[sel], cols[sel]] = True
+        pts_all.append(acc[keep] / (count[keep, None] + 1))
+        img = try_read_rgb(ws.image_path(dm.name), (dm.disparity.shape[1], dm.disparity.shape[0]))
+        rgb = np.full((*dm.disparity.shape, 3), 0.5) if img is None else img.astype(np.float64) / 255.0
+        col_all.append(rgb[uv[keep, 1].astype(int), uv[keep, 0].astype(int)])
+        cen_all.append(np.repeat(dm.camera.center[None], int(keep.sum()), 0))
+    return np.concatenate(pts_all), np.concatenate(col_all), np.concatenate(cen_all)
+
+
+def _row_maps(n=8, seed=0):
+    """Maps of the tilted plane seen by ``n`` cameras in a row, with 15 % of each map's pixels off by up
+    to 20 % (they fail the checks), random confidences, and image ids in the reverse of name order."""
+    rng = np.random.default_rng(seed)
+    tilt, depth = 0.3, 4.0
+    nrm = np.array([np.sin(tilt), 0.0, np.cos(tilt)])
+    v, u = np.mgrid[0:120, 0:160].astype(np.float64)
+    maps = []
+    for k in range(n):
+        c = Camera(pinhole(), np.c_[rot_y(0.02 * k - 0.07), [0.25 * k - 1.0, 0.05 * (k % 3), 0]], 160, 120)
+        rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(c.K).T
+        rw = rays @ c.R
+        s = (depth - c.center @ nrm) / (rw @ nrm)
+        disp = 1.0 / s
+        off = rng.random(disp.shape) < 0.15
+        disp[off] *= rng.uniform(0.8, 1.2, int(off.sum()))
+        conf = rng.random(disp.shape).astype(np.float32)
+        maps.append(DepthMap(n - k, f"v{k}.png", disp.astype(np.float32), conf, c))
+    return maps
+
+
+def _row_workspace(tmp_path, views_json=True, n=8):
+    import cv2
+
+    from deepmvs_cli.sparse import write_model
+    from deepmvs_cli.workspace import write_json
+
+    ws = Workspace(tmp_path / "ws")
+    maps = _row_maps(n)
+    _store(ws, maps)
+    ws.images_dir.mkdir(parents=True)
+    rng = np.random.default_rng(1)
+    for m in maps[:-1]:  # the last view has no image: grey points
+        cv2.imwrite(str(ws.image_path(m.name)), rng.integers(0, 256, (120, 160, 3), dtype=np.uint8))
+    if views_json:
+        ws.sparse_dir.mkdir(parents=True)
+        write_model(
+            ws.sparse_dir, [m.name for m in maps], [m.camera for m in maps], [m.image_id for m in maps]
+        )
+        views = []
+        for k, m in enumerate(maps):
+            near = sorted(range(n), key=lambda j: (abs(j - k), j))[1:4]  # the 3 nearest in the row
+            views.append(
+                {
+                    "id": m.image_id,
+                    "name": m.name,
+                    "neighbors": [{"id": maps[j].image_id, "name": maps[j].name} for j in near],
+                    "max_disparity": 1.0,
+                }
+            )
+        write_json(ws.views_path, {"format": 1, "views": views})
+    return ws, maps
+
+
+def _reference_ply(tmp_path, ws, maps, options):
+    import open3d as o3d
+
+    from deepmvs_cli.fuse import make_point_cloud
+
+    P, C, O = _reference_fuse(ws, maps, options)
+    pcd = make_point_cloud(P, C, O, options)
+    path = tmp_path / "reference.ply"
+    assert o3d.io.write_point_cloud(str(path), pcd, write_ascii=False)
+    return path
+
+
+@pytest.mark.parametrize("views_json", [True, False])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_streaming_fusion_writes_the_in_memory_algorithms_ply(tmp_path, views_json, threads):
+    ws, maps = _row_workspace(tmp_path, views_json)
+    opts = FuseOptions(min_views=2, min_confidence=0.2, threads=threads)
+    out = tmp_path / "cloud.ply"
+    rep = run_fuse(ws, out, opts)
+    assert rep.num_points > 10_000 and rep.removed_consumed > 0 and rep.removed_inconsistent > 0
+    assert rep.maps_loaded == len(maps)  # everything fits: each map read once
+    assert rep.normals == "cloud" and rep.normal_slabs == 0
+    assert out.read_bytes() == _reference_ply(tmp_path, ws, maps, opts).read_bytes()
+
+
+def test_fuse_maps_in_memory_matches_the_reference(tmp_path):
+    ws, maps = _row_workspace(tmp_path, views_json=True)
+    opts = FuseOptions(min_views=1, min_confidence=0.2)
+    P, C, O, rep = fuse_maps(ws, maps, opts)
+    Pr, Cr, Or = _reference_fuse(ws, maps, opts)
+    assert rep.num_points == len(Pr)
+    assert np.array_equal(P, Pr) and np.array_equal(C, Cr) and np.array_equal(O, Or)
+
+
+def test_a_two_map_cache_rereads_maps_and_changes_nothing(tmp_path, monkeypatch):
+    import deepmvs_cli.fuse as fuse
+
+    ws, maps = _row_workspace(tmp_path, views_json=True)
+    monkeypatch.setattr(fuse, "NORMALS_BYTES_PER_POINT", 1e-6)  # normals in one piece: the bytes compare
+    entry = 160 * 120 * (4 + 1)  # disparity float32 + valid mask
+    opts = FuseOptions(min_views=2, min_confidence=0.2, max_memory=2.5 * entry * 4 / 2**20)
+    out = tmp_path / "cloud.ply"
+    rep = run_fuse(ws, out, opts)
+    assert rep.cache_peak_maps == 2  # the cache bound: 2.5 maps' worth holds 2
+    assert rep.maps_loaded > len(maps)  # evicted maps are read again; their consumed pixels survive
+    assert out.read_bytes() == _reference_ply(tmp_path, ws, maps, opts).read_bytes()
+
+
+def test_map_cache_is_least_recently_used_within_its_bytes(tmp_path):
+    from deepmvs_cli.fuse import MapCache
+
+    ws, maps = _row_workspace(tmp_path, views_json=False, n=4)
+    cache = MapCache(ws, {m.image_id: m.name for m in maps}, 0.0, 2.5 * 160 * 120 * 5)
+    for i in (1, 2, 1, 3, 1, 2):  # 3 evicts 2 (1 was used later), 2 then evicts 3
+        dm, valid = cache.get(i)
+        assert dm.image_id == i and valid.shape == (120, 160)
+    assert cache.loads == 4 and cache.peak_entries == 2 and len(cache) == 2
+
+
+def test_slab_normals_match_the_whole_clouds(tmp_path):
+    """A cloud too large for the normals budget gets them slab by slab: the same points and colours,
+    listed slab by slab, with the whole cloud's normals up to rounding."""
+    import open3d as o3d
+
+    ws, maps = _row_workspace(tmp_path, views_json=True)
+    opts = FuseOptions(
+        min_views=2, min_confidence=0.2, max_memory=8.0, normals="cloud"
+    )  # ~14,000 points a slab
+    out = tmp_path / "cloud.ply"
+    rep = run_fuse(ws, out, opts)
+    assert rep.normals == "cloud" and rep.normal_slabs >= 2
+    got = o3d.io.read_point_cloud(str(out))
+    ref = o3d.io.read_point_cloud(str(_reference_ply(tmp_path, ws, maps, opts)))
+    P, Pr = np.asarray(got.points), np.asarray(ref.points)
+    assert len(P) == len(Pr) == rep.num_points
+    a, b = np.lexsort(P.T), np.lexsort(Pr.T)
+    assert np.array_equal(P[a], Pr[b])
+    assert np.array_equal(np.asarray(got.colors)[a], np.asarray(ref.colors)[b])
+    dots = np.sum(np.asarray(got.normals)[a] * np.asarray(ref.normals)[b], axis=1)
+    assert np.mean(dots > 1 - 1e-9) > 0.999 and dots.min() > 0.99
+
+
+def test_streamed_ply_has_open3ds_bytes(tmp_path):
+    import open3d as o3d
+
+    from deepmvs_cli.fuse import PLY_DTYPE, _color_bytes, _write_streamed
+
+    rng = np.random.default_rng(0)
+    P, N = rng.normal(size=(5000, 3)), rng.normal(size=(5000, 3))
+    C = np.concatenate(
+        [
+            rng.random((4000, 3)),
+            np.arange(1000 * 3).reshape(1000, 3) % 256 / 255.0,
+        ]
+    )
+    C[:255, 0] = (np.arange(255) + 0.5) / 255  # halves: open3d rounds them away from zero
+    C[255:260] = [0.5, 1.2, -0.1]
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    pcd.normals, pcd.colors = o3d.utility.Vector3dVector(N), o3d.utility.Vector3dVector(np.clip(C, 0, 1))
+    o3d.io.write_point_cloud(str(tmp_path / "o3d.ply"), pcd, write_ascii=False)
+    rec = np.empty(len(P), PLY_DTYPE)
+    for a, k in enumerate("xyz"):
+        rec[k], rec["n" + k] = P[:, a], N[:, a]
+    for a, k in enumerate(("red", "green", "blue")):
+        rec[k] = _color_bytes(C)[:, a]
+    _write_streamed(str(tmp_path / "ours.ply"), len(P), iter([rec[:1234], rec[1234:]]))
+    theirs, ours = (tmp_path / "o3d.ply").read_bytes(), (tmp_path / "ours.ply").read_bytes()
+    strip = lambda b: b"".join(ln for ln in b.splitlines(True) if not ln.startswith(b"comment"))  # noqa: E731
+    assert strip(ours) == strip(theirs)
+
+
+def test_without_views_json_a_view_is_checked_against_the_nearest_cameras(tmp_path):
+    from deepmvs_cli.fuse import MapEntry, _neighbor_ids
+
+    entries = [MapEntry(10 + k, f"v{k}", np.array([float(k), 0, 0])) for k in range(6)]
+    ws = Workspace(tmp_path)
+    assert _neighbor_ids(ws, entries, 5)[10] == [11, 12, 13, 14, 15]  # all others when they fit
+    capped = _neighbor_ids(ws, entries, 2)
+    assert capped[10] == [11, 12] and capped[13] == [12, 14] and capped[15] == [14, 13]
+
+
+def test_view_normals_of_exact_maps_are_the_planes(tmp_path):
+    import open3d as o3d
+
+    ws = Workspace(tmp_path)
+    maps, n, _ = _plane_maps()
+    _store(ws, maps)
+    out = tmp_path / "cloud.ply"
+    rep = run_fuse(ws, out, FuseOptions(min_views=2, normals="view"))
+    assert rep.normals == "view" and rep.num_points > 0.5 * 160 * 120
+    normals = np.asarray(o3d.io.read_point_cloud(str(out)).normals)
+    assert np.percentile(np.abs(normals @ n + 1), 99) < 1e-6  # -n: towards the cameras
+    assert np.all(normals @ n < 0)
+
+
+def test_view_normals_agree_with_the_clouds_and_stream_in_view_order(tmp_path):
+    """Above half of --max-memory, auto normals come from each view's map, with the points and colours
+    in the order the in-memory algorithm gives."""
+    import open3d as o3d
+
+    ws, maps = _row_workspace(tmp_path, views_json=True)
+    opts = FuseOptions(min_views=2, min_confidence=0.2, max_memory=8.0)
+    out = tmp_path / "cloud.ply"
+    rep = run_fuse(ws, out, opts)
+    assert rep.normals == "view" and rep.normal_slabs == 0
+    got = o3d.io.read_point_cloud(str(out))
+    ref = o3d.io.read_point_cloud(str(_reference_ply(tmp_path, ws, maps, opts)))
+    assert np.array_equal(np.asarray(got.points), np.asarray(ref.points))
+    assert np.array_equal(np.asarray(got.colors), np.asarray(ref.colors))
+    dots = np.sum(np.asarray(got.normals) * np.asarray(ref.normals), axis=1)
+    assert np.median(dots) > 0.99999 and np.percentile(dots, 1) > 0.98  # measured: 0.9999994, 0.991
