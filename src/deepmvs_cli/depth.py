@@ -43,7 +43,14 @@ from .devices import resolve_device  # also re-exported (old home)
 from .errors import DeepMVSError, InputError, PipelineError, WorkspaceError
 from .images import read_rgb, workspace_rgb  # noqa: F401 - read_rgb re-exported (old name)
 from .matchers import get_matcher
-from .select_views import load_views, max_disparity_from_baseline, parse_shard, shard_entries
+from .select_views import (  # resolve_refs: also re-exported (old home)
+    ViewEntry,
+    load_views,
+    max_disparity_from_baseline,
+    parse_shard,
+    resolve_refs,
+    shard_entries,
+)
 from .settings import AGGREGATIONS, DepthOptions
 from .sparse import SparseModel, read_model
 from .status import consistency_pending
@@ -53,61 +60,44 @@ from .workspace import Workspace, locked, write_npz
 SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
 
 
-def resolve_refs(views: dict[str, Any], refs: list[str], all_views: bool) -> list[dict[str, Any]]:
-    """Map ``--ref`` tokens (image ids or names) to ``views.json`` entries, in the given order."""
-    entries = views["views"]
-    if all_views:
-        return list(entries)
-    if not refs:
-        raise InputError("name at least one reference with --ref ID|NAME, or pass --all")
-    by_id = {str(e["id"]): e for e in entries}
-    by_name = {e["name"]: e for e in entries}
-    out = []
-    for tok in refs:
-        e = by_name.get(tok) or by_id.get(tok.strip())
-        if e is None:
-            sample = ", ".join(f"{x['id']} ({x['name']})" for x in entries[:3])
-            raise InputError(f"--ref {tok!r} is neither a registered image id nor a name (e.g. {sample})")
-        if e not in out:
-            out.append(e)
-    return out
-
-
 def _image_for(ws: Workspace, name: str, camera: Camera) -> np.ndarray:
     return workspace_rgb(ws, name, camera)
 
 
-def _max_disparity(entry: dict[str, Any], options: DepthOptions, ref: Camera, nbrs: list[Camera]) -> float:
+def _max_disparity(
+    entry: ViewEntry | dict[str, Any], options: DepthOptions, ref: Camera, nbrs: list[Camera]
+) -> float:
     """The sweep's maximum disparity: ``--max-disparity``, else views.json's (the sparse-point rule),
     else (no points) the baseline rule of :func:`select_views.max_disparity_from_baseline`, with a
     warning."""
+    entry = ViewEntry.of(entry)
     if options.max_disparity is not None:
         if not (math.isfinite(options.max_disparity) and options.max_disparity > 0):
             raise InputError(f"--max-disparity must be a finite positive number, got {options.max_disparity}")
         return float(options.max_disparity)
-    if entry.get("max_disparity") is None:
+    if entry.max_disparity is None:
         fallback = max_disparity_from_baseline(ref, nbrs)
         if fallback is None:
             raise InputError(
-                f"image {entry['name']} (id {entry['id']}) sees too few sparse points to estimate its "
+                f"image {entry.name} (id {entry.id}) sees too few sparse points to estimate its "
                 "disparity range and shares its camera centre with its neighbours; pass --max-disparity "
                 "(inverse depth in model units)"
             )
         console.warn(
-            f"image {entry['name']} (id {entry['id']}) sees too few sparse points for its disparity range; "
+            f"image {entry.name} (id {entry.id}) sees too few sparse points for its disparity range; "
             f"using {fallback:.4g} from the neighbours' baseline (nothing nearer than "
             f"{1 / fallback:.4g} model units); pass --max-disparity to set it, "
             "or --two-pass-range to narrow it"
         )
         return fallback
-    v = entry["max_disparity"]
+    v = entry.max_disparity
     try:
         ok = math.isfinite(float(v)) and float(v) > 0 and not isinstance(v, bool)
     except (TypeError, ValueError):
         ok = False
     if not ok:
         raise InputError(
-            f"views.json: image {entry['name']} has max_disparity {v!r}, not a finite positive number; "
+            f"views.json: image {entry.name} has max_disparity {v!r}, not a finite positive number; "
             "rerun `deepmvs select` or pass --max-disparity"
         )
     return float(v)
@@ -206,7 +196,7 @@ def update_consistency(ws: Workspace, names: list[str], num_neighbors: int) -> l
     from .fuse import depth_disagreement
 
     views = load_views(ws)
-    nbrs = {e["name"]: [n["name"] for n in e["neighbors"][:num_neighbors]] for e in views["views"]}
+    nbrs = {e.name: e.neighbor_names(num_neighbors) for e in views}
     touched = set(names) | {n for n, nb in nbrs.items() if set(nb) & set(names)}
     maps: dict[str, DepthMap] = {}  # each map read once, however many views it is a neighbour of
 
@@ -347,14 +337,14 @@ def _run_per_ref(
     return rep
 
 
-def _meta(entry: dict[str, Any], sweep: PlaneSweep, options: DepthOptions, method: str) -> dict[str, Any]:
+def _meta(entry: ViewEntry, sweep: PlaneSweep, options: DepthOptions, method: str) -> dict[str, Any]:
     return {
-        "image_id": entry["id"],
-        "image_name": entry["name"],
+        "image_id": entry.id,
+        "image_name": entry.name,
         "method": method,
         "max_disparity": sweep.max_disparity,
         "num_disparities": sweep.num_planes,
-        "neighbors": [n["name"] for n in entry["neighbors"][: options.num_neighbors]],
+        "neighbors": entry.neighbor_names(options.num_neighbors),
         "crf": options.use_crf,
         "subplane": options.subplane,
         "aggregate": options.aggregate,
@@ -416,23 +406,23 @@ def run_sweep(
 ) -> StageReport:
     """Compute and store the plane-sweep volumes (uint8, compressed) in ``WS/sweep``."""
 
-    def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:
+    def work(model: SparseModel, entry: ViewEntry, rep: StageReport) -> None:
         t0 = time.perf_counter()
         sweep = prepare_sweep(ws, model, entry, options)
         vols = np.stack([encode_volume(*sweep.warp(n)) for n in range(sweep.num_neighbors)])
         if vols.nbytes > SWEEP_SIZE_WARNING_BYTES:
             console.warn(
-                f"sweep volume of {entry['name']} is {vols.nbytes / 2**20:.0f} MiB before compression; "
+                f"sweep volume of {entry.name} is {vols.nbytes / 2**20:.0f} MiB before compression; "
                 "`deepmvs depth` runs all stages without storing it"
             )
         write_npz(
-            ws.sweep_path(entry["name"]),
+            ws.sweep_path(entry.name),
             volumes=vols,
             reference=sweep.ref_rgb,
             disparities=sweep.disparities,
             K=sweep.ref_camera.K,
             cam_from_world=sweep.ref_camera.cam_from_world,
-            neighbors=np.array([n["name"] for n in entry["neighbors"][: options.num_neighbors]]),
+            neighbors=np.array(entry.neighbor_names(options.num_neighbors)),
         )
         rep.add_time("sweep", time.perf_counter() - t0)
 
@@ -468,15 +458,15 @@ def run_infer(
     matcher = get_matcher(options.method, **options.matcher_kwargs())
     device = resolve_device(options.device)
 
-    def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:
+    def work(model: SparseModel, entry: ViewEntry, rep: StageReport) -> None:
         t0 = time.perf_counter()
-        if ws.sweep_path(entry["name"]).exists():
-            sweep = load_stored_sweep(ws, entry["name"], device)
+        if ws.sweep_path(entry.name).exists():
+            sweep = load_stored_sweep(ws, entry.name, device)
         else:
             sweep = prepare_sweep(ws, model, entry, options)
         lp = matcher(sweep)
         write_npz(
-            ws.probs_path(entry["name"]),
+            ws.probs_path(entry.name),
             log_probs=lp.cpu().numpy().astype(np.float16),
             reference=sweep.ref_rgb,
             disparities=sweep.disparities,
@@ -495,11 +485,11 @@ def run_refine(
 ) -> StageReport:
     """DenseCRF (or argmax with ``use_crf=False``) on stored log-probabilities -> ``WS/depth``."""
 
-    def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:
-        path = ws.probs_path(entry["name"])
+    def work(model: SparseModel, entry: ViewEntry, rep: StageReport) -> None:
+        path = ws.probs_path(entry.name)
         if not path.exists():
             raise WorkspaceError(
-                f"{path} is missing: run `deepmvs infer --ref {entry['id']} -w {ws.root}` first"
+                f"{path} is missing: run `deepmvs infer --ref {entry.id} -w {ws.root}` first"
             )
         t0 = time.perf_counter()
         with np.load(path) as z:

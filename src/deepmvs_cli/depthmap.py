@@ -123,9 +123,13 @@ def disparity_preview(disparity: np.ndarray, max_disparity: float) -> np.ndarray
 
 
 def write_depth(ws: Workspace, entry: Any, camera: Camera, result: Any, meta: dict[str, Any]) -> None:
-    """Write ``depth/<name>.npz`` of the views.json ``entry`` and its ``.png`` preview (each atomically).
-    ``result`` has ``disparity``, ``disparity_label`` and ``confidence`` (H x W)."""
-    name = entry["name"]
+    """Write ``depth/<name>.npz`` of the views.json ``entry`` (a :class:`select_views.ViewEntry`, or
+    its raw dict) and its ``.png`` preview (each atomically). ``result`` has ``disparity``,
+    ``disparity_label`` and ``confidence`` (H x W)."""
+    from .select_views import ViewEntry
+
+    entry = ViewEntry.of(entry)
+    name = entry.name
     write_npz(
         ws.depth_path(name),
         **{
@@ -134,7 +138,7 @@ def write_depth(ws: Workspace, entry: Any, camera: Camera, result: Any, meta: di
             CONFIDENCE: result.confidence,
             K: camera.K.astype(np.float64),
             CAM_FROM_WORLD: camera.cam_from_world.astype(np.float64),
-            IMAGE_ID: np.int64(entry["id"]),
+            IMAGE_ID: np.int64(entry.id),
             IMAGE_NAME: np.str_(name),
             META: np.str_(json.dumps(meta)),
         },

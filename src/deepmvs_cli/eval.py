@@ -423,8 +423,7 @@ def evaluate_workspace(
             run_depth(sw, names[: options.limit or None], False, depth_options_for(meth, options, model_arg))
             runs.append((label, sw))
     names = names[: options.limit or None]
-    views = load_views(ws) if ws.views_path.exists() else {"views": []}
-    nbrs_of = {e["name"]: [n["name"] for n in e["neighbors"]] for e in views["views"]}
+    nbrs_of = {e.name: e.neighbor_names() for e in load_views(ws)} if ws.views_path.exists() else {}
     min_d = 0.0 if options.min_depth is None else options.min_depth
     max_d = np.inf if options.max_depth is None else options.max_depth
     rows = []

@@ -39,6 +39,7 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -52,6 +53,9 @@ from .plyfile import check_complete
 from .settings import ExportOptions, FuseOptions
 from .sparse import add_camera_copy
 from .workspace import Workspace, atomic_path, write_json
+
+if TYPE_CHECKING:
+    from .select_views import ViewEntry, Views
 
 FORMATS = ("colmap", "pfm", "png16", "npy", "mvsnet")
 PLAIN_FORMATS = ("pfm", "png16", "npy")
@@ -294,18 +298,18 @@ def _write_text(path: Path, text: str) -> None:
 # ------------------------------------------------------------------------------------------------
 # Workspace inputs
 # ------------------------------------------------------------------------------------------------
-def _views_doc(ws: Workspace) -> dict | None:
+def _views_doc(ws: Workspace) -> Views | None:
     from .select_views import load_views
 
     return load_views(ws) if ws.views_path.is_file() else None
 
 
-def _neighbor_names(doc: dict | None, names: Sequence[str]) -> dict[str, list[str]]:
+def _neighbor_names(doc: Views | None, names: Sequence[str]) -> dict[str, list[str]]:
     """Neighbours per image from views.json (restricted to ``names``), else every other image."""
     have = set(names)
     if doc is None:
         return {n: [m for m in names if m != n] for n in names}
-    by_name = {e["name"]: [x["name"] for x in e["neighbors"] if x["name"] in have] for e in doc["views"]}
+    by_name = {e.name: [x.name for x in e.neighbors if x.name in have] for e in doc}
     return {n: by_name.get(n, [m for m in names if m != n]) for n in names}
 
 
@@ -453,7 +457,7 @@ def format_mvsnet_cam(
 
 
 def _mvsnet_depth_range(
-    entry: dict | None, view, points: np.ndarray, dm: DepthMap | None, stretch: float
+    entry: ViewEntry | None, view, points: np.ndarray, dm: DepthMap | None, stretch: float
 ) -> tuple[float, float] | None:  # noqa: ANN001 - sparse.View
     """(depth_min, depth_max) for one view.
 
@@ -462,7 +466,7 @@ def _mvsnet_depth_range(
     times the selection's stretch; without points, the same from its depth map (and depth_min too
     when views.json has no max_disparity); else 99 * depth_min.
     """
-    max_disp = entry.get("max_disparity") if entry else None
+    max_disp = entry.max_disparity if entry else None
     z_pts = np.zeros(0)
     if len(points):
         z_pts = view.camera.to_cam(points)[:, 2]
@@ -504,9 +508,11 @@ def export_mvsnet(ws: Workspace, options: ExportOptions = ExportOptions()) -> li
 
     ws.require_views()
     model = read_model(ws.sparse_dir)
-    doc = _views_doc(ws) or {"views": [], "options": {}}
-    stretch = float(doc.get("options", {}).get("stretch", 1.333333))
-    entries = {e["id"]: e for e in doc["views"]}
+    from .select_views import Views
+
+    doc = _views_doc(ws) or Views()
+    stretch = float(doc.options.get("stretch", 1.333333))
+    entries = doc.by_id()
     index = {v.image_id: i for i, v in enumerate(model.views)}
     have_depth = set(ws.depth_names())
     pair_lines = [str(len(model.views))]
@@ -529,10 +535,10 @@ def export_mvsnet(ws: Workspace, options: ExportOptions = ExportOptions()) -> li
         _copy_as_jpeg(ws.image_path(v.name), ws.mvsnet_image_path(i), options.jpeg_quality)
         e = entries.get(v.image_id)
         nb = []
-        for n in e["neighbors"] if e else []:
-            if n["id"] in index:
-                score = n["shared_points"] if n.get("shared_points") else n.get("cos_angle", 1.0)
-                nb.append(f"{index[n['id']]} {float(score):g}")
+        for n in e.neighbors if e else ():
+            if n.id in index:
+                score = n.shared_points or (1.0 if n.cos_angle is None else n.cos_angle)
+                nb.append(f"{index[n.id]} {float(score):g}")
         pair_lines += [str(i), " ".join([str(len(nb))] + nb)]
         name_lines.append(f"{i} {v.name}")
         done.append(v.name)

@@ -252,8 +252,8 @@ def _neighbor_ids(ws: Workspace, entries: list[MapEntry], cap: int) -> dict[int,
     listed: dict[int, list[int]] = {}
     if ws.views_path.is_file():
         have = set(ids)
-        for e in load_views(ws)["views"]:
-            listed[e["id"]] = [n["id"] for n in e["neighbors"] if n["id"] in have]
+        for e in load_views(ws):
+            listed[e.id] = [n.id for n in e.neighbors if n.id in have]
     return {i: listed[i] if i in listed else fallback(k) for k, i in enumerate(ids)}
 
 
@@ -632,7 +632,7 @@ def run_fuse(
     entries = scan_depth_maps(ws)
     if ws.views_path.is_file():
         have = {e.name for e in entries}
-        missing = [e["name"] for e in load_views(ws)["views"] if e["name"] not in have]
+        missing = [e.name for e in load_views(ws) if e.name not in have]
         if missing:
             shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
             console.warn(

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
+from collections.abc import Iterator, Mapping
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -24,6 +25,94 @@ from .sparse import SparseModel, View, read_model
 from .workspace import Workspace, locked, write_json
 
 VIEWS_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class Neighbor:
+    """One neighbour of a ``views.json`` entry (``shared_points`` 0 and ``cos_angle`` None where the
+    file has none)."""
+
+    id: int
+    name: str
+    shared_points: int = 0
+    cos_angle: float | None = None
+
+    def __getitem__(self, key: str) -> Any:  # transitional: code still written for the raw dicts
+        return _field(self, key)
+
+
+@dataclass(frozen=True)
+class ViewEntry:
+    """One entry of ``WS/views.json``: a reference view, its ranked neighbours and disparity range."""
+
+    id: int
+    name: str
+    neighbors: tuple[Neighbor, ...] = ()
+    max_disparity: float | None = None
+    min_disparity: float = 0.0
+    neighbor_rule: str = "shared_points"
+    num_points: int | None = None
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> ViewEntry:
+        """From a raw (checked) entry; unknown keys are ignored."""
+        nbrs = tuple(
+            Neighbor(int(n["id"]), str(n["name"]), int(n.get("shared_points") or 0), n.get("cos_angle"))
+            for n in d.get("neighbors", [])
+        )
+        return cls(
+            id=int(d["id"]),
+            name=str(d["name"]),
+            neighbors=nbrs,
+            max_disparity=d.get("max_disparity"),
+            min_disparity=float(d.get("min_disparity") or 0.0),
+            neighbor_rule=str(d.get("neighbor_rule", "shared_points")),
+            num_points=d.get("num_points"),
+        )
+
+    @classmethod
+    def of(cls, entry: ViewEntry | Mapping[str, Any]) -> ViewEntry:
+        """``entry`` itself, or the entry of a raw dict (e.g. from :func:`run_select`'s document)."""
+        return entry if isinstance(entry, ViewEntry) else cls.from_dict(entry)
+
+    def neighbor_names(self, limit: int | None = None) -> list[str]:
+        """The names of the first ``limit`` (all when None) neighbours, best first."""
+        return [n.name for n in self.neighbors[:limit]]
+
+    def __getitem__(self, key: str) -> Any:  # transitional: code still written for the raw dicts
+        return _field(self, key)
+
+
+def _field(obj: Any, key: str) -> Any:
+    if key not in obj.__dataclass_fields__:
+        raise KeyError(key)
+    return getattr(obj, key)
+
+
+@dataclass(frozen=True)
+class Views:
+    """``WS/views.json``: its entries (in file order), the selection options and the format number."""
+
+    entries: tuple[ViewEntry, ...] = ()
+    options: dict[str, Any] = field(default_factory=dict, hash=False)
+    format: int = VIEWS_FORMAT
+
+    def __iter__(self) -> Iterator[ViewEntry]:
+        return iter(self.entries)
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def by_name(self) -> dict[str, ViewEntry]:
+        return {e.name: e for e in self.entries}
+
+    def by_id(self) -> dict[int, ViewEntry]:
+        return {e.id: e for e in self.entries}
+
+    def __getitem__(self, key: str) -> Any:  # transitional: ``load_views(ws)["views"]``
+        if key != "views":
+            raise KeyError(key)
+        return list(self.entries)
 
 
 def max_disparity_from_depths(
@@ -150,9 +239,10 @@ def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -
     return {"format": VIEWS_FORMAT, "options": asdict(options), "views": entries}
 
 
-def load_views(ws: Workspace) -> dict[str, Any]:
-    """``views.json``, checked: every entry has an integer ``id``, a string ``name``, a list of
-    ``neighbors`` (each with ``id`` and ``name``) and a ``max_disparity`` that is a number or null."""
+def load_views(ws: Workspace) -> Views:
+    """``views.json``, checked (every entry has an integer ``id``, a string ``name``, a list of
+    ``neighbors`` (each with ``id`` and ``name``) and a ``max_disparity`` that is a number or null) and
+    typed: a :class:`Views` of :class:`ViewEntry`."""
     ws.require_views()
     fix = f"rerun `deepmvs select -w {ws.root}`"
     try:
@@ -185,7 +275,32 @@ def load_views(ws: Workspace) -> dict[str, Any]:
             raise bad(
                 f'views[{i}] ({e["name"]}): "max_disparity" is {md!r}, not a finite positive number (or null)'
             )
-    return doc
+    options = doc.get("options")
+    return Views(
+        tuple(ViewEntry.from_dict(e) for e in doc["views"]),
+        dict(options) if isinstance(options, dict) else {},
+        doc.get("format", VIEWS_FORMAT),
+    )
+
+
+def resolve_refs(views: Views, refs: list[str], all_views: bool) -> list[ViewEntry]:
+    """Map ``--ref`` tokens (image ids or names) to ``views.json`` entries, in the given order."""
+    entries = list(views)
+    if all_views:
+        return entries
+    if not refs:
+        raise InputError("name at least one reference with --ref ID|NAME, or pass --all")
+    by_id = {str(e.id): e for e in entries}
+    by_name = {e.name: e for e in entries}
+    out = []
+    for tok in refs:
+        e = by_name.get(tok) or by_id.get(tok.strip())
+        if e is None:
+            sample = ", ".join(f"{x.id} ({x.name})" for x in entries[:3])
+            raise InputError(f"--ref {tok!r} is neither a registered image id nor a name (e.g. {sample})")
+        if e not in out:
+            out.append(e)
+    return out
 
 
 @locked("select")

@@ -66,14 +66,15 @@ def workspace_status(ws: Workspace, shard: str | None = None) -> WorkspaceStatus
     """The state of every view (of shard ``I/N`` when given) of the workspace's ``views.json``."""
     from .depthmap import read_meta
 
-    entries = load_views(ws)["views"]
+    views = load_views(ws)
+    entries = list(views)
     if shard is not None:
         entries = shard_entries(entries, parse_shard(shard))
     failed = _failed_names(ws)
     st = WorkspaceStatus(views=len(entries))
-    have = {e["name"] for e in load_views(ws)["views"] if ws.depth_path(e["name"]).is_file()}
+    have = {e.name for e in views if ws.depth_path(e.name).is_file()}
     for e in entries:
-        name = e["name"]
+        name = e.name
         if name not in have:
             (st.failed if name in failed else st.missing).append(name)
             continue
