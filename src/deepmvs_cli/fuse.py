@@ -25,6 +25,9 @@ are the whole cloud's up to summation order; the PLY then lists the points slab 
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import functools
 import math
 import os
 import tempfile
@@ -291,19 +294,28 @@ def _smallest_eigenvectors(cov: np.ndarray) -> np.ndarray:
     return n
 
 
-def view_normals(dm: DepthMap, valid: np.ndarray, uv: np.ndarray, knn: int) -> np.ndarray:
+def view_normals(
+    dm: DepthMap,
+    valid: np.ndarray,
+    uv: np.ndarray,
+    knn: int,
+    points: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
     """Normals (M, 3) at the pixels ``uv`` of ``dm`` from its own map: the direction of least spread of
     the map's points at the ``valid`` pixels (fusion passes those that passed the consistency check) in
     a window of about ``knn`` pixels around each (PCA, as a k-nearest-neighbour estimate does on a
     cloud), oriented towards the camera; the viewing ray where the window holds fewer than three
-    points or no single direction of least spread."""
+    points or no single direction of least spread. ``points``: (a mask that holds ``valid``, the world
+    points of its pixels) when they are at hand."""
     import cv2
 
     side = max(3, 2 * round((math.sqrt(max(knn, 1)) - 1) / 2) + 1)
     H, W = valid.shape
-    v, u = np.nonzero(valid)
     X = np.zeros((H, W, 3))
-    X[v, u] = backproject(dm, valid)[0] - dm.camera.center  # relative to the camera: small numbers
+    if points is None:
+        points = (valid, backproject(dm, valid)[0])
+    X[points[0]] = points[1] - dm.camera.center  # relative to the camera: small numbers
+    X[~valid] = 0.0
     m = valid.astype(np.float64)
 
     def box(img: np.ndarray) -> np.ndarray:
@@ -326,6 +338,47 @@ def view_normals(dm: DepthMap, valid: np.ndarray, uv: np.ndarray, knn: int) -> n
     return normals
 
 
+@functools.cache
+def _openblas_threads() -> tuple[Callable[[], int], Callable[[int], None]] | None:
+    """(get, set) of the number of threads of the OpenBLAS that numpy loaded, None when not found."""
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as f:
+            libs = sorted({ln.split()[-1] for ln in f if "openblas" in ln and ".so" in ln})
+    except OSError:
+        return None
+    for path in libs:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for suffix in ("64_", ""):
+            for prefix in ("scipy_openblas", "openblas"):
+                get = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
+                put = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+                if get is not None and put is not None:
+                    put.argtypes = [ctypes.c_int]
+                    return get, put
+    return None
+
+
+@contextlib.contextmanager
+def _single_threaded_blas() -> Iterator[None]:
+    """numpy's OpenBLAS on one thread inside. Fusion's products are (M, 3) x (3, 3): BLAS threads only
+    contend with the view threads (a 300k-point back-projection measured 0.25 s against 0.07 s on one
+    thread, 2 busy cores). The values are the same: threads split the rows, each row computed alike."""
+    found = _openblas_threads()
+    if found is None:
+        yield
+        return
+    get, put = found
+    old = int(get())
+    put(1)
+    try:
+        yield
+    finally:
+        put(old)
+
+
 def _unpacked(packed: np.ndarray | None, n: int) -> np.ndarray:
     return np.zeros(n, bool) if packed is None else np.unpackbits(packed, count=n).view(bool)
 
@@ -336,12 +389,13 @@ def _fuse_views(
     nbrs: dict[int, list[int]],
     get: Callable[[int], tuple[DepthMap, np.ndarray]],
     options: FuseOptions,
-    emit: Callable[[DepthMap, np.ndarray, np.ndarray, np.ndarray, np.ndarray], None],
+    emit: Callable[[DepthMap, np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, ...]], None],
     batch: Callable[[tuple[DepthMap, np.ndarray]], int],
 ) -> FuseReport:
     """The fusion loop: the views ``order``, their maps from ``get`` (map, valid mask), each view's fused
-    points to ``emit(map, its consistent pixels (fused by then), the points' pixels, points, colours)``;
-    at most ``batch(entry of the view)`` neighbour maps are held at a time."""
+    points to ``emit(map, their pixels, points, colours, (valid mask, the valid pixels' points, the
+    consistent pixels: fused by then))``; at most ``batch(entry of the view)`` neighbour maps are held
+    at a time."""
     if options.min_views < 0:
         raise InputError("--min-views must be >= 0")
     rep = FuseReport(num_views=len(order))
@@ -350,7 +404,7 @@ def _fuse_views(
     threads = options.threads or os.cpu_count() or 1
     pool = ThreadPoolExecutor(threads) if threads > 1 else None
     try:
-        with console.progress() as prog:
+        with console.progress() as prog, _single_threaded_blas():
             task = prog.add_task("fuse", total=len(order))
             for i in order:
                 entry = get(i)
@@ -362,7 +416,9 @@ def _fuse_views(
                 rep.removed_no_depth += int(finite.size - np.count_nonzero(finite))
                 rep.removed_low_confidence += int(np.count_nonzero(finite & ~valid))
                 rep.removed_consumed += int(np.count_nonzero(valid & used))
-                Xw, uv = backproject(dm, valid & ~used)
+                Xall, uv_all = backproject(dm, valid)  # every valid pixel, for the normals too
+                fresh = ~used[valid]
+                Xw, uv = Xall[fresh], uv_all[fresh]
                 count = np.zeros(len(Xw), np.int64)
                 acc = Xw.copy()
                 hits = []  # (map id, its pixel count, indices of the agreeing points, their pixels there)
@@ -393,7 +449,13 @@ def _fuse_views(
                 uv = uv[keep]
                 consistent = valid & used  # the pixels fused before, and those fused now
                 consistent[uv[:, 1].astype(int), uv[:, 0].astype(int)] = True
-                emit(dm, consistent, uv, acc[keep] / (count[keep, None] + 1), _colors_at(ws, dm, uv))
+                emit(
+                    dm,
+                    uv,
+                    acc[keep] / (count[keep, None] + 1),
+                    _colors_at(ws, dm, uv),
+                    (valid, Xall, consistent),
+                )
                 prog.advance(task)
     finally:
         if pool is not None:
@@ -412,7 +474,7 @@ def fuse_maps(
     entries = [MapEntry(m.image_id, m.name, m.camera.center) for m in maps]
     pts_all, col_all, cen_all = [], [], []
 
-    def emit(dm: DepthMap, valid: np.ndarray, uv: np.ndarray, P: np.ndarray, C: np.ndarray) -> None:
+    def emit(dm: DepthMap, uv: np.ndarray, P: np.ndarray, C: np.ndarray, _: tuple[np.ndarray, ...]) -> None:
         pts_all.append(P)
         col_all.append(C)
         cen_all.append(np.repeat(dm.camera.center[None], len(P), 0))
@@ -446,12 +508,14 @@ class _Spill:
         self.lo = np.full(3, np.inf)
         self.hi = np.full(3, -np.inf)
 
-    def add(self, dm: DepthMap, valid: np.ndarray, uv: np.ndarray, P: np.ndarray, C: np.ndarray) -> None:
+    def add(
+        self, dm: DepthMap, uv: np.ndarray, P: np.ndarray, C: np.ndarray, pixels: tuple[np.ndarray, ...]
+    ) -> None:
         if not len(P):
             return
         rec = np.empty(len(P), SPILL_DTYPE)
         rec["xyz"], rec["rgb"], rec["view"] = P, C, len(self.centers)
-        rec["normal"] = 0.0 if self.knn is None else view_normals(dm, valid, uv, self.knn)
+        rec["normal"] = 0.0 if self.knn is None else view_normals(dm, pixels[2], uv, self.knn, pixels[:2])
         self.centers.append(dm.camera.center)
         self.file.write(rec.tobytes())
         self.count += len(P)
