@@ -33,7 +33,7 @@ from deepmvs_cli.aggregate import aggregate_log_probs
 from deepmvs_cli.crf import refine
 from deepmvs_cli.depth import DepthOptions, prepare_sweep, run_depth, write_depth
 from deepmvs_cli.matching import ClassicalMatcher
-from deepmvs_cli.select_views import run_select
+from deepmvs_cli.select_views import load_views, run_select
 from deepmvs_cli.sfm import SfmOptions, run_sfm
 from deepmvs_cli.sparse import read_model
 from deepmvs_cli.synth import make_scene, write_scene
@@ -99,8 +99,8 @@ def main() -> None:
         t0 = time.perf_counter()
         run_sfm(scene_dir / "images", ws, SfmOptions(camera_model="PINHOLE", single_camera=True))
         t_sfm = time.perf_counter() - t0
-        doc = run_select(ws)
-        entry = next(e for e in doc["views"] if e["name"] == "view_002.png")
+        run_select(ws)
+        entry = load_views(ws).by_name()["view_002.png"]
         model = read_model(ws.sparse_dir)
         opts = DepthOptions(image_height=480, device=args.device, num_neighbors=4, consistency=False)
         matcher = ClassicalMatcher()

@@ -159,14 +159,15 @@ def prepare_sweep(
     ws: Workspace, model: SparseModel, entry: dict[str, Any], options: DepthOptions
 ) -> PlaneSweep:
     """Load the reference and its first ``num_neighbors`` neighbours and set up the plane sweep."""
-    nbrs = entry["neighbors"][: options.num_neighbors]
+    entry = ViewEntry.of(entry)
+    nbrs = entry.neighbors[: options.num_neighbors]
     if not nbrs:
         raise InputError(
-            f"image {entry['name']} (id {entry['id']}) has no neighbours in views.json; "
+            f"image {entry.name} (id {entry.id}) has no neighbours in views.json; "
             "it shares no view with another image"
         )
-    ref = model.view(entry["id"])
-    nviews = [model.view(n["id"]) for n in nbrs]
+    ref = model.view(entry.id)
+    nviews = [model.view(n.id) for n in nbrs]
     return build_sweep(
         _image_for(ws, ref.name, ref.camera),
         ref.camera,
@@ -246,7 +247,7 @@ def run_view(work, model: SparseModel, entry: Any, rep: StageReport) -> None:  #
             raise
         first = (str(exc).splitlines() or ["MemoryError"])[0][:120]
         raise PipelineError(
-            f"{entry['name']}: out of memory ({first}); "
+            f"{entry.name}: out of memory ({first}); "
             "use a smaller --image-height or fewer --num-disparities / --neighbors"
         ) from exc
 
@@ -262,8 +263,8 @@ def _local_view(  # noqa: ANN201 - (name, timings, error, is an input error)
     except DeepMVSError as exc:
         if single:
             raise
-        return entry["name"], rep.timings, str(exc), isinstance(exc, InputError)
-    return entry["name"], rep.timings, None, False
+        return entry.name, rep.timings, str(exc), isinstance(exc, InputError)
+    return entry.name, rep.timings, None, False
 
 
 def _run_per_ref(
@@ -294,10 +295,10 @@ def _run_per_ref(
     with console.progress() as prog:
         task = prog.add_task(step, total=len(entries))
         for entry in entries:
-            if out_path(entry["name"]).exists() and not options.overwrite:
-                rep.skipped.append(entry["name"])
+            if out_path(entry.name).exists() and not options.overwrite:
+                rep.skipped.append(entry.name)
                 if on_skip is not None:
-                    on_skip(entry["name"])
+                    on_skip(entry.name)
                 prog.advance(task)
             else:
                 todo.append(entry)
@@ -326,7 +327,7 @@ def _run_per_ref(
         step if shard is None else f"{step}.shard-{shard[0]}-of-{shard[1]}",
         asdict(options),
         rep.timings,
-        refs=[e["name"] for e in entries],
+        refs=[e.name for e in entries],
         done=rep.done,
         skipped=rep.skipped,
         failed=rep.failed,
@@ -361,7 +362,7 @@ def run_depth(
     def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:
         t0 = time.perf_counter()
         sweep = prepare_sweep(ws, model, entry, options)
-        check_memory(entry["name"], sweep.hw, options)
+        check_memory(entry.name, sweep.hw, options)
         t1 = time.perf_counter()
         lp = _infer(matcher, sweep)
         meta_extra: dict[str, Any] = {}

@@ -37,9 +37,6 @@ class Neighbor:
     shared_points: int = 0
     cos_angle: float | None = None
 
-    def __getitem__(self, key: str) -> Any:  # transitional: code still written for the raw dicts
-        return _field(self, key)
-
 
 @dataclass(frozen=True)
 class ViewEntry:
@@ -79,15 +76,6 @@ class ViewEntry:
         """The names of the first ``limit`` (all when None) neighbours, best first."""
         return [n.name for n in self.neighbors[:limit]]
 
-    def __getitem__(self, key: str) -> Any:  # transitional: code still written for the raw dicts
-        return _field(self, key)
-
-
-def _field(obj: Any, key: str) -> Any:
-    if key not in obj.__dataclass_fields__:
-        raise KeyError(key)
-    return getattr(obj, key)
-
 
 @dataclass(frozen=True)
 class Views:
@@ -108,11 +96,6 @@ class Views:
 
     def by_id(self) -> dict[int, ViewEntry]:
         return {e.id: e for e in self.entries}
-
-    def __getitem__(self, key: str) -> Any:  # transitional: ``load_views(ws)["views"]``
-        if key != "views":
-            raise KeyError(key)
-        return list(self.entries)
 
 
 def max_disparity_from_depths(
