@@ -166,3 +166,16 @@ def test_multi_view_consistency_lowers_the_confidence_where_views_disagree(posed
     with np.load(posed_ws.depth_path("a.png")) as z:
         assert np.allclose(z["confidence_photometric"], photo)  # idempotent: the photometric part is kept
         assert np.median(z["disagreement"][inner]) < 0.02  # c still agrees with a
+
+
+def test_match_stride_reaches_the_classical_matcher_and_the_cli_declares_it_once():
+    from click.testing import CliRunner
+
+    from deepmvs_cli.cli import cli
+    from deepmvs_cli.matchers import get_matcher
+
+    assert get_matcher("classical", **DepthOptions().matcher_kwargs()).stride == 2
+    assert get_matcher("classical", **DepthOptions(match_stride=1).matcher_kwargs()).stride == 1
+    for cmd in ("depth", "eval"):  # one declaration, shown by every command that runs the matcher
+        out = CliRunner().invoke(cli, [cmd, "--help"]).output
+        assert "--match-stride" in out and "--crf-stride" in out

@@ -253,7 +253,10 @@ def run_view(work, model: SparseModel, entry: Any, rep: StageReport) -> None:  #
 
 
 def _local_view(  # noqa: ANN201 - (name, timings, error, is an input error)
-    work, model: SparseModel, entry: Any, single: bool = False  # noqa: ANN001
+    work,
+    model: SparseModel,
+    entry: Any,
+    single: bool = False,  # noqa: ANN001
 ):
     """One view in this process: (name, timings, error or None, is an input error). A single view
     re-raises (its traceback chain intact)."""
@@ -376,7 +379,15 @@ def run_depth(
         t2 = time.perf_counter()
         lp = aggregate_log_probs(lp, sweep.ref_rgb, options.aggregate)
         t3 = time.perf_counter()
-        res = refine(lp, sweep.ref_rgb, sweep.max_disparity, options.use_crf, options.subplane, options.crf)
+        res = refine(
+            lp,
+            sweep.ref_rgb,
+            sweep.max_disparity,
+            options.use_crf,
+            options.subplane,
+            options.crf,
+            stride=options.crf_stride,
+        )
         t4 = time.perf_counter()
         meta = {**_meta(entry, sweep, options, matcher.name), **meta_extra}
         write_depth(ws, entry, sweep.ref_camera, res, meta)
@@ -498,7 +509,15 @@ def run_refine(
             rgb, disp, K, pose = z["reference"], z["disparities"], z["K"], z["cam_from_world"]
             meta = json.loads(str(z["meta"]))
         lp = aggregate_log_probs(lp, rgb, options.aggregate)
-        res = refine(lp, rgb, float(disp[-1]), options.use_crf, options.subplane, options.crf)
+        res = refine(
+            lp,
+            rgb,
+            float(disp[-1]),
+            options.use_crf,
+            options.subplane,
+            options.crf,
+            stride=options.crf_stride,
+        )
         meta.update(crf=options.use_crf, subplane=options.subplane, aggregate=options.aggregate)
         write_depth(ws, entry, Camera(K, pose, rgb.shape[1], rgb.shape[0]), res, meta)
         rep.add_time("refine", time.perf_counter() - t0)

@@ -199,6 +199,15 @@ class DepthOptions:
     subplane: bool = cli_field(
         True, "--subplane/--no-subplane", group="refine", help="Sub-plane disparity (--no-subplane: planes)."
     )
+    match_stride: int = cli_field(
+        2,
+        "--match-stride",
+        min=1,
+        help="classical: match on a grid this much coarser than the image (1: every pixel, ~4x slower).",
+    )
+    crf_stride: int = cli_field(
+        2, "--crf-stride", min=1, group="refine", help="DenseCRF iterations on a grid this much coarser."
+    )
     overwrite: bool = False
     crf: CRFOptions = field(default_factory=CRFOptions)
     # Two-pass range: after a first pass over [0, max], sweep again over [0, margin x the quantile of the
@@ -238,7 +247,7 @@ class DepthOptions:
     def matcher_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``matchers.get_matcher(self.method, ...)``."""
         if self.method != "deepmvs":
-            return dict(self.method_options)
+            return {"stride": self.match_stride, **self.method_options}
         base = {"model": self.model, "mode": self.mode, "device": self.device}
         if self.vgg_weights is not None:
             base["vgg_weights"] = self.vgg_weights

@@ -68,6 +68,8 @@ from .options import settings_options, to_settings
         "use_crf",
         "subplane",
         "two_pass_range",
+        "match_stride",
+        "crf_stride",
     ),
 )
 @click.option(
