@@ -12,8 +12,8 @@ colour images (so that colour reading is part of the cost) and a COLMAP model of
 fusion runs in its own subprocess (`--child`), which reports its wall time and its peak RSS (VmHWM, so
 including the Python, numpy and open3d imports, also printed alone as "imports"). ``--profile`` prints
 a cProfile of one run. The machine is often shared: the load average is printed before and after, and
-"probe" is the seconds of a fixed numpy workload in the same process (about 0.5 s on an idle core here
-would be typical; larger means the run got less CPU).
+"probe" is the seconds of a fixed numpy workload in the same process (compare it between rows and
+runs: larger means the run got less CPU).
 """
 
 from __future__ import annotations
@@ -169,7 +169,7 @@ def child(root: Path, options: dict, profile: bool) -> None:
     rep = run_fuse(Workspace(root), root / "fused.ply", opts)
     if profile:
         pr.disable()
-        pstats.Stats(pr, stream=sys.stderr).sort_stats("cumulative").print_stats(25)
+        pstats.Stats(pr, stream=sys.stderr).sort_stats("tottime").print_stats(15)
     secs = time.perf_counter() - t0
     rss = _peak_rss_mb()
     print(

@@ -13,13 +13,17 @@ Memory (``run_fuse``; bounded by ``--max-memory``, not by the number of views): 
 in image-id order. The maps a view is checked against come through a least-recently-used cache
 (:class:`MapCache`) of a quarter of ``max_memory`` (at least two maps; a cached map keeps its disparity
 and valid mask, not its confidence). Each view's fused points are appended to an unnamed temporary
-file beside the output (52 bytes a point). The consumed-pixel masks of the views not fused yet are
-kept in memory as packed bits (H x W / 8 bytes a view: 38 MB for 1,000 views at 640 x 480) and
-dropped when their view is fused. At the end the cloud gets its normals in one piece when it fits in
-half of ``max_memory`` (about 300 bytes a point; the PLY is then exactly what it was when every map
-was held in memory), else in slabs along its longest axis (:func:`_slab_normals`: each slab with a
-margin that holds the ``normals_knn`` nearest neighbours of its points near a face, so the normals
-are the whole cloud's up to summation order; the PLY then lists the points slab by slab).
+file beside the output (76 bytes a point, with its view normal). The consumed-pixel masks of the
+views not fused yet are kept in memory as packed bits (H x W / 8 bytes a view: 38 MB for 1,000 views
+at 640 x 480) and dropped when their view is fused.
+
+Normals (``--normals``): ``cloud`` estimates them from the ``normals_knn`` nearest fused points, in
+one piece when the cloud fits in half of ``max_memory`` (about 300 bytes a point; the PLY is then
+exactly what it was when every map was held in memory), else in slabs along its longest axis
+(:func:`_slab_normals`: each slab with a margin that holds the neighbours of its points near a face,
+so the normals are the whole cloud's up to summation order; the PLY lists the points slab by slab).
+``view`` (:func:`view_normals`) takes them from each view's own map as it is fused and streams the
+points into the PLY in view order. ``auto``: ``cloud`` when the cloud fits, else ``view``.
 ``--voxel-size`` down-samples the whole cloud in memory. :func:`fuse_maps` fuses maps already in memory.
 """
 
