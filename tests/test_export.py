@@ -12,7 +12,6 @@ from deepmvs_cli.cli import cli
 from deepmvs_cli.datasets import PosedSample, write_posed_workspace
 from deepmvs_cli.export import (
     ExportOptions,
-    fuse_colmap,
     normals_from_depth,
     parse_formats,
     read_colmap_array,
@@ -23,7 +22,7 @@ from deepmvs_cli.export import (
     write_colmap_array,
     write_pfm,
 )
-from deepmvs_cli.fuse import FuseOptions, run_fuse
+from deepmvs_cli.fuse import FuseOptions, fuse_colmap, run_fuse
 from deepmvs_cli.workspace import Workspace, write_npz
 from helpers import pinhole, rot_y
 

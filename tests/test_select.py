@@ -56,3 +56,27 @@ def test_pose_fallback_when_points_are_too_few():
 def test_bad_options():
     with pytest.raises(InputError):
         select_views(SparseModel([], np.zeros(0, np.int64), np.zeros((0, 3))), SelectOptions(max_neighbors=0))
+
+
+def test_shared_point_counts_from_the_index_equal_pairwise_intersections():
+    from deepmvs_cli.select_views import SharedPoints
+
+    rng = np.random.default_rng(5)
+    cam = Camera(pinhole(), np.c_[np.eye(3), np.zeros(3)], 160, 120)
+    views = [
+        View(i, f"v{i}.png", cam, np.unique(rng.integers(0, 300, rng.integers(0, 80))).astype(np.int64))
+        for i in rng.permutation(40) + 1
+    ]
+    sp = SharedPoints(views)
+    for ref in views:
+        want = sorted(
+            (
+                (v.image_id, int(np.intersect1d(ref.point3D_ids, v.point3D_ids).size))
+                for v in views
+                if v is not ref
+            ),
+            key=lambda x: (-x[1], x[0]),
+        )
+        want = [w for w in want if w[1] > 0]
+        assert [(v.image_id, n) for v, n in sp.ranked(ref)] == want
+        assert [(v.image_id, n) for v, n in sp.ranked(ref, 3)] == want[:3]

@@ -190,7 +190,12 @@ def guided_filter_cost(
             mb = cv2.resize(mb, (W, H), interpolation=cv2.INTER_LINEAR)
         cv2.add(cv2.multiply(ma, grey, dst=ma), mb, dst=out[d])
 
-    with ThreadPoolExecutor(2) as pool:  # OpenCV releases the GIL
+    threads = max(1, min(torch.get_num_threads(), D))  # a Ray task with --ray-cpus 1 sets 1
+    if threads == 1:
+        for d in range(D):
+            plane(d)
+        return torch.from_numpy(out)
+    with ThreadPoolExecutor(threads) as pool:  # OpenCV releases the GIL
         list(pool.map(plane, range(D)))
     return torch.from_numpy(out)
 

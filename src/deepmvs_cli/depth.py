@@ -279,6 +279,7 @@ def _run_per_ref(
     out_path,  # noqa: ANN001
     work,  # noqa: ANN001
     on_skip=None,  # noqa: ANN001
+    before_log=None,  # noqa: ANN001 - called with the report once every view ran (its timings are logged)
 ) -> StageReport:
     """Shared loop: resolve refs, skip finished outputs (calling ``on_skip(name)`` for each), run
     ``work`` per reference, log the step."""
@@ -324,6 +325,8 @@ def _run_per_ref(
                 rep.failed.append(name)
                 errors.append((InputError if input_error else PipelineError)(error))
             prog.advance(task)
+    if before_log is not None:
+        before_log(rep)
     if rep.skipped:
         console.info(f"{step}: skipped {len(rep.skipped)} finished view(s) (use --overwrite to redo)")
     ws.write_log(
@@ -397,19 +400,30 @@ def run_depth(
         rep.add_time("refine", t4 - t3)
         rep.add_time("write", time.perf_counter() - t4)
 
-    rep = _run_per_ref(
-        ws, "depth", refs, all_views, options, ws.depth_path, work, lambda n: restore_preview(ws, n)
+    def consistency(rep: StageReport) -> None:
+        # a shard's neighbours may still be computing elsewhere: the job array's final `depth --all`
+        # (everything skipped) folds the consistency into every map still missing some of it
+        pending = [] if options.shard else consistency_pending(ws, rep.skipped)
+        if options.consistency and not options.shard and (rep.done or pending):
+            t0 = time.perf_counter()
+            updated = update_consistency(ws, rep.done + pending, options.num_neighbors)
+            rep.add_time("consistency", time.perf_counter() - t0)
+            if updated:
+                console.info(
+                    f"depth: multi-view consistency folded into the confidence of {len(updated)} map(s)"
+                )
+
+    return _run_per_ref(
+        ws,
+        "depth",
+        refs,
+        all_views,
+        options,
+        ws.depth_path,
+        work,
+        lambda n: restore_preview(ws, n),
+        consistency,
     )
-    # a shard's neighbours may still be computing elsewhere: the job array's final `depth --all`
-    # (everything skipped) folds the consistency into every map still missing some of it
-    pending = [] if options.shard else consistency_pending(ws, rep.skipped)
-    if options.consistency and not options.shard and (rep.done or pending):
-        t0 = time.perf_counter()
-        updated = update_consistency(ws, rep.done + pending, options.num_neighbors)
-        rep.add_time("consistency", time.perf_counter() - t0)
-        if updated:
-            console.info(f"depth: multi-view consistency folded into the confidence of {len(updated)} map(s)")
-    return rep
 
 
 @locked("sweep")

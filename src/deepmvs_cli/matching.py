@@ -81,6 +81,9 @@ def masked_zncc(
     return torch.where(sm >= min_valid, z, torch.full_like(z, float("nan")))
 
 
+SMALL_GRID = 16384  # matching grids of fewer pixels score on one thread (measured at 80 x 60)
+
+
 def grid_size(hw: tuple[int, int], stride: int) -> tuple[int, int]:
     """(h, w) of the stride-``stride`` matching grid of an (H, W) image (at least 1 x 1)."""
     return max(1, round(hw[0] / stride)), max(1, round(hw[1] / stride))
@@ -259,7 +262,7 @@ class ClassicalMatcher:
     chunk: int = 10
     stride: int = 2
     backend: str = "auto"
-    threads: int = 2
+    threads: int = 0  # CPU threads of the OpenCV kernel (0: torch's thread count, as a Ray task sets it)
     name: str = "classical"
 
     def zncc(self, ref: torch.Tensor, warped: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -314,7 +317,9 @@ class ClassicalMatcher:
                 _insert_top(local.top, local.kern.score(nbrs[n], homs[n][d], local.z))
             out[d] = _top_mean(local.top)
 
-        threads = max(1, min(self.threads, D))
+        threads = max(1, min(self.threads or torch.get_num_threads(), D))
+        if not self.threads and hw[0] * hw[1] < SMALL_GRID:
+            threads = 1  # tiny planes: the pool costs more than it gains (160x120: 0.33 vs 0.37-0.45 s)
         if threads == 1:
             for d in range(D):
                 planes(d)

@@ -138,13 +138,42 @@ def max_disparity_from_points(
 
 def rank_by_shared_points(ref: View, others: list[View]) -> list[tuple[View, int]]:
     """Other views sharing at least one sparse point with ``ref``, most shared first (ties: by id)."""
-    out = []
-    for v in others:
-        n = int(np.intersect1d(ref.point3D_ids, v.point3D_ids, assume_unique=True).size)
-        if n > 0:
-            out.append((v, n))
-    out.sort(key=lambda x: (-x[1], x[0].image_id))
-    return out
+    return SharedPoints([ref, *others]).ranked(ref)
+
+
+class SharedPoints:
+    """How many sparse points each pair of views shares, from one inverted index (point -> the views
+    that observe it): ranking a view costs its observations, not the number of views, so selecting
+    neighbours for N views grows with the observations (linearly in N), not as N^2 set intersections."""
+
+    def __init__(self, views: list[View]) -> None:
+        self.views = views
+        self.index = {v.image_id: i for i, v in enumerate(views)}
+        ids = [np.asarray(v.point3D_ids, np.int64) for v in views]
+        pts = np.concatenate(ids) if ids else np.zeros(0, np.int64)
+        owner = np.repeat(np.arange(len(views)), [len(a) for a in ids])
+        order = np.argsort(pts, kind="stable")
+        self.pts, self.owner = pts[order], owner[order]
+
+    def counts(self, ref: View) -> np.ndarray:
+        """Points ``ref`` shares with each view (in the order given; 0 for itself)."""
+        p = np.asarray(ref.point3D_ids, np.int64)
+        counts = np.zeros(len(self.views), np.int64)
+        if len(p):
+            lo = np.searchsorted(self.pts, p, side="left")
+            n = np.searchsorted(self.pts, p, side="right") - lo
+            start = np.repeat(lo - (np.cumsum(n) - n), n)  # rows of the index entries of ref's points
+            counts = np.bincount(self.owner[start + np.arange(int(n.sum()))], minlength=len(self.views))
+        counts[self.index[ref.image_id]] = 0
+        return counts
+
+    def ranked(self, ref: View, limit: int | None = None) -> list[tuple[View, int]]:
+        """Views sharing points with ``ref``, most first (ties: by id); the first ``limit`` only."""
+        counts = self.counts(ref)
+        nz = np.flatnonzero(counts)
+        ids = np.array([self.views[j].image_id for j in nz], np.int64)
+        order = nz[np.lexsort((ids, -counts[nz]))][:limit]
+        return [(self.views[j], int(counts[j])) for j in order]
 
 
 def rank_by_viewing_direction(
@@ -184,19 +213,20 @@ def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -
     if not 0 < options.quantile <= 1:
         raise InputError("--quantile must be in (0, 1]")
     entries = []
+    shared_points = SharedPoints(model.views)
     for ref in model.views:
-        others = [v for v in model.views if v.image_id != ref.image_id]
         pts = model.points_of(ref)
         max_disp, used = max_disparity_from_points(ref, pts, options.quantile, options.stretch)
         if used < options.min_points:
             max_disp = None
-        ranked = rank_by_shared_points(ref, others)
+        ranked = shared_points.ranked(ref, options.max_neighbors)
         if ranked and ranked[0][1] >= options.min_shared:
             rule = "shared_points"
             nbrs = [{"id": v.image_id, "name": v.name, "shared_points": n} for v, n in ranked]
         else:
             rule = "viewing_direction"
-            shared = {v.image_id: n for v, n in ranked}
+            counts = shared_points.counts(ref)
+            shared = {v.image_id: int(counts[i]) for i, v in enumerate(model.views)}
             z = ref.camera.to_cam(pts)[:, 2] if len(pts) else np.zeros(0)
             median_depth = float(np.median(z[z > 0])) if (z > 0).any() else None
             nbrs = [
@@ -206,7 +236,9 @@ def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -
                     "shared_points": shared.get(v.image_id, 0),
                     "cos_angle": round(c, 6),
                 }
-                for v, c in rank_by_viewing_direction(ref, others, median_depth)
+                for v, c in rank_by_viewing_direction(
+                    ref, [v for v in model.views if v.image_id != ref.image_id], median_depth
+                )
             ]
         entries.append(
             {

@@ -45,7 +45,8 @@ def export_cmd(
       deepmvs export -w ws --format mvsnet              (WS/export/mvsnet: cams/, images/, pair.txt)
       deepmvs export -w ws --format colmap --fuse -o colmap_fused.ply --min-views 2
     """
-    from ..export import fuse_colmap, parse_formats, run_export
+    from ..export import parse_formats, run_export
+    from ..fuse import fuse_colmap
 
     ws = Workspace(workspace)
     fmts = parse_formats(formats)
