@@ -1,15 +1,19 @@
 """Seconds per stage of ``deepmvs depth`` for one 640x480 reference with 4 neighbours, D = 100 planes
 (synthetic scene, CPU by default), classical matcher with its default refinement.
 
-Usage: .venv/bin/python benchmarks/stages.py [--device cpu|cuda] [--repeats 3] [--no-sfm]
+Usage: .venv/bin/python benchmarks/stages.py [--device cpu|cuda] [--repeats 3] [--model lite] [--et]
 
-Prints two tables:
+Prints:
 - the stages as ``run_depth`` runs them (``prepare_sweep`` = reading the images and setting up the
   sweep, the matcher on its grid, the guided aggregation, the DenseCRF + sub-plane refinement, writing
   the map), each the best of ``--repeats``, plus the end-to-end wall time of ``run_depth`` for the one
   reference (``deepmvs depth --ref view_002.png``, consistency off: no neighbour has a map);
 - a single-thread profile of the CPU matcher's pieces (OpenCV warps and validity masks, the integer
-  box sums, the ZNCC arithmetic, the top-k over neighbours), from cProfile (CPU seconds, one thread).
+  box sums, the ZNCC arithmetic, the top-k over neighbours), from cProfile (CPU seconds, one thread);
+- the same reference with ``--method deepmvs --model MODEL`` (the step's own timings: sweep setup,
+  network, aggregation, CRF, write);
+- with ``--et``: ``deepmvs run`` on bundler ET (SfM to fused cloud, default settings): seconds and
+  fused points, so regressions of the whole pipeline show.
 
 The machine line gives the CPU count and the load average at the start: numbers taken while another
 process uses the cores are not comparable.
@@ -22,6 +26,8 @@ import cProfile
 import os
 import platform
 import pstats
+import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import replace
@@ -89,6 +95,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--model", default="lite", help="deepmvs preset of the network line (default lite)")
+    ap.add_argument(
+        "--et", action="store_true", help="also `deepmvs run` on ../shared/data/bundler_examples/ET"
+    )
     args = ap.parse_args()
     dev = torch.device(args.device)
     load = os.getloadavg()[0]
@@ -135,6 +145,13 @@ def main() -> None:
             t0 = time.perf_counter()
             run_depth(ws, ["view_002.png"], False, replace(opts, overwrite=True))
             add("run_depth, end to end", time.perf_counter() - t0)
+        net = replace(opts, overwrite=True, method="deepmvs", model=args.model)
+        run_depth(ws, ["view_002.png"], False, net)  # loads the weights once
+        for _ in range(args.repeats):
+            rep = run_depth(ws, ["view_002.png"], False, net)
+            for k, v in rep.timings.items():
+                add(f"deepmvs ({args.model}): {k}", v)
+            add(f"deepmvs ({args.model}): run_depth, end to end", sum(rep.timings.values()))
         prof = matcher_profile(prepare_sweep(ws, model, entry, opts), matcher) if dev.type == "cpu" else {}
     print(
         f"machine: {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} CPUs, "
@@ -149,6 +166,30 @@ def main() -> None:
         print(f"\n{'matcher piece (one thread, cProfile)':40s} {'CPU seconds':>24s}")
         for k, v in prof.items():
             print(f"{k:40s} {v:24.2f}")
+    if args.et:
+        et_run()
+
+
+def et_run() -> None:
+    """`deepmvs run` on bundler ET (SfM to fused cloud, default settings): wall seconds, fused points."""
+    et = Path(__file__).resolve().parents[2] / "shared" / "data" / "bundler_examples" / "ET"
+    if not et.is_dir():
+        print(f"\nET: skipped ({et} not found; see ../shared/data/INDEX.md)")
+        return
+    exe = Path(sys.executable).parent / "deepmvs"
+    with tempfile.TemporaryDirectory() as tmp:
+        ws, cloud = Path(tmp) / "ws", Path(tmp) / "cloud.ply"
+        t0 = time.perf_counter()
+        subprocess.run(
+            [str(exe), "-q", "run", str(et), "-w", str(ws), "-o", str(cloud)],
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
+        seconds = time.perf_counter() - t0
+        with open(cloud, "rb") as f:
+            head = f.read(2000).split(b"end_header")[0].decode("ascii", "replace")
+        points = next(int(ln.split()[-1]) for ln in head.splitlines() if ln.startswith("element vertex"))
+    print(f"\ndeepmvs run ET (9 photos, SfM to fused cloud): {seconds:.1f} s, {points:,} fused points")
 
 
 if __name__ == "__main__":
