@@ -319,9 +319,7 @@ def _read_prediction(ws: Workspace, name: str) -> tuple[np.ndarray, Camera, np.n
 def evaluate_demon(root: Path, work: Path, options: EvalOptions) -> list[dict[str, Any]]:
     """Run every method on every sample (view 0 = reference, the other views its neighbours, given
     poses; max disparity 1 / min_depth; GT masked to [min_depth, max_depth], default [0.5, 10])."""
-    from .datasets import GT_FILE_NAMES, load_demon_sample, write_posed_workspace
-    from .depth import run_depth
-    from .select_views import run_select
+    from .datasets import GT_FILE_NAMES, load_demon_sample
 
     min_d = 0.5 if options.min_depth is None else options.min_depth
     max_d = 10.0 if options.max_depth is None else options.max_depth
@@ -340,29 +338,16 @@ def evaluate_demon(root: Path, work: Path, options: EvalOptions) -> list[dict[st
                 )
             for label, meth, model in runs:
                 ws = Workspace(Path(work) / _safe(label) / sdir.name)
-                write_posed_workspace(ws, sample, overwrite=True)
-                run_select(ws, SelectOptions())
-                dopt = depth_options_for(meth, options, model)
-                if dopt.max_disparity is None:
-                    dopt = dataclasses.replace(dopt, max_disparity=1.0 / min_d)
-                t0 = time.perf_counter()
-                run_depth(ws, [sample.names[0]], False, dopt)
-                secs = time.perf_counter() - t0
-                disp, cam, conf = _read_prediction(ws, sample.names[0])
-                m = image_metrics(
-                    disp,
-                    sample.depths[0],
-                    min_depth=min_d,
-                    max_depth=max_d,
+                m = score_posed_sample(
+                    sample,
+                    ws,
+                    depth_options_for(meth, options, model),
+                    min_d,
+                    max_d,
                     thresholds=options.thresholds,
-                    ref_image=sample.images[0] if options.rephoto else None,
-                    ref_camera=cam,
-                    nbr_images=sample.images[1:],
-                    nbr_cameras=sample.cameras[1:],
+                    rephoto=options.rephoto,
                     border=options.border,
-                    confidence=conf,
                 )
-                m["seconds"] = secs
                 rows.append({"name": sdir.name, "group": group_of(sdir.name), "method": label, "metrics": m})
                 prog.advance(task)
     return rows
@@ -552,14 +537,29 @@ def evaluate_posed_sample(
     [min_depth, max_depth] as in the published tables on these sets. The prediction is resized
     (nearest) to the GT resolution.
     """
-    import dataclasses
+    from .datasets import load_demon_sample
 
-    from .datasets import load_demon_sample, write_posed_workspace
+    return score_posed_sample(load_demon_sample(sample_dir), ws, depth_options, min_depth, max_depth)
+
+
+def score_posed_sample(
+    sample,  # noqa: ANN001 - datasets.PosedSample (view 0 = reference, the others its neighbours)
+    ws: Workspace,
+    depth_options: DepthOptions,
+    min_depth: float,
+    max_depth: float,
+    *,
+    thresholds: tuple[float, ...] = DEFAULT_THRESHOLDS,
+    rephoto: bool = False,
+    border: int = 0,
+) -> dict[str, Any]:
+    """The one per-sample evaluation (``deepmvs eval --demon`` and the benchmarks): write the sample as
+    a posed workspace, select, run ``depth`` on view 0 (max disparity 1 / ``min_depth`` unless the
+    options set one) and score it with :func:`image_metrics` (``seconds`` = the depth step)."""
+    from .datasets import write_posed_workspace
     from .depth import run_depth
-    from .depthmap import DepthMap
     from .select_views import run_select
 
-    sample = load_demon_sample(sample_dir)
     write_posed_workspace(ws, sample, overwrite=True)
     run_select(ws, SelectOptions())
     if depth_options.max_disparity is None:
@@ -567,8 +567,19 @@ def evaluate_posed_sample(
     t0 = time.perf_counter()
     run_depth(ws, [sample.names[0]], False, dataclasses.replace(depth_options, overwrite=True))
     seconds = time.perf_counter() - t0
-    dm = DepthMap.load(ws.depth_path(sample.names[0]))
-    disp, conf = dm.disparity, dm.confidence
-    m = image_metrics(disp, sample.depths[0], min_depth=min_depth, max_depth=max_depth, confidence=conf)
+    disp, cam, conf = _read_prediction(ws, sample.names[0])
+    m = image_metrics(
+        disp,
+        sample.depths[0],
+        min_depth=min_depth,
+        max_depth=max_depth,
+        thresholds=thresholds,
+        ref_image=sample.images[0] if rephoto else None,
+        ref_camera=cam,
+        nbr_images=sample.images[1:],
+        nbr_cameras=sample.cameras[1:],
+        border=border,
+        confidence=conf,
+    )
     m["seconds"] = seconds
     return m
