@@ -40,6 +40,10 @@ IMAGE_NAME = "image_name"
 META = "meta"
 
 FIX = "rerun `deepmvs depth --overwrite`"
+#: Depth maps are stored uncompressed: their float32 arrays deflate by only ~30 % (4.5 vs 6.4 MB at
+#: 657 x 486) while deflating cost 0.2 s a map, twice with the consistency pass's rewrite (np.load
+#: reads both kinds, so maps written compressed by older versions still load).
+COMPRESS = False
 
 
 def read_arrays(path: Path, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
@@ -65,7 +69,7 @@ def read_meta(path: Path) -> dict[str, Any]:
 
 def write_arrays(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """Rewrite a map's arrays (atomically), e.g. after updating its confidence."""
-    write_npz(path, **arrays)
+    write_npz(path, compress=COMPRESS, **arrays)
 
 
 @dataclass
@@ -132,6 +136,7 @@ def write_depth(ws: Workspace, entry: Any, camera: Camera, result: Any, meta: di
     name = entry.name
     write_npz(
         ws.depth_path(name),
+        compress=COMPRESS,
         **{
             DISPARITY: result.disparity,
             DISPARITY_LABEL: result.disparity_label,
