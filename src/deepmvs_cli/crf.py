@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import torch
 
-from .settings import CRFOptions  # re-exported: the CRF constants live with the other options
+from .settings import CRF_STRIDE, CRFOptions  # re-exported: the CRF constants live with the other options
 
 
 def label_compatibility(num_labels: int, sigma: float) -> np.ndarray:
@@ -189,9 +189,8 @@ class Refined:
     confidence: np.ndarray
 
 
-#: Grid of the mean-field iterations in :func:`refine` (the last message is applied at full
-#: resolution); 1 = pydensecrf's full-resolution inference exactly.
-CRF_STRIDE = 2
+# CRF_STRIDE (settings): grid of the mean-field iterations in :func:`refine` (the last message is
+# applied at full resolution); 1 = pydensecrf's full-resolution inference exactly.
 
 
 def refine(

@@ -252,12 +252,7 @@ def run_view(work, model: SparseModel, entry: Any, rep: StageReport) -> None:  #
         ) from exc
 
 
-def _local_view(  # noqa: ANN201 - (name, timings, error, is an input error)
-    work,
-    model: SparseModel,
-    entry: Any,
-    single: bool = False,  # noqa: ANN001
-):
+def _local_view(work, model: SparseModel, entry: Any, single: bool = False):  # noqa: ANN001, ANN201
     """One view in this process: (name, timings, error or None, is an input error). A single view
     re-raises (its traceback chain intact)."""
     rep = StageReport()
@@ -294,7 +289,7 @@ def _run_per_ref(
         console.info(f"{step}: shard {shard[0]}/{shard[1]}: {len(entries)} view(s)")
     model = read_model(ws.sparse_dir)
     rep = StageReport()
-    errors: list[DeepMVSError] = []
+    errors: list[tuple[str, bool]] = []  # (message, is an input error) of each failed view
     todo = []
     with console.progress() as prog:
         task = prog.add_task(step, total=len(entries))
@@ -319,11 +314,11 @@ def _run_per_ref(
             if error is None:
                 rep.done.append(name)
             else:
-                if len(entries) == 1:
+                if len(entries) == 1:  # a Ray task's failure (a local one re-raised in _local_view)
                     raise (InputError if input_error else PipelineError)(error)
                 console.warn(error)
                 rep.failed.append(name)
-                errors.append((InputError if input_error else PipelineError)(error))
+                errors.append((error, input_error))
             prog.advance(task)
     if before_log is not None:
         before_log(rep)
@@ -339,8 +334,8 @@ def _run_per_ref(
         failed=rep.failed,
     )
     if errors:
-        kind = InputError if all(isinstance(e, InputError) for e in errors) else PipelineError
-        raise kind(f"{step} failed for {len(errors)} of {len(entries)} view(s); first: {errors[0]}")
+        kind = InputError if all(inp for _, inp in errors) else PipelineError
+        raise kind(f"{step} failed for {len(errors)} of {len(entries)} view(s); first: {errors[0][0]}")
     return rep
 
 

@@ -52,7 +52,7 @@ from .settings import ExportOptions
 from .workspace import Workspace, atomic_path, write_json
 
 if TYPE_CHECKING:
-    from .select_views import ViewEntry, Views
+    from .select_views import ViewEntry
 
 FORMATS = ("colmap", "pfm", "png16", "npy", "mvsnet")
 PLAIN_FORMATS = ("pfm", "png16", "npy")
@@ -295,21 +295,6 @@ def _write_text(path: Path, text: str) -> None:
 # ------------------------------------------------------------------------------------------------
 # Workspace inputs
 # ------------------------------------------------------------------------------------------------
-def _views_doc(ws: Workspace) -> Views | None:
-    from .select_views import load_views
-
-    return load_views(ws) if ws.views_path.is_file() else None
-
-
-def _neighbor_names(doc: Views | None, names: Sequence[str]) -> dict[str, list[str]]:
-    """Neighbours per image from views.json (restricted to ``names``), else every other image."""
-    have = set(names)
-    if doc is None:
-        return {n: [m for m in names if m != n] for n in names}
-    by_name = {e.name: [x.name for x in e.neighbors if x.name in have] for e in doc}
-    return {n: by_name.get(n, [m for m in names if m != n]) for n in names}
-
-
 # ------------------------------------------------------------------------------------------------
 # COLMAP
 # ------------------------------------------------------------------------------------------------
@@ -318,6 +303,7 @@ def export_colmap(
 ) -> list[str]:
     """Write COLMAP dense depth/normal maps at the images' size and the ``fusion.cfg`` /
     ``patch-match.cfg`` files. Returns the exported image names."""
+    from .select_views import load_views_if_any, neighbor_names
     from .sparse import read_model
 
     ws.require_model()
@@ -339,7 +325,7 @@ def export_colmap(
         write_colmap_array(ws.colmap_depth_map_path(dm.name, options.input_type), d_img)
         write_colmap_array(ws.colmap_normal_map_path(dm.name, options.input_type), n_img)
         done.append(dm.name)
-    nbrs = _neighbor_names(_views_doc(ws), done)
+    nbrs = neighbor_names(load_views_if_any(ws), done)
     _write_text(ws.colmap_fusion_cfg_path, "".join(f"{n}\n" for n in done))
     lines = []
     for n in done:
@@ -505,9 +491,9 @@ def export_mvsnet(ws: Workspace, options: ExportOptions = ExportOptions()) -> li
 
     ws.require_views()
     model = read_model(ws.sparse_dir)
-    from .select_views import Views
+    from .select_views import Views, load_views_if_any
 
-    doc = _views_doc(ws) or Views()
+    doc = load_views_if_any(ws) or Views()
     stretch = float(doc.options.get("stretch", 1.333333))
     entries = doc.by_id()
     index = {v.image_id: i for i, v in enumerate(model.views)}

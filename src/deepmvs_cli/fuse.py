@@ -53,7 +53,7 @@ from .depthmap import load_depth_maps as load_depth_maps  # re-exported (its old
 from .errors import InputError, PipelineError, WorkspaceError
 from .images import try_read_rgb
 from .plyfile import check_complete, write_verified
-from .select_views import load_views
+from .select_views import load_views, load_views_if_any, neighbor_names
 from .settings import ExportOptions, FuseOptions
 from .sparse import add_camera_copy
 from .workspace import TMP_MARK, Workspace, atomic_path, locked
@@ -872,7 +872,7 @@ def fuse_colmap(
     """
     import pycolmap
 
-    from .export import _neighbor_names, _views_doc, export_colmap
+    from .export import export_colmap
 
     options = options or FuseOptions()
     if max_normal_error is None:
@@ -905,7 +905,7 @@ def fuse_colmap(
         if root.exists():
             shutil.rmtree(root)
         root.mkdir(parents=True)
-        check_num = max(1, _graph_model(ws, root / "sparse", _neighbor_names(_views_doc(ws), names)))
+        check_num = max(1, _graph_model(ws, root / "sparse", neighbor_names(load_views_if_any(ws), names)))
         _link_or_copy(ws.images_dir, root / "images")
         _link_or_copy(ws.stereo_dir, root / "stereo")
     else:

@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 
 from .errors import InputError
+from .settings import MATCH_STRIDE
 from .sweep import PlaneSweep, warp_planes
 
 LUMA = (0.299, 0.587, 0.114)  # RGB -> luma weights of every ZNCC here
@@ -260,7 +261,7 @@ class ClassicalMatcher:
     min_valid: float = 0.5
     var_floor: float = 1e-4
     chunk: int = 10
-    stride: int = 2
+    stride: int = MATCH_STRIDE
     backend: str = "auto"
     threads: int = 0  # CPU threads of the OpenCV kernel (0: torch's thread count, as a Ray task sets it)
     name: str = "classical"

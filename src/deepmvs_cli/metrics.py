@@ -87,9 +87,8 @@ def sparsification_of_errors(
     c = np.nan_to_num(np.asarray(confidence, np.float64), nan=-1.0)
     order = np.argsort(-c, kind="stable")
     cum = np.cumsum(np.asarray(err, np.float64)[order])
-    return [
-        float(cum[max(1, int(round(f * len(err)))) - 1] / max(1, int(round(f * len(err))))) for f in fractions
-    ]
+    kept = [max(1, int(round(f * len(err)))) for f in fractions]
+    return [float(cum[n - 1] / n) for n in kept]
 
 
 def sim3_from_centers(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -149,6 +149,7 @@ class SharedPoints:
     def __init__(self, views: list[View]) -> None:
         self.views = views
         self.index = {v.image_id: i for i, v in enumerate(views)}
+        self.image_ids = np.array([v.image_id for v in views], np.int64)
         ids = [np.asarray(v.point3D_ids, np.int64) for v in views]
         pts = np.concatenate(ids) if ids else np.zeros(0, np.int64)
         owner = np.repeat(np.arange(len(views)), [len(a) for a in ids])
@@ -167,12 +168,14 @@ class SharedPoints:
         counts[self.index[ref.image_id]] = 0
         return counts
 
-    def ranked(self, ref: View, limit: int | None = None) -> list[tuple[View, int]]:
-        """Views sharing points with ``ref``, most first (ties: by id); the first ``limit`` only."""
-        counts = self.counts(ref)
+    def ranked(
+        self, ref: View, limit: int | None = None, counts: np.ndarray | None = None
+    ) -> list[tuple[View, int]]:
+        """Views sharing points with ``ref``, most first (ties: by id); the first ``limit`` only
+        (``counts``: :meth:`counts` of ``ref`` when the caller has them already)."""
+        counts = self.counts(ref) if counts is None else counts
         nz = np.flatnonzero(counts)
-        ids = np.array([self.views[j].image_id for j in nz], np.int64)
-        order = nz[np.lexsort((ids, -counts[nz]))][:limit]
+        order = nz[np.lexsort((self.image_ids[nz], -counts[nz]))][:limit]
         return [(self.views[j], int(counts[j])) for j in order]
 
 
@@ -219,21 +222,20 @@ def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -
         max_disp, used = max_disparity_from_points(ref, pts, options.quantile, options.stretch)
         if used < options.min_points:
             max_disp = None
-        ranked = shared_points.ranked(ref, options.max_neighbors)
+        counts = shared_points.counts(ref)
+        ranked = shared_points.ranked(ref, options.max_neighbors, counts)
         if ranked and ranked[0][1] >= options.min_shared:
             rule = "shared_points"
             nbrs = [{"id": v.image_id, "name": v.name, "shared_points": n} for v, n in ranked]
         else:
             rule = "viewing_direction"
-            counts = shared_points.counts(ref)
-            shared = {v.image_id: int(counts[i]) for i, v in enumerate(model.views)}
             z = ref.camera.to_cam(pts)[:, 2] if len(pts) else np.zeros(0)
             median_depth = float(np.median(z[z > 0])) if (z > 0).any() else None
             nbrs = [
                 {
                     "id": v.image_id,
                     "name": v.name,
-                    "shared_points": shared.get(v.image_id, 0),
+                    "shared_points": int(counts[shared_points.index[v.image_id]]),
                     "cos_angle": round(c, 6),
                 }
                 for v, c in rank_by_viewing_direction(
@@ -370,3 +372,17 @@ def shard_entries(entries: list[Any], shard: tuple[int, int] | None) -> list[Any
         return int(e["id"] if isinstance(e, dict) else e.id)
 
     return [e for k, e in enumerate(sorted(entries, key=key)) if k % n == i]
+
+
+def load_views_if_any(ws: Workspace) -> Views | None:
+    """``views.json`` when the workspace has one (:func:`load_views`), else None."""
+    return load_views(ws) if ws.views_path.is_file() else None
+
+
+def neighbor_names(views: Views | None, names: Sequence[str]) -> dict[str, list[str]]:
+    """Neighbours per image from views.json (restricted to ``names``), else every other image."""
+    have = set(names)
+    if views is None:
+        return {n: [m for m in names if m != n] for n in names}
+    by_name = {e.name: [x.name for x in e.neighbors if x.name in have] for e in views}
+    return {n: by_name.get(n, [m for m in names if m != n]) for n in names}

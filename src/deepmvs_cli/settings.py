@@ -22,6 +22,8 @@ METHODS = ("classical", "deepmvs")
 DEVICES = ("auto", "cpu", "cuda")
 AGGREGATIONS = ("none", "sgm", "guided")
 SFM_MATCHERS = ("exhaustive", "sequential", "spatial")
+MATCH_STRIDE = 2  # the classical matcher's grid (matching.ClassicalMatcher.stride)
+CRF_STRIDE = 2  # the DenseCRF iterations' grid (crf.refine)
 
 
 @dataclass(frozen=True)
@@ -200,13 +202,17 @@ class DepthOptions:
         True, "--subplane/--no-subplane", group="refine", help="Sub-plane disparity (--no-subplane: planes)."
     )
     match_stride: int = cli_field(
-        2,
+        MATCH_STRIDE,
         "--match-stride",
         min=1,
         help="classical: match on a grid this much coarser than the image (1: every pixel, ~4x slower).",
     )
     crf_stride: int = cli_field(
-        2, "--crf-stride", min=1, group="refine", help="DenseCRF iterations on a grid this much coarser."
+        CRF_STRIDE,
+        "--crf-stride",
+        min=1,
+        group="refine",
+        help="DenseCRF iterations on a grid this much coarser.",
     )
     overwrite: bool = False
     crf: CRFOptions = field(default_factory=CRFOptions)

@@ -66,22 +66,20 @@ def workspace_status(ws: Workspace, shard: str | None = None) -> WorkspaceStatus
     """The state of every view (of shard ``I/N`` when given) of the workspace's ``views.json``."""
     from .depthmap import read_meta
 
-    views = load_views(ws)
-    entries = list(views)
+    entries = list(load_views(ws))
     if shard is not None:
         entries = shard_entries(entries, parse_shard(shard))
     failed = _failed_names(ws)
     st = WorkspaceStatus(views=len(entries))
-    have = {e.name for e in views if ws.depth_path(e.name).is_file()}
     for e in entries:
         name = e.name
-        if name not in have:
+        if not ws.depth_path(name).is_file():
             (st.failed if name in failed else st.missing).append(name)
             continue
         try:
             meta = read_meta(ws.depth_path(name))
         except WorkspaceError:
-            st.missing.append(name)  # unreadable: `depth` recomputes it
+            st.missing.append(name)  # unreadable: `depth --ref NAME --overwrite` recomputes it
             continue
         st.done.append(name)
         if _pending(ws, meta):
