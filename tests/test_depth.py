@@ -122,7 +122,7 @@ def test_an_allocation_failure_is_one_clear_line(posed_ws, monkeypatch):
     def boom(*a, **k):
         raise RuntimeError("[enforce fail at alloc_cpu.cpp:117] DefaultCPUAllocator: not enough memory")
 
-    monkeypatch.setattr(depth_mod, "refine", boom)
+    monkeypatch.setattr(depth_mod, "aggregate_and_refine", boom)
     with pytest.raises(PipelineError, match="out of memory.*--image-height"):
         run_depth(posed_ws, ["a.png"], False, DepthOptions(max_disparity=1.0, num_disparities=16))
     assert not posed_ws.depth_path("a.png").exists()

@@ -6,13 +6,18 @@ unary = -log_softmax(logits); one bilateral term, sxy = 80, srgb = 15, label com
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import torch
 
-from .settings import CRF_STRIDE, CRFOptions  # re-exported: the CRF constants live with the other options
+from .settings import (  # re-exported: the CRF constants live with the other options
+    CRF_STRIDE,
+    CRFOptions,
+    DepthOptions,
+)
 
 
 def label_compatibility(num_labels: int, sigma: float) -> np.ndarray:
@@ -215,3 +220,20 @@ def refine(
     off = subplane_offset(lp_t.numpy(), labels) if subplane else np.zeros_like(disp_label)
     disp = np.clip((labels + off) * step, 0.0, max_disparity).astype(np.float32)
     return Refined(labels, disp, disp_label, np.clip(conf, 0.0, 1.0))
+
+
+def aggregate_and_refine(
+    log_probs: torch.Tensor, image: np.ndarray, max_disparity: float, options: DepthOptions
+) -> tuple[Refined, dict[str, float]]:
+    """A matcher's (D, h, w) log-probabilities -> the refined map at the (H, W) of ``image``: the
+    aggregation ``options.aggregate``, then :func:`refine` (DenseCRF / argmax, sub-plane). Returns
+    the result and the seconds of each step (``aggregate``, ``refine``)."""
+    from .aggregate import aggregate_log_probs
+
+    t0 = time.perf_counter()
+    lp = aggregate_log_probs(log_probs, image, options.aggregate)
+    t1 = time.perf_counter()
+    res = refine(
+        lp, image, max_disparity, options.use_crf, options.subplane, options.crf, stride=options.crf_stride
+    )
+    return res, {"aggregate": t1 - t0, "refine": time.perf_counter() - t1}

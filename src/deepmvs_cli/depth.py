@@ -23,9 +23,8 @@ import numpy as np
 import torch
 
 from . import console
-from .aggregate import aggregate_log_probs
 from .camera import Camera
-from .crf import refine
+from .crf import aggregate_and_refine
 from .depthmap import (  # disparity_preview, restore_preview, write_depth: re-exported (old home)
     CONFIDENCE,
     CONFIDENCE_PHOTOMETRIC,
@@ -375,24 +374,14 @@ def run_depth(
                 sweep = sweep.with_max_disparity(narrow)
                 lp = _infer(matcher, sweep)
         t2 = time.perf_counter()
-        lp = aggregate_log_probs(lp, sweep.ref_rgb, options.aggregate)
-        t3 = time.perf_counter()
-        res = refine(
-            lp,
-            sweep.ref_rgb,
-            sweep.max_disparity,
-            options.use_crf,
-            options.subplane,
-            options.crf,
-            stride=options.crf_stride,
-        )
+        res, steps = aggregate_and_refine(lp, sweep.ref_rgb, sweep.max_disparity, options)
         t4 = time.perf_counter()
         meta = {**_meta(entry, sweep, options, matcher.name), **meta_extra}
         write_depth(ws, entry, sweep.ref_camera, res, meta)
         rep.add_time("sweep_setup", t1 - t0)
         rep.add_time("infer", t2 - t1)
-        rep.add_time("aggregate", t3 - t2)
-        rep.add_time("refine", t4 - t3)
+        for k, v in steps.items():
+            rep.add_time(k, v)
         rep.add_time("write", time.perf_counter() - t4)
 
     def consistency(rep: StageReport) -> None:
@@ -517,16 +506,7 @@ def run_refine(
             lp = torch.from_numpy(z["log_probs"].astype(np.float32))
             rgb, disp, K, pose = z["reference"], z["disparities"], z["K"], z["cam_from_world"]
             meta = json.loads(str(z["meta"]))
-        lp = aggregate_log_probs(lp, rgb, options.aggregate)
-        res = refine(
-            lp,
-            rgb,
-            float(disp[-1]),
-            options.use_crf,
-            options.subplane,
-            options.crf,
-            stride=options.crf_stride,
-        )
+        res, _ = aggregate_and_refine(lp, rgb, float(disp[-1]), options)
         meta.update(crf=options.use_crf, subplane=options.subplane, aggregate=options.aggregate)
         write_depth(ws, entry, Camera(K, pose, rgb.shape[1], rgb.shape[0]), res, meta)
         rep.add_time("refine", time.perf_counter() - t0)
