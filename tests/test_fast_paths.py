@@ -115,3 +115,47 @@ def test_warp_rows_are_the_rows_of_the_full_warp():
     full, vf = warp_planes(sw.nbr_images[0], sw.homographies[0], sw.hw)
     part, vp = warp_planes(sw.nbr_images[0], sw.homographies[0], sw.hw, slice(30, 70))
     assert torch.allclose(part, full[:, :, 30:70], atol=1e-6) and torch.equal(vp, vf[:, :, 30:70])
+
+
+def _grid_problem(planes: int = 32):
+    """A (planes, 30, 40) grid cost of a 80 x 60 image: two regions (split at an image edge) that
+    prefer different planes, a flat (textureless) band, noise."""
+    rng = np.random.default_rng(3)
+    image = np.full((60, 80, 3), 60, np.uint8)
+    image[:, 40:] = 190
+    image = np.clip(image + rng.normal(0, 4, image.shape), 0, 255).astype(np.uint8)
+    d = np.arange(planes, dtype=np.float32)[:, None, None]
+    target = np.where(np.arange(40)[None, :] < 20, 8.0, 22.0) * np.ones((30, 1))
+    score = -((d - target[None]) ** 2) / 20.0 + rng.normal(0, 0.3, (planes, 30, 40))
+    score[:, 10:14] = rng.normal(0, 0.05, (planes, 4, 40))  # flat evidence
+    return torch.log_softmax(torch.from_numpy(score.astype(np.float32)), 0), image
+
+
+@pytest.mark.parametrize("use_crf", [False, True])
+def test_the_fused_guided_crf_pass_equals_aggregation_then_refine(use_crf):
+    from dataclasses import replace
+
+    import deepmvs_cli.crf as crf
+    from deepmvs_cli.aggregate import aggregate_log_probs
+    from deepmvs_cli.settings import DepthOptions
+
+    lp, image = _grid_problem()
+    opts = DepthOptions(use_crf=use_crf, crf_stride=2)
+    assert crf.fused_applies(lp, image, opts)
+    fused, steps = crf.aggregate_and_refine(lp, image, 2.0, opts)
+    assert list(steps) == ["guided+refine"]
+    generic = crf.refine(
+        aggregate_log_probs(lp, image, "guided"), image, 2.0, use_crf, True, opts.crf, stride=2
+    )
+    if not use_crf:  # the same volume up to the normaliser: the same answer to float rounding
+        assert np.array_equal(fused.labels, generic.labels)
+        np.testing.assert_allclose(fused.disparity, generic.disparity, atol=1e-4)
+        np.testing.assert_allclose(fused.confidence, generic.confidence, atol=1e-5)
+    else:  # the CRF's unary is fitted on the grid instead of area-resized from full resolution
+        assert (fused.labels == generic.labels).mean() > 0.98
+        assert np.abs(fused.disparity - generic.disparity).mean() < 2e-3
+        assert np.abs(fused.confidence - generic.confidence).mean() < 2e-3
+    assert (fused.labels[:, :35] == 8).mean() > 0.9 and (fused.labels[:, 45:] == 22).mean() > 0.9
+    # the CRF on a coarser grid than the matcher's: close to the stride-2 answer
+    coarse, _ = crf.aggregate_and_refine(lp, image, 2.0, replace(opts, crf_stride=4))
+    assert (coarse.labels == fused.labels).mean() > 0.95

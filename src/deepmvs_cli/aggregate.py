@@ -19,6 +19,7 @@ filter a few OpenCV box filters per plane.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -164,6 +165,35 @@ def guided_filter_cost(
         h, w = max(1, round(H / options.subsample)), max(1, round(W / options.subsample))
     if cost.device.type != "cpu":
         return _guided_torch(cost, grey, options, (h, w))
+    out = np.empty((D, H, W), np.float32)
+    coarse = (h, w) != (H, W)
+
+    def finish(d: int, ma: np.ndarray, mb: np.ndarray) -> None:
+        if coarse:
+            ma = cv2.resize(ma, (W, H), interpolation=cv2.INTER_LINEAR)
+            mb = cv2.resize(mb, (W, H), interpolation=cv2.INTER_LINEAR)
+        cv2.add(cv2.multiply(ma, grey, dst=ma), mb, dst=out[d])
+
+    guided_coefficients(cost, grey, options, (h, w), finish)
+    return torch.from_numpy(out)
+
+
+def guided_coefficients(
+    cost: torch.Tensor,
+    grey: np.ndarray,
+    options: GuidedOptions,
+    hw: tuple[int, int],
+    emit: Callable[[int, np.ndarray, np.ndarray], None],
+) -> None:
+    """The guided filter's box-mean coefficients per plane on the (h, w) grid ``hw`` (CPU): for each
+    plane d of the (D, h', w') ``cost`` (area-resized to ``hw`` if needed), ``emit(d, mean_a, mean_b)``
+    with (h, w) float32 arrays such that the filtered plane is ``up(mean_a) * grey + up(mean_b)``
+    (``grey``: the (H, W) full-resolution guide in [0, 1]; ``up``: bilinear, pixel centres kept).
+    The planes are spread over torch's thread count (a Ray task with --ray-cpus 1 sets 1); ``emit``
+    runs on those threads, one plane at a time, and may keep or overwrite the arrays it is given."""
+    H, W = grey.shape
+    h, w = hw
+    D = cost.shape[0]
     r = options.radius if (h, w) == (H, W) else max(1, int(options.radius * w / W + 0.5))
     k = 2 * r + 1
 
@@ -174,8 +204,6 @@ def guided_filter_cost(
     mg = mean(g)
     vg_eps = mean(g * g) - mg * mg + options.eps
     c = cost.float().contiguous().numpy()
-    out = np.empty((D, H, W), np.float32)
-    coarse = (h, w) != (H, W)
 
     def plane(d: int) -> None:
         p = c[d]
@@ -184,20 +212,15 @@ def guided_filter_cost(
         mp = mean(p)
         a = cv2.divide(cv2.subtract(mean(cv2.multiply(p, g)), cv2.multiply(mp, mg)), vg_eps)
         b = cv2.subtract(mp, cv2.multiply(a, mg))
-        ma, mb = mean(a, a), mean(b, b)
-        if coarse:
-            ma = cv2.resize(ma, (W, H), interpolation=cv2.INTER_LINEAR)
-            mb = cv2.resize(mb, (W, H), interpolation=cv2.INTER_LINEAR)
-        cv2.add(cv2.multiply(ma, grey, dst=ma), mb, dst=out[d])
+        emit(d, mean(a, a), mean(b, b))
 
-    threads = max(1, min(torch.get_num_threads(), D))  # a Ray task with --ray-cpus 1 sets 1
+    threads = max(1, min(torch.get_num_threads(), D))
     if threads == 1:
         for d in range(D):
             plane(d)
-        return torch.from_numpy(out)
+        return
     with ThreadPoolExecutor(threads) as pool:  # OpenCV releases the GIL
         list(pool.map(plane, range(D)))
-    return torch.from_numpy(out)
 
 
 def _guided_torch(

@@ -7,12 +7,16 @@ unary = -log_softmax(logits); one bilateral term, sxy = 80, srgb = 15, label com
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
 import torch
 
+from .aggregate import GuidedOptions
 from .settings import (  # re-exported: the CRF constants live with the other options
     CRF_STRIDE,
     CRFOptions,
@@ -93,6 +97,91 @@ def _resize_planes(x: np.ndarray, hw: tuple[int, int], interpolation: int) -> np
     return out
 
 
+def _messages(num_labels: int, options: CRFOptions) -> tuple[torch.Tensor, torch.Tensor]:
+    """(D, 1, 1) alpha, beta: the message to label i is alpha_i F(1) + beta_i F(mean label)."""
+    lab = torch.arange(num_labels, dtype=torch.float32)
+    coef = 1.0 / (2.0 * options.compat_sigma**2)
+    return (-coef * lab * lab)[:, None, None], (2.0 * coef * lab)[:, None, None]
+
+
+def _over_planes(fn: Callable[[range], Any], num_planes: int) -> list[Any]:
+    """``fn`` on contiguous chunks of range(num_planes), one per torch thread (a Ray task with
+    --ray-cpus 1 sets 1), in order. OpenCV and numpy release the GIL, so the chunks overlap."""
+    threads = max(1, min(torch.get_num_threads(), num_planes))
+    if threads == 1:
+        return [fn(range(num_planes))]
+    cuts = np.linspace(0, num_planes, threads + 1).round().astype(int)
+    with ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(fn, [range(cuts[i], cuts[i + 1]) for i in range(threads)]))
+
+
+def _expected_label(
+    low: np.ndarray,
+    alpha: np.ndarray,
+    beta: np.ndarray,
+    f0: np.ndarray | None,
+    f1: np.ndarray | None,
+    buf: np.ndarray,
+) -> np.ndarray:
+    """sum_i i Q_i per pixel, Q = softmax_i(low_i + alpha_i f0 + beta_i f1) ((D, h, w) ``low``; no
+    message when ``f0`` is None). Plane by plane (each (h, w) plane stays in cache; a softmax over
+    the volume's first axis in torch costs several strided passes); ``buf`` (D, h, w) is scratch."""
+    D = low.shape[0]
+    x_all = low if f0 is None else buf
+
+    def logits(ds: range) -> np.ndarray:
+        m = None
+        for d in ds:
+            if f0 is not None:
+                cv2.scaleAdd(f0, float(alpha[d]), low[d], dst=buf[d])
+                cv2.scaleAdd(f1, float(beta[d]), buf[d], dst=buf[d])
+            m = x_all[d].copy() if m is None else cv2.max(m, x_all[d], dst=m)
+        return m
+
+    parts = _over_planes(logits, D)
+    m = parts[0]
+    for p in parts[1:]:
+        cv2.max(m, p, dst=m)
+
+    def moments(ds: range) -> tuple[np.ndarray, np.ndarray]:
+        S = np.zeros(m.shape, np.float32)
+        M = np.zeros(m.shape, np.float32)
+        e = np.empty(m.shape, np.float32)
+        for d in ds:
+            cv2.exp(cv2.subtract(x_all[d], m, dst=e), dst=e)
+            cv2.add(S, e, dst=S)
+            cv2.scaleAdd(e, float(d), M, dst=M)
+        return S, M
+
+    sums = _over_planes(moments, D)
+    S = sum(p[0] for p in sums)
+    M = sum(p[1] for p in sums)
+    return M / S
+
+
+def _mean_field(
+    low: torch.Tensor, guide: np.ndarray, options: CRFOptions, full_width: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The mean-field iterations of :func:`dense_crf_logits` on the (h, w) grid of ``low`` (the
+    -unary, (D, h, w)) with the (h, w, 3) uint8 ``guide``; returns the last message's filtered
+    channels (F(1), F(mean label)), each (h, w): the log-marginal of label i is
+    ``low_i + alpha_i F(1) + beta_i F(mean label)`` (:func:`_messages`). ``full_width``: the
+    image width the ``sxy`` of ``options`` refers to."""
+    D, h, w = low.shape
+    filt = _BilateralFilter(guide, options.sxy * w / full_width, options.srgb)
+    al, be = (t.numpy().ravel() for t in _messages(D, options))
+    scale = max(D - 1, 1)
+    ones = np.ones((h, w), np.float32)
+    lo = low.contiguous().numpy()
+    buf = np.empty_like(lo)
+    f0 = f1 = None
+    for _ in range(options.iterations):
+        mean_label = _expected_label(lo, al, be, f0, f1, buf) / scale  # in [0, 1]
+        a, b = filt(ones, mean_label)
+        f0, f1 = a.reshape(h, w), (b * scale).reshape(h, w)
+    return torch.from_numpy(f0), torch.from_numpy(f1)
+
+
 def dense_crf_logits(
     log_probs: torch.Tensor | np.ndarray,
     image: np.ndarray,
@@ -124,23 +213,11 @@ def dense_crf_logits(
         low = torch.from_numpy(_resize_planes(neg_u.numpy(), (h, w), cv2.INTER_AREA))
     else:
         h, w, guide, low = H, W, image, neg_u
-    filt = _BilateralFilter(guide, options.sxy * w / W, options.srgb)
-    lab = torch.arange(D, dtype=torch.float32)
-    coef = 1.0 / (2.0 * options.compat_sigma**2)
-    alpha = (-coef * lab * lab)[:, None, None]  # the message is alpha_i F(1) + beta_i F(mean label)
-    beta = (2.0 * coef * lab)[:, None, None]
-    scale = max(D - 1, 1)
-    ones = np.ones((h, w), np.float32)
-    q = torch.softmax(low, dim=0)
-    for it in range(options.iterations):
-        mean_label = torch.mv(q.reshape(D, -1).t(), lab) / scale  # in [0, 1]
-        a, b = filt(ones, mean_label.numpy())
-        f0, f1 = torch.from_numpy(a).reshape(h, w), torch.from_numpy(b * scale).reshape(h, w)
-        if it < options.iterations - 1:
-            q = torch.softmax(torch.addcmul(low, alpha, f0).addcmul_(beta, f1), dim=0)
+    f0, f1 = _mean_field(low, guide, options, W)
     if stride > 1:
         f0 = torch.from_numpy(cv2.resize(f0.numpy(), (W, H), interpolation=cv2.INTER_LINEAR))
         f1 = torch.from_numpy(cv2.resize(f1.numpy(), (W, H), interpolation=cv2.INTER_LINEAR))
+    alpha, beta = _messages(D, options)
     return torch.addcmul(neg_u, alpha, f0).addcmul_(beta, f1)
 
 
@@ -171,8 +248,14 @@ def subplane_offset(log_probs: np.ndarray, labels: np.ndarray) -> np.ndarray:
     l0 = np.take_along_axis(log_probs, lab[None], 0)[0]
     lm = np.take_along_axis(log_probs, (lab - 1)[None], 0)[0]
     lp = np.take_along_axis(log_probs, (lab + 1)[None], 0)[0]
+    return _parabola(lm, l0, lp, labels == lab)
+
+
+def _parabola(lm: np.ndarray, l0: np.ndarray, lp: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """The offset of :func:`subplane_offset` from the log-posterior at label - 1, label, label + 1
+    (``inside``: the label is neither the first nor the last plane)."""
     curv = lm - 2.0 * l0 + lp
-    peak = (l0 >= lm) & (l0 >= lp) & (curv < -1e-6) & (labels == lab)
+    peak = (l0 >= lm) & (l0 >= lp) & (curv < -1e-6) & inside
     off = np.where(peak, 0.5 * (lm - lp) / np.where(peak, curv, -1.0), 0.0)
     return np.clip(off, -0.5, 0.5).astype(np.float32)
 
@@ -214,12 +297,141 @@ def refine(
     best, labels_t = logits.max(0)
     conf_t = 1.0 / (logits - best[None]).exp_().sum(0)  # the posterior of the chosen plane
     labels = labels_t.numpy()
-    conf = conf_t.numpy().astype(np.float32)
-    step = max_disparity / (D - 1)
+    off = subplane_offset(lp_t.numpy(), labels) if subplane else None
+    return _refined(labels, off, conf_t.numpy(), max_disparity, D)
+
+
+def _refined(
+    labels: np.ndarray, off: np.ndarray | None, conf: np.ndarray, max_disparity: float, num_planes: int
+) -> Refined:
+    step = max_disparity / (num_planes - 1)
     disp_label = (labels * step).astype(np.float32)
-    off = subplane_offset(lp_t.numpy(), labels) if subplane else np.zeros_like(disp_label)
+    off = np.zeros_like(disp_label) if off is None else off
     disp = np.clip((labels + off) * step, 0.0, max_disparity).astype(np.float32)
-    return Refined(labels, disp, disp_label, np.clip(conf, 0.0, 1.0))
+    return Refined(labels, disp, disp_label, np.clip(conf, 0.0, 1.0).astype(np.float32))
+
+
+def guided_crf_refine(
+    log_probs: torch.Tensor,
+    image: np.ndarray,
+    max_disparity: float,
+    use_crf: bool = True,
+    subplane: bool = True,
+    options: CRFOptions = CRFOptions(),
+    guided: GuidedOptions | None = None,
+    crf_stride: int = CRF_STRIDE,
+) -> Refined:
+    """Guided aggregation + DenseCRF + sub-plane of a (D, h, w) cost given on a coarse grid, in one
+    pass over the full-resolution volume (CPU).
+
+    The same model as ``aggregate_log_probs(..., "guided")`` then :func:`refine` with the CRF on the
+    (h, w) grid, computed without materialising the intermediate full-resolution volumes:
+
+    - the guided filter's coefficients (a_d, b_d) are fitted on the grid; the aggregated plane is
+      G_d = up(a_d) I + up(b_d) (bilinear ``up``, full-resolution guide I);
+    - the mean field runs on the grid from the unary -log_softmax(a_d g + b_d) (g the guide on the
+      grid) -- the generic path area-resizes the full-resolution unary instead, which differs at
+      the grid's sub-pixel level only;
+    - the log-marginal of plane d is G_d + alpha_d F0 + beta_d F1 up to a per-pixel constant (the
+      log_softmax normaliser of G cancels in the argmax, the posterior and the parabola). The
+      messages F0, F1 are upsampled bilinearly, as in :func:`dense_crf_logits`, and bilinear
+      resizing is linear, so each full-resolution plane is ``up(a_d) I + up(b_d + alpha_d F0 +
+      beta_d F1)``: two resizes and a multiply-add per plane, written once;
+    - the sub-plane parabola uses G at label - 1, label, label + 1 (the log-marginal minus the
+      message), as :func:`subplane_offset` on the aggregated log-probabilities does.
+    """
+    from .aggregate import _grey, guided_coefficients
+
+    lp = log_probs.detach().float().cpu()
+    D, h, w = lp.shape
+    grey = _grey(image)
+    H, W = grey.shape
+    ma = np.empty((D, h, w), np.float32)
+    mb = np.empty((D, h, w), np.float32)
+
+    def keep(d: int, a: np.ndarray, b: np.ndarray) -> None:
+        ma[d], mb[d] = a, b
+
+    guided_coefficients(lp, grey, guided or GuidedOptions(), (h, w), keep)
+    a_t, b_t = torch.from_numpy(ma), torch.from_numpy(mb)
+    f0 = f1 = None
+    if use_crf and options.iterations > 0:
+        g = torch.from_numpy(cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA))
+        low = torch.log_softmax(torch.addcmul(b_t, a_t, g), dim=0).clamp_(-1e4, 0.0)
+        hc, wc = max(1, round(H / crf_stride)), max(1, round(W / crf_stride))
+        if (hc, wc) != (h, w):  # the CRF on its own grid
+            low = torch.from_numpy(_resize_planes(low.numpy(), (hc, wc), cv2.INTER_AREA))
+        guide = cv2.resize(
+            np.ascontiguousarray(image, dtype=np.uint8), (wc, hc), interpolation=cv2.INTER_AREA
+        )
+        f0, f1 = _mean_field(low, guide, options, W)
+        del low
+        if (hc, wc) != (h, w):
+            f0, f1 = (
+                torch.from_numpy(cv2.resize(f.numpy(), (w, h), interpolation=cv2.INTER_LINEAR))
+                for f in (f0, f1)
+            )
+        alpha, beta = _messages(D, options)
+        b_t = torch.addcmul(b_t, alpha, f0).addcmul_(beta, f1)  # b_d + the message, on the grid
+    bm = b_t.contiguous().numpy()
+    vol = np.empty((D, H, W), np.float32)
+
+    def planes(ds: range) -> tuple[np.ndarray, np.ndarray]:
+        a = np.empty((H, W), np.float32)
+        best = lab = None
+        for d in ds:
+            cv2.resize(ma[d], (W, H), dst=a, interpolation=cv2.INTER_LINEAR)
+            x = cv2.resize(bm[d], (W, H), dst=vol[d], interpolation=cv2.INTER_LINEAR)
+            cv2.accumulateProduct(a, grey, x)  # x += a * grey, in one pass
+            if best is None:
+                best, lab = x.copy(), np.full((H, W), d, np.int64)
+            else:
+                lab[cv2.compare(x, best, cv2.CMP_GT).view(bool)] = d
+                cv2.max(best, x, dst=best)
+        return best, lab
+
+    parts = _over_planes(planes, D)
+    best, labels = parts[0]
+    for b2, l2 in parts[1:]:  # later chunks win only strictly (the first maximum, as torch.max)
+        gt = b2 > best
+        labels = np.where(gt, l2, labels)
+        best = np.maximum(best, b2)
+
+    def mass(ds: range) -> np.ndarray:
+        S = np.zeros((H, W), np.float32)
+        e = np.empty((H, W), np.float32)
+        for d in ds:
+            cv2.add(S, cv2.exp(cv2.subtract(vol[d], best, dst=e), dst=e), dst=S)
+        return S
+
+    conf = 1.0 / sum(_over_planes(mass, D))  # the posterior of the chosen plane
+    off = None
+    if subplane:
+        lab = np.clip(labels, 1, D - 2)
+        three = [np.take_along_axis(vol, (lab + k)[None], 0)[0] for k in (-1, 0, 1)]
+        if f0 is not None:  # back to the aggregated log-probabilities: minus each plane's message
+            alpha, beta = _messages(D, options)
+            F0 = cv2.resize(f0.numpy(), (W, H), interpolation=cv2.INTER_LINEAR)
+            F1 = cv2.resize(f1.numpy(), (W, H), interpolation=cv2.INTER_LINEAR)
+            al, be = alpha.numpy().ravel(), beta.numpy().ravel()
+            three = [
+                t - (al[lab + k] * F0 + be[lab + k] * F1) for t, k in zip(three, (-1, 0, 1), strict=True)
+            ]
+        off = _parabola(*three, labels == lab)
+    return _refined(labels, off, conf, max_disparity, D)
+
+
+def fused_applies(log_probs: torch.Tensor, image: np.ndarray, options: DepthOptions) -> bool:
+    """Whether :func:`guided_crf_refine` computes ``aggregate_and_refine`` here: guided aggregation
+    on the CPU of a cost given on a coarser grid (the classical matcher's), the CRF (if any) on a
+    coarser grid too."""
+    H, W = np.asarray(image).shape[:2]
+    return (
+        options.aggregate == "guided"
+        and log_probs.device.type == "cpu"
+        and tuple(log_probs.shape[-2:]) != (H, W)
+        and options.crf_stride > 1
+    )
 
 
 def aggregate_and_refine(
@@ -227,10 +439,22 @@ def aggregate_and_refine(
 ) -> tuple[Refined, dict[str, float]]:
     """A matcher's (D, h, w) log-probabilities -> the refined map at the (H, W) of ``image``: the
     aggregation ``options.aggregate``, then :func:`refine` (DenseCRF / argmax, sub-plane). Returns
-    the result and the seconds of each step (``aggregate``, ``refine``)."""
+    the result and the seconds of each step (``aggregate``, ``refine``; ``guided+refine`` when the
+    two run as one pass, :func:`guided_crf_refine`)."""
     from .aggregate import aggregate_log_probs
 
     t0 = time.perf_counter()
+    if fused_applies(log_probs, image, options):
+        res = guided_crf_refine(
+            log_probs,
+            image,
+            max_disparity,
+            options.use_crf,
+            options.subplane,
+            options.crf,
+            crf_stride=options.crf_stride,
+        )
+        return res, {"guided+refine": time.perf_counter() - t0}
     lp = aggregate_log_probs(log_probs, image, options.aggregate)
     t1 = time.perf_counter()
     res = refine(
