@@ -23,7 +23,7 @@ DEVICES = ("auto", "cpu", "cuda")
 AGGREGATIONS = ("none", "sgm", "guided")
 SFM_MATCHERS = ("exhaustive", "sequential", "spatial")
 MATCH_STRIDE = 2  # the classical matcher's grid (matching.ClassicalMatcher.stride)
-CRF_STRIDE = 2  # the DenseCRF iterations' grid (crf.refine)
+CRF_STRIDE = 4  # the DenseCRF iterations' grid (crf.refine; its messages are 80 px wide, so smooth at stride 4)
 
 
 @dataclass(frozen=True)
