@@ -145,15 +145,25 @@ class _PairKernel:
             x, cv2.CV_32F, (self.k, self.k), dst=dst, normalize=False, borderType=cv2.BORDER_CONSTANT
         )
 
-    def score(self, nbr: np.ndarray, hom: np.ndarray, out: np.ndarray) -> np.ndarray:
+    def score(
+        self,
+        nbr: np.ndarray,
+        hom: np.ndarray,
+        out: np.ndarray,
+        bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> np.ndarray:
         """Write into ``out`` (h, w) float32 the ZNCC of the reference with ``nbr`` (uint16 fixed-point luma)
         warped by ``hom`` (reference grid pixel -> neighbour grid pixel); -inf where fewer than
-        ``min_valid`` of the window's samples fall inside the neighbour (in front of it)."""
+        ``min_valid`` of the window's samples fall inside the neighbour (in front of it). ``bounds``:
+        the plane's (lo, width) rows of :func:`valid_bounds`, if computed already."""
         h, w = self.h, self.w
         wp, mask, u16, s32 = self.wp, self.mask, self.u16, self.s32
         sm, sr, srr, sw, sww, srw, t1, t2, t3 = self.f
         cv2.warpPerspective(nbr, hom, (w, h), dst=u16, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-        valid_mask(hom, (h, w), nbr.shape, out=mask)
+        if bounds is None:
+            valid_mask(hom, (h, w), nbr.shape, out=mask)
+        else:  # this plane's row intervals (valid_bounds of the neighbour's stack)
+            fill_mask(*bounds, out=mask)
         wp.fill(0)
         cv2.copyTo(u16, mask, dst=wp)
         self._sum(mask, sm)
@@ -177,6 +187,39 @@ class _PairKernel:
         return out
 
 
+def valid_bounds(
+    homs: np.ndarray, hw: tuple[int, int], src_hw: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The validity of :func:`valid_mask` for a stack of (P, 3, 3) homographies at once, as row
+    intervals: (P, h) int32 first column and width (row v of plane p is valid at columns
+    ``lo[p, v] <= u < lo[p, v] + width[p, v]``). Vectorised over the planes, so the per-row bounds
+    cost a few numpy calls per neighbour instead of per plane."""
+    h, w = hw
+    Hn, Wn = src_hw[:2]
+    H = np.asarray(homs, np.float64).reshape(-1, 3, 3)
+    h0, h1, h2 = H[:, 0], H[:, 1], H[:, 2]
+    eps = np.array([0.0, 0.0, 1e-9])
+    rows = np.stack([h2 - eps, h0, (Wn - 1) * h2 - h0, h1, (Hn - 1) * h2 - h1], 1)  # (P, 5, 3)
+    a, b, c = rows[..., 0:1], rows[..., 1:2], rows[..., 2:3]  # a u + b v + c >= 0, one row per bound
+    rhs = -(b * np.arange(h, dtype=np.float64) + c)  # (P, 5, h)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = rhs / a
+    lo = np.maximum(np.where(a > 0, q, -np.inf).max(1), 0.0)
+    hi = np.minimum(np.where(a < 0, q, np.inf).min(1), w - 1.0)
+    hi = np.where(((a == 0) & (rhs > 0)).any(1), -1.0, hi)
+    lo_i = np.clip(np.ceil(lo), 0, w).astype(np.int32)
+    width = np.clip(np.floor(hi) + 1 - lo_i, 0, w).astype(np.int32)
+    return lo_i, width
+
+
+def fill_mask(lo: np.ndarray, width: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """(h, w) uint8 1/0 from one plane's row intervals (:func:`valid_bounds`), into ``out``."""
+    # u - lo < width, compared unsigned (u < lo wraps to a large value): two passes over the grid
+    col = np.arange(out.shape[1], dtype=np.int32)[None] - lo[:, None]
+    np.less(col.view(np.uint32), width.view(np.uint32)[:, None], out=out.view(bool))
+    return out
+
+
 def valid_mask(
     hom: np.ndarray, hw: tuple[int, int], src_hw: tuple[int, int], out: np.ndarray | None = None
 ) -> np.ndarray:
@@ -186,36 +229,21 @@ def valid_mask(
     In front, each bound is a linear inequality in p, so the set is a convex polygon; it is filled one
     row interval at a time (no per-pixel projection).
     """
-    h, w = hw
-    Hn, Wn = src_hw[:2]
-    h0, h1, h2 = np.asarray(hom, np.float64)
-    rows = [h2 - np.array([0.0, 0.0, 1e-9]), h0, (Wn - 1) * h2 - h0, h1, (Hn - 1) * h2 - h1]
-    v = np.arange(h, dtype=np.float64)
-    lo = np.zeros(h)
-    hi = np.full(h, w - 1.0)
-    for a, b, c in rows:  # a u + b v + c >= 0
-        rhs = -(b * v + c)
-        if a > 0:
-            lo = np.maximum(lo, rhs / a)
-        elif a < 0:
-            hi = np.minimum(hi, rhs / a)
-        else:
-            hi = np.where(rhs <= 0, hi, -1.0)
-    lo_i = np.ceil(lo).astype(np.int64)
-    hi_i = np.floor(hi).astype(np.int64)
-    if out is None:
-        out = np.empty((h, w), np.uint8)
-    u = np.arange(w)
-    np.logical_and(u[None] >= lo_i[:, None], u[None] <= hi_i[:, None], out=out.view(bool))
-    return out
+    lo, width = valid_bounds(np.asarray(hom)[None], hw, src_hw)
+    return fill_mask(lo[0], width[0], np.empty(hw, np.uint8) if out is None else out)
 
 
-def _insert_top(top: list[np.ndarray], z: np.ndarray) -> None:
-    """Insert z into the per-pixel descending top-k lists ``top`` (in place)."""
-    for t in top:
-        hi = np.maximum(t, z)
-        np.minimum(t, z, out=z)
-        t[...] = hi
+def _insert_top(top: list[np.ndarray], z: np.ndarray, scratch: np.ndarray | None = None) -> None:
+    """Insert z into the per-pixel descending top-k lists ``top`` (in place; z is overwritten, and
+    ``scratch``, an array of z's shape, too: two in-place passes per level instead of a copy)."""
+    if scratch is None:
+        scratch = np.empty_like(z)
+    a, b = z, scratch
+    for t in top[:-1]:
+        np.minimum(t, a, out=b)  # the smaller of the two goes on down the list
+        np.maximum(t, a, out=t)
+        a, b = b, a
+    np.maximum(top[-1], a, out=top[-1])
 
 
 def _top_mean(top: list[np.ndarray] | torch.Tensor) -> np.ndarray | torch.Tensor:
@@ -225,13 +253,17 @@ def _top_mean(top: list[np.ndarray] | torch.Tensor) -> np.ndarray | torch.Tensor
         count = finite.sum(0)
         total = torch.where(finite, top, torch.zeros_like(top)).sum(0)
         return torch.where(count > 0, total / count.clamp_min(1), torch.zeros_like(total))
+    if len(top) == 1:
+        return np.where(np.isfinite(top[0]), top[0], np.float32(0.0))
+    # the lists are sorted descending and -inf marks "not scored": the finite entries come first
     total = np.zeros_like(top[0])
     count = np.zeros_like(top[0])
+    f = np.empty(top[0].shape, bool)
     for t in top:
-        f = np.isfinite(t)
-        total += np.where(f, t, 0.0)
-        count += f
-    return np.where(count > 0, total / np.maximum(count, 1), 0.0).astype(np.float32)
+        np.isfinite(t, out=f)
+        np.add(total, t, out=total, where=f)
+        np.add(count, 1.0, out=count, where=f)
+    return np.divide(total, np.maximum(count, 1.0), out=total)
 
 
 @dataclass
@@ -304,6 +336,7 @@ class ClassicalMatcher:
             nbrs.append(_grey_fixed(sweep.nbr_images[n], ghw, q))
             Sn = grid_matrix(nhw, ghw)
             homs.append(Sn[None] @ sweep.homographies[n].double().numpy() @ np.linalg.inv(Sr)[None])
+        bounds = [valid_bounds(homs[n], hw, nbrs[n].shape) for n in range(N)]
         k = self._k(N)
         out = np.empty((D, *hw), np.float32)
 
@@ -311,11 +344,13 @@ class ClassicalMatcher:
             if not hasattr(local, "kern"):
                 local.kern = _PairKernel(ref, win, self.min_valid, self.var_floor)
                 local.z = np.empty(hw, np.float32)
+                local.scratch = np.empty(hw, np.float32)
                 local.top = [np.empty(hw, np.float32) for _ in range(k)]
             for t in local.top:
                 t.fill(-np.inf)
             for n in range(N):
-                _insert_top(local.top, local.kern.score(nbrs[n], homs[n][d], local.z))
+                z = local.kern.score(nbrs[n], homs[n][d], local.z, (bounds[n][0][d], bounds[n][1][d]))
+                _insert_top(local.top, z, local.scratch)
             out[d] = _top_mean(local.top)
 
         threads = max(1, min(self.threads or torch.get_num_threads(), D))
