@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -105,12 +107,40 @@ def test_fuse_without_depth_maps(tmp_path):
 
 
 # --- streaming fusion (bounded memory) against the in-memory algorithm it replaced ----------------
+#
+# The reference is the float64 algorithm as it was before the streaming rewrite. Fusion now checks the
+# neighbours in float32 (see the numerics note in deepmvs_cli.fuse), so a point whose projection lies
+# within about 1e-4 px of a pixel border, or whose errors lie that close to a threshold, may be decided
+# otherwise: the clouds are compared with a tolerance (point counts within 0.5 %, 99.5 % of the
+# reference's points with a fused point within 1e-5 relative). What must not change at all is tested
+# byte for byte: the number of threads, the cache size and the normals mode do not change the points.
+
+
+def _lookup(other, Xw):
+    """Project world points into ``other`` (float64): (indices of the points in front of it whose nearest
+    pixel is inside its map, that pixel's column and row, every point's depth in ``other``)."""
+    uv, z = other.camera.project(Xw)
+    h, w = other.disparity.shape
+    with np.errstate(invalid="ignore"):
+        uj, vj = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+    idx = np.nonzero((z > 0) & (uj >= 0) & (uj < w) & (vj >= 0) & (vj < h))[0]
+    return idx, uj[idx].astype(np.int64), vj[idx].astype(np.int64), z
+
+
+def _assert_close_clouds(P, Pr, count_tol=0.005, rel=1e-5):
+    """Point counts within ``count_tol``, and all but ``count_tol`` of the reference's points ``Pr`` with a
+    point of ``P`` within ``rel`` of their distance from the origin (and the other way round)."""
+    from scipy.spatial import cKDTree
+
+    assert abs(len(P) - len(Pr)) <= count_tol * len(Pr)
+    for a, b in ((P, Pr), (Pr, P)):
+        dist, _ = cKDTree(a).query(b)
+        close = dist <= rel * np.maximum(np.linalg.norm(b, axis=1), 1e-12)
+        assert np.mean(close) >= 1 - count_tol, np.mean(close)
 
 
 def _reference_check(Xw, uv_i, cam_i, other, valid_other, opts):
-    """The per-neighbour check as it was before the streaming rewrite (full-size arrays)."""
-    from deepmvs_cli.fuse import _lookup
-
+    """The per-neighbour check as it was before the streaming rewrite (full-size arrays, float64)."""
     idx, uj_i, vj_i, z = _lookup(other, Xw)
     good = valid_other[vj_i, uj_i]
     idx, uj_i, vj_i = idx[good], uj_i[good], vj_i[good]
@@ -241,16 +271,23 @@ def _reference_ply(tmp_path, ws, maps, options):
 
 
 @pytest.mark.parametrize("views_json", [True, False])
-@pytest.mark.parametrize("threads", [1, 2])
-def test_streaming_fusion_writes_the_in_memory_algorithms_ply(tmp_path, views_json, threads):
+def test_streaming_fusion_writes_the_in_memory_algorithms_cloud(tmp_path, views_json):
+    import open3d as o3d
+
     ws, maps = _row_workspace(tmp_path, views_json)
-    opts = FuseOptions(min_views=2, min_confidence=0.2, threads=threads)
-    out = tmp_path / "cloud.ply"
-    rep = run_fuse(ws, out, opts)
-    assert rep.num_points > 10_000 and rep.removed_consumed > 0 and rep.removed_inconsistent > 0
-    assert rep.maps_loaded == len(maps)  # everything fits: each map read once
-    assert rep.normals == "cloud" and rep.normal_slabs == 0
-    assert out.read_bytes() == _reference_ply(tmp_path, ws, maps, opts).read_bytes()
+    plys = []
+    for threads in (1, 2, 1):
+        opts = FuseOptions(min_views=2, min_confidence=0.2, threads=threads)
+        out = tmp_path / f"cloud{len(plys)}.ply"
+        rep = run_fuse(ws, out, opts)
+        assert rep.num_points > 10_000 and rep.removed_consumed > 0 and rep.removed_inconsistent > 0
+        assert rep.maps_loaded == len(maps)  # everything fits: each map read once
+        assert rep.normals == "cloud" and rep.normal_slabs == 0
+        plys.append(out.read_bytes())
+    assert plys[0] == plys[1] == plys[2]  # same bytes, run to run and whatever the number of threads
+    got = o3d.io.read_point_cloud(str(tmp_path / "cloud0.ply"))
+    ref = o3d.io.read_point_cloud(str(_reference_ply(tmp_path, ws, maps, opts)))
+    _assert_close_clouds(np.asarray(got.points), np.asarray(ref.points))
 
 
 def test_fuse_maps_in_memory_matches_the_reference(tmp_path):
@@ -258,8 +295,14 @@ def test_fuse_maps_in_memory_matches_the_reference(tmp_path):
     opts = FuseOptions(min_views=1, min_confidence=0.2)
     P, C, O, rep = fuse_maps(ws, maps, opts)
     Pr, Cr, Or = _reference_fuse(ws, maps, opts)
-    assert rep.num_points == len(Pr)
-    assert np.array_equal(P, Pr) and np.array_equal(C, Cr) and np.array_equal(O, Or)
+    assert rep.num_points == len(P)
+    _assert_close_clouds(P, Pr)
+    # the points that match (nearly all) have the reference's colour and camera
+    from scipy.spatial import cKDTree
+
+    dist, k = cKDTree(P).query(Pr)
+    same = dist <= 1e-5 * np.linalg.norm(Pr, axis=1)
+    assert np.array_equal(C[k[same]], Cr[same]) and np.array_equal(O[k[same]], Or[same])
 
 
 def test_a_two_map_cache_rereads_maps_and_changes_nothing(tmp_path, monkeypatch):
@@ -273,7 +316,9 @@ def test_a_two_map_cache_rereads_maps_and_changes_nothing(tmp_path, monkeypatch)
     rep = run_fuse(ws, out, opts)
     assert rep.cache_peak_maps == 2  # the cache bound: 2.5 maps' worth holds 2
     assert rep.maps_loaded > len(maps)  # evicted maps are read again; their consumed pixels survive
-    assert out.read_bytes() == _reference_ply(tmp_path, ws, maps, opts).read_bytes()
+    whole = tmp_path / "whole.ply"
+    assert run_fuse(ws, whole, dataclasses.replace(opts, max_memory=2048.0)).maps_loaded == len(maps)
+    assert out.read_bytes() == whole.read_bytes()
 
 
 def test_map_cache_is_least_recently_used_within_its_bytes(tmp_path):
@@ -287,7 +332,19 @@ def test_map_cache_is_least_recently_used_within_its_bytes(tmp_path):
     assert cache.loads == 4 and cache.peak_entries == 2 and len(cache) == 2
 
 
-def test_slab_normals_match_the_whole_clouds(tmp_path):
+def _one_piece_ply(tmp_path, ws, opts, monkeypatch):
+    """The PLY of ``opts`` with the cloud's normals estimated in one piece."""
+    import deepmvs_cli.fuse as fuse
+
+    with monkeypatch.context() as m:
+        m.setattr(fuse, "NORMALS_BYTES_PER_POINT", 1e-6)
+        out = tmp_path / "one_piece.ply"
+        rep = run_fuse(ws, out, dataclasses.replace(opts, normals="cloud"))
+    assert rep.normals == "cloud" and rep.normal_slabs == 0
+    return out
+
+
+def test_slab_normals_match_the_whole_clouds(tmp_path, monkeypatch):
     """A cloud too large for the normals budget gets them slab by slab: the same points and colours,
     listed slab by slab, with the whole cloud's normals up to rounding."""
     import open3d as o3d
@@ -300,7 +357,7 @@ def test_slab_normals_match_the_whole_clouds(tmp_path):
     rep = run_fuse(ws, out, opts)
     assert rep.normals == "cloud" and rep.normal_slabs >= 2
     got = o3d.io.read_point_cloud(str(out))
-    ref = o3d.io.read_point_cloud(str(_reference_ply(tmp_path, ws, maps, opts)))
+    ref = o3d.io.read_point_cloud(str(_one_piece_ply(tmp_path, ws, opts, monkeypatch)))
     P, Pr = np.asarray(got.points), np.asarray(ref.points)
     assert len(P) == len(Pr) == rep.num_points
     a, b = np.lexsort(P.T), np.lexsort(Pr.T)
@@ -363,9 +420,9 @@ def test_view_normals_of_exact_maps_are_the_planes(tmp_path):
     assert np.all(normals @ n < 0)
 
 
-def test_view_normals_agree_with_the_clouds_and_stream_in_view_order(tmp_path):
+def test_view_normals_agree_with_the_clouds_and_stream_in_view_order(tmp_path, monkeypatch):
     """Above half of --max-memory, auto normals come from each view's map, with the points and colours
-    in the order the in-memory algorithm gives."""
+    in the order the in-memory cloud gives."""
     import open3d as o3d
 
     ws, maps = _row_workspace(tmp_path, views_json=True)
@@ -374,7 +431,7 @@ def test_view_normals_agree_with_the_clouds_and_stream_in_view_order(tmp_path):
     rep = run_fuse(ws, out, opts)
     assert rep.normals == "view" and rep.normal_slabs == 0
     got = o3d.io.read_point_cloud(str(out))
-    ref = o3d.io.read_point_cloud(str(_reference_ply(tmp_path, ws, maps, opts)))
+    ref = o3d.io.read_point_cloud(str(_one_piece_ply(tmp_path, ws, opts, monkeypatch)))
     assert np.array_equal(np.asarray(got.points), np.asarray(ref.points))
     assert np.array_equal(np.asarray(got.colors), np.asarray(ref.colors))
     dots = np.sum(np.asarray(got.normals) * np.asarray(ref.normals), axis=1)

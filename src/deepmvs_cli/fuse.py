@@ -13,7 +13,7 @@ Memory (``run_fuse``; bounded by ``--max-memory``, not by the number of views): 
 in image-id order. The maps a view is checked against come through a least-recently-used cache
 (:class:`MapCache`) of a quarter of ``max_memory`` (at least two maps; a cached map keeps its disparity
 and valid mask, not its confidence). Each view's fused points are appended to an unnamed temporary
-file beside the output (76 bytes a point, with its view normal). The consumed-pixel masks of the
+file beside the output (55 bytes a point, with its view normal). The consumed-pixel masks of the
 views not fused yet are kept in memory as packed bits (H x W / 8 bytes a view: 38 MB for 1,000 views
 at 640 x 480) and dropped when their view is fused.
 
@@ -58,10 +58,11 @@ from .settings import ExportOptions, FuseOptions
 from .sparse import add_camera_copy
 from .workspace import TMP_MARK, Workspace, atomic_path, locked
 
-SPILL_DTYPE = np.dtype([("xyz", "<f8", (3,)), ("rgb", "<f8", (3,)), ("normal", "<f8", (3,)), ("view", "<i4")])
 PLY_DTYPE = np.dtype(
     [(k, "<f8") for k in ("x", "y", "z", "nx", "ny", "nz")] + [(k, "u1") for k in ("red", "green", "blue")]
 )
+# a spilled point: a PLY record (the same bytes: position, normal, colour bytes) and its view
+SPILL_DTYPE = np.dtype([("xyz", "<f8", (3,)), ("normal", "<f8", (3,)), ("rgb", "u1", (3,)), ("view", "<i4")])
 NORMALS_BYTES_PER_POINT = 300  # peak of estimate_normals + the arrays around it (measured: 264)
 _BLOCK = 1 << 18  # spill records read at a time
 
@@ -98,81 +99,169 @@ def backproject(dm: DepthMap, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return dm.camera.unproject(uv, 1.0 / dm.disparity[v, u].astype(np.float64)), uv
 
 
-def _lookup(other: DepthMap, Xw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Project world points into ``other``: (indices of the points in front of it whose nearest pixel
-    is inside its map, that pixel's column and row, every point's depth in ``other``)."""
-    uv, z = other.camera.project(Xw)
-    h, w = other.disparity.shape
+# ------------------------------------------------------------------------------------------------
+# Neighbour checks in float32 on (u, v, disparity)
+# ------------------------------------------------------------------------------------------------
+# Numerics: a pixel (u, v) of view i at disparity d (= 1 / z) maps into view j through one 3 x 4 matrix,
+# h = P_ji @ (u, v, d, 1) = K_j X_j / z (see :func:`_pixel_matrix`): its pixel is h[:2] / h[2] and
+# h[2] = z_j / z. The relative depth test |z_j - 1/d_j| <= e / d_j is then |h[2] d_j - d| <= e d (both
+# sides times d d_j > 0), and the reprojection of j's point back into i is the same product the other
+# way round. These run in float32 (pixels to about 1e-4 px at 640 x 480, relative depths to about 1e-6),
+# so a point within that of a pixel border or of a threshold may be decided otherwise than in float64;
+# the points that are kept are averaged in float64. Same input, same bytes: every point's checks and sums
+# run in the same order whatever the number of threads (spans of a fixed size, neighbours in order).
+SPAN = 16384  # points a check task takes at a time (cv2.remap takes them as one row: < 32767)
+_REMAP_MAX = 32766  # cv2.remap asserts sizes below SHRT_MAX
+
+
+def _pixel_matrix(to: Camera, frm: Camera) -> np.ndarray:
+    """3 x 4 ``P`` with ``P @ (u, v, d, 1) = K_to X_to / z`` for the pixel (u, v) of ``frm`` at depth z
+    (disparity d = 1 / z), X_to being that point in ``to``'s frame: the homogeneous pixel of ``to``, whose
+    third coordinate is z_to / z."""
+    R, t = to.relative_to(frm)
+    A = to.K @ R @ np.linalg.inv(frm.K)
+    return np.c_[A[:, :2], to.K @ t, A[:, 2]]
+
+
+def _nearest(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``img`` at the nearest pixel (np.rint: halves to even) of the float32 points (x, y); 0 outside
+    (and where x or y is not finite). cv2.remap when the sizes allow, else numpy."""
+    import cv2
+
+    h, w = img.shape
+    if len(x) <= _REMAP_MAX and h <= _REMAP_MAX and w <= _REMAP_MAX:
+        if not len(x):
+            return np.zeros(0, img.dtype)
+        return cv2.remap(
+            img,
+            x.reshape(1, -1),
+            y.reshape(1, -1),
+            cv2.INTER_NEAREST,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        ).ravel()
     with np.errstate(invalid="ignore"):
-        uj, vj = np.rint(uv[:, 0]), np.rint(uv[:, 1])
-    idx = np.nonzero((z > 0) & (uj >= 0) & (uj < w) & (vj >= 0) & (vj < h))[0]
-    return idx, uj[idx].astype(np.int64), vj[idx].astype(np.int64), z
+        u, v = np.rint(x), np.rint(y)
+        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    out = np.zeros(len(x), img.dtype)
+    out[inside] = img[v[inside].astype(np.intp), u[inside].astype(np.intp)]
+    return out
+
+
+def _pixels(dm: DepthMap, flat: np.ndarray) -> np.ndarray:
+    """(4, M) float32 rows u, v, d, 1 of the pixels ``flat`` (indices into the raveled map) of ``dm``."""
+    w = dm.disparity.shape[1]
+    pts = np.empty((4, len(flat)), np.float32)
+    v, u = np.divmod(flat, w)
+    pts[0], pts[1], pts[2], pts[3] = u, v, dm.disparity.ravel()[flat], 1.0
+    return pts
+
+
+def _rays(cam: Camera) -> np.ndarray:
+    """(3, 3) ``R^T K^-1``: the world direction of a pixel (u, v, 1) of ``cam`` at depth 1."""
+    return cam.R.T @ np.linalg.inv(cam.K)
+
+
+def _world(rays: np.ndarray, center: np.ndarray, u: np.ndarray, v: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """(3, M) float64 world points of the pixels (u, v) at disparities ``d`` of the camera with ``rays``
+    (:func:`_rays`) and ``center``."""
+    z = 1.0 / d.astype(np.float64)
+    uvz = np.empty((3, len(z)))
+    np.multiply(u, z, out=uvz[0])
+    np.multiply(v, z, out=uvz[1])
+    uvz[2] = z
+    out = rays @ uvz
+    out += center[:, None]
+    return out
+
+
+@dataclass(frozen=True)
+class _Neighbour:
+    """A map that checks the points of a view: its arrays and the view's pixel matrices both ways."""
+
+    to_j: np.ndarray  # (3, 4) float32: _pixel_matrix(its camera, the view's)
+    to_i: np.ndarray  # (3, 4) float32: _pixel_matrix(the view's camera, its)
+    rays: np.ndarray  # (3, 3) its _rays
+    center: np.ndarray  # (3,) its camera centre
+    disparity: np.ndarray  # (H, W) float32
+    valid: np.ndarray  # (H, W) uint8: 1 where valid
+
+    @classmethod
+    def of(cls, cam_i: Camera, other: DepthMap, valid: np.ndarray) -> _Neighbour:
+        return cls(
+            _pixel_matrix(other.camera, cam_i).astype(np.float32),
+            _pixel_matrix(cam_i, other.camera).astype(np.float32),
+            _rays(other.camera),
+            other.camera.center,
+            np.ascontiguousarray(other.disparity, np.float32),
+            np.ascontiguousarray(valid).view(np.uint8),
+        )
+
+
+def _agreeing(
+    pts: np.ndarray, ed: np.ndarray, nb: _Neighbour, opts: FuseOptions
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The points ``pts`` ((4, M) float32 u, v, d, 1 of the view) that ``nb`` confirms: in front of it at
+    a valid pixel (the nearest), relative depth error <= max_depth_error (``ed`` = max_depth_error * d),
+    and its point there reprojects into the view within max_reproj_error pixels. Returns (their indices
+    (ascending), those pixels of ``nb`` (column, row: float32), its disparities there)."""
+    h = nb.to_j @ pts
+    x, y = h[0] / h[2], h[1] / h[2]
+    dj = _nearest(nb.disparity, x, y)
+    t = dj * h[2]
+    t -= pts[2]
+    ok = np.abs(t, out=t) <= ed
+    ok &= _nearest(nb.valid, x, y).view(bool)
+    if opts.max_depth_error >= 1:  # below 1 the test implies both
+        ok &= (h[2] > 0) & (dj > 0)
+    cand = np.flatnonzero(ok)
+    back = np.empty((4, len(cand)), np.float32)
+    np.rint(x[cand], out=back[0])
+    np.rint(y[cand], out=back[1])
+    back[2], back[3] = dj[cand], 1.0
+    q = nb.to_i @ back
+    ex = q[0] / q[2]
+    ex -= pts[0][cand]
+    ey = q[1] / q[2]
+    ey -= pts[1][cand]
+    ex *= ex
+    ey *= ey
+    ex += ey
+    ok = ex <= np.float32(opts.max_reproj_error) ** 2
+    ok &= q[2] > 0
+    return cand[ok], back[0][ok], back[1][ok], back[2][ok]
 
 
 def depth_disagreement(dm: DepthMap, others: list[DepthMap]) -> np.ndarray:
     """Per pixel of ``dm``: the smallest relative depth difference |z - z_other| / z_other over the
     ``others`` that see it (the pixel's 3D point projected into each other map, nearest pixel); inf
     where no other map sees it or none answers there. A left-right / multi-view consistency measure:
-    matching errors rarely agree across views."""
+    matching errors rarely agree across views. Computed in float32 as the fusion checks are (the
+    relative differences to about 1e-6)."""
     H, W = dm.disparity.shape
     best = np.full(H * W, np.inf)
     valid = np.isfinite(dm.disparity) & (dm.disparity > 0)
-    if not valid.any():
-        return best.reshape(H, W)
-    Xw, _ = backproject(dm, valid)
     flat = np.flatnonzero(valid)
-    for other in others:
-        idx, uj, vj, z = _lookup(other, Xw)
-        d_other = other.disparity[vj, uj].astype(np.float64)
-        answered = np.isfinite(d_other) & (d_other > 0)
-        idx, d_other = idx[answered], d_other[answered]
-        rel = np.abs(z[idx] * d_other - 1.0)  # |z - 1/d| / (1/d)
-        best[flat[idx]] = np.minimum(best[flat[idx]], rel)
+    if not len(flat):
+        return best.reshape(H, W)
+    pts = _pixels(dm, flat)
+    mats = [
+        (_pixel_matrix(o.camera, dm.camera).astype(np.float32), o.disparity.astype(np.float32))
+        for o in others
+    ]
+    with _single_threaded_blas():
+        for lo in range(0, len(flat), SPAN):
+            p = pts[:, lo : lo + SPAN]
+            out = np.full(p.shape[1], np.inf, np.float32)
+            for P, disp in mats:
+                h = P @ p
+                dj = _nearest(disp, h[0] / h[2], h[1] / h[2])
+                with np.errstate(invalid="ignore"):
+                    rel = np.abs(h[2] * dj / p[2] - 1.0)  # |z_j / z_map - 1|, z_j = h[2] / d, z_map = 1 / dj
+                    rel[~((h[2] > 0) & (dj > 0) & np.isfinite(dj))] = np.inf
+                np.minimum(out, rel, out=out)
+            best[flat[lo : lo + SPAN]] = out
     return best.reshape(H, W)
-
-
-def _agreeing(
-    Xw: np.ndarray,
-    uv_i: np.ndarray,
-    cam_i: Camera,
-    other: DepthMap,
-    valid_other: np.ndarray,
-    opts: FuseOptions,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The points ``other`` confirms: (their indices in ``Xw`` (ascending), other's points there, the
-    pixel rows and columns of other's map they came from)."""
-    idx, uj, vj, z = _lookup(other, Xw)
-    flat = vj * other.disparity.shape[1] + uj
-    good = valid_other.ravel()[flat]
-    idx, uj, vj, flat = idx[good], uj[good], vj[good], flat[good]
-    z_map = 1.0 / other.disparity.ravel()[flat].astype(np.float64)
-    depth_ok = np.abs(z[idx] - z_map) <= opts.max_depth_error * z_map
-    idx, uj, vj, z_map = idx[depth_ok], uj[depth_ok], vj[depth_ok], z_map[depth_ok]
-    Xo = other.camera.unproject(np.stack([uj, vj], -1), z_map)
-    back, zb = cam_i.project(Xo)
-    err = np.linalg.norm(back - uv_i[idx], axis=1)
-    ok = (zb > 0) & (err <= opts.max_reproj_error)
-    return idx[ok], Xo[ok], vj[ok], uj[ok]
-
-
-def _check_view(
-    Xw: np.ndarray,
-    uv_i: np.ndarray,
-    cam_i: Camera,
-    other: DepthMap,
-    valid_other: np.ndarray,
-    opts: FuseOptions,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Which points ``other`` confirms. Returns (agree mask, other's points, their pixel rows, cols)."""
-    idx, Xo, rows_o, cols_o = _agreeing(Xw, uv_i, cam_i, other, valid_other, opts)
-    agree = np.zeros(len(Xw), dtype=bool)
-    agree[idx] = True
-    pts = np.zeros_like(Xw)
-    pts[idx] = Xo
-    rows = np.full(len(Xw), -1, np.int64)
-    cols = np.full(len(Xw), -1, np.int64)
-    rows[idx], cols[idx] = rows_o, cols_o
-    return agree, pts, rows, cols
 
 
 @dataclass(frozen=True)
@@ -266,18 +355,20 @@ def _neighbor_ids(ws: Workspace, entries: list[MapEntry], cap: int) -> dict[int,
     return {i: listed[i] if i in listed else fallback(k) for k, i in enumerate(ids)}
 
 
-def _colors_at(ws: Workspace, dm: DepthMap, uv: np.ndarray) -> np.ndarray:
-    """Colours in [0, 1] of the pixels ``uv`` (M, 2) of ``dm``'s image (0.5 grey when unreadable)."""
+def _colors_at(ws: Workspace, dm: DepthMap, pix: np.ndarray) -> np.ndarray:
+    """Colours in [0, 1] of the pixels ``pix`` (raveled indices) of ``dm``'s image (0.5 grey when
+    unreadable)."""
     img = try_read_rgb(ws.image_path(dm.name), (dm.disparity.shape[1], dm.disparity.shape[0]))
     if img is None:
-        return np.full((len(uv), 3), 0.5)
-    return img[uv[:, 1].astype(int), uv[:, 0].astype(int)].astype(np.float64) / 255.0
+        return np.full((len(pix), 3), 0.5)
+    return img.reshape(-1, 3)[pix].astype(np.float64) / 255.0
 
 
-def _smallest_eigenvectors(cov: np.ndarray) -> np.ndarray:
-    """Unit eigenvectors of the smallest eigenvalue of symmetric 3 x 3 matrices given as (M, 6) rows
-    (xx, yy, zz, xy, xz, yz), in closed form; zeros where the matrix has no single smallest direction."""
-    a, b, c, d, e, f = cov.T
+def _smallest_eigenvectors(cov: list[np.ndarray]) -> list[np.ndarray]:
+    """Unit eigenvectors (x, y, z components) of the smallest eigenvalue of symmetric 3 x 3 matrices
+    given by their entries (xx, yy, zz, xy, xz, yz), in closed form; zeros where the matrix has no single
+    smallest direction."""
+    a, b, c, d, e, f = cov
     q = (a + b + c) / 3
     p1 = d * d + e * e + f * f
     p = np.sqrt(((a - q) ** 2 + (b - q) ** 2 + (c - q) ** 2 + 2 * p1) / 6)
@@ -286,62 +377,71 @@ def _smallest_eigenvectors(cov: np.ndarray) -> np.ndarray:
         det = ba * (bb * bc - bf * bf) - bd * (bd * bc - bf * be) + be * (bd * bf - bb * be)
         phi = np.arccos(np.clip(det / 2, -1, 1)) / 3
         lam = q + 2 * p * np.cos(phi + 2 * np.pi / 3)  # the smallest eigenvalue
-    r0 = np.stack([a - lam, d, e], -1)
-    r1 = np.stack([d, b - lam, f], -1)
-    r2 = np.stack([e, f, c - lam], -1)
-    cands = np.stack([np.cross(r0, r1), np.cross(r0, r2), np.cross(r1, r2)], 1)  # (M, 3, 3)
-    norms = np.linalg.norm(cands, axis=2)
-    best = np.argmax(norms, axis=1)
-    rows = np.arange(len(cov))
-    n, size = cands[rows, best], norms[rows, best]
-    ok = np.isfinite(size) & (size > 0) & (p > 0)
-    n[ok] /= size[ok, None]
-    n[~ok] = 0.0
-    return n
+    A, B, C = a - lam, b - lam, c - lam
+    # the cross products of the rows (A, d, e), (d, B, f), (e, f, C) of cov - lam: 0 x 1, 0 x 2, 1 x 2
+    cands = [
+        (d * f - e * B, e * d - A * f, A * B - d * d),
+        (d * C - e * f, e * e - A * C, A * f - d * e),
+        (B * C - f * f, f * e - d * C, d * f - B * e),
+    ]
+    sizes = [np.sqrt(x * x + y * y + z * z) for x, y, z in cands]
+    n, size = list(cands[0]), sizes[0].copy()
+    finite = np.isfinite(sizes[0] + sizes[1] + sizes[2])
+    for cand, s in zip(cands[1:], sizes[1:], strict=True):  # the largest, the first of equals
+        better = s > size
+        for k in range(3):
+            n[k] = np.where(better, cand[k], n[k])
+        size = np.where(better, s, size)
+    ok = finite & (size > 0) & (p > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return [np.where(ok, x / size, 0.0) for x in n]
 
 
-def view_normals(
-    dm: DepthMap,
-    valid: np.ndarray,
-    uv: np.ndarray,
-    knn: int,
-    points: tuple[np.ndarray, np.ndarray] | None = None,
-) -> np.ndarray:
-    """Normals (M, 3) at the pixels ``uv`` of ``dm`` from its own map: the direction of least spread of
-    the map's points at the ``valid`` pixels (fusion passes those that passed the consistency check) in
-    a window of about ``knn`` pixels around each (PCA, as a k-nearest-neighbour estimate does on a
-    cloud), oriented towards the camera; the viewing ray where the window holds fewer than three
-    points or no single direction of least spread. ``points``: (a mask that holds ``valid``, the world
-    points of its pixels) when they are at hand."""
+def view_normals(dm: DepthMap, valid: np.ndarray, pix: np.ndarray, knn: int) -> np.ndarray:
+    """Normals (M, 3) at the pixels ``pix`` (raveled indices) of ``dm`` from its own map: the direction of
+    least spread of the map's points at the ``valid`` pixels (fusion passes those that passed the
+    consistency check) in a window of about ``knn`` pixels around each (PCA, as a k-nearest-neighbour
+    estimate does on a cloud), oriented towards the camera; the viewing ray where the window holds fewer
+    than three points or no single direction of least spread. The sums run in float64 in the camera's
+    frame (small numbers) over the rectangle the windows of ``pix`` cover; the normals are then rotated
+    into the world."""
     import cv2
 
     side = max(3, 2 * round((math.sqrt(max(knn, 1)) - 1) / 2) + 1)
     H, W = valid.shape
-    X = np.zeros((H, W, 3))
-    if points is None:
-        points = (valid, backproject(dm, valid)[0])
-    X[points[0]] = points[1] - dm.camera.center  # relative to the camera: small numbers
-    X[~valid] = 0.0
-    m = valid.astype(np.float64)
+    if not len(pix):
+        return np.zeros((0, 3))
+    rv, ru = np.divmod(pix, W)
+    half = side // 2
+    r0, r1 = max(int(rv.min()) - half, 0), min(int(rv.max()) + half + 1, H)
+    c0, c1 = max(int(ru.min()) - half, 0), min(int(ru.max()) + half + 1, W)
+    m = valid[r0:r1, c0:c1]
+    z = np.zeros(m.shape)
+    z[m] = 1.0 / dm.disparity[r0:r1, c0:c1][m].astype(np.float64)
+    Kinv = np.linalg.inv(dm.camera.K)
+    u, v = np.arange(c0, c1, dtype=np.float64)[None, :], np.arange(r0, r1, dtype=np.float64)[:, None]
+    X = [
+        (Kinv[k, 0] * u + Kinv[k, 1] * v + Kinv[k, 2]) * z for k in range(3)
+    ]  # camera frame, 0 where not valid
+    at = (rv - r0) * (c1 - c0) + (ru - c0)
 
     def box(img: np.ndarray) -> np.ndarray:
-        return cv2.boxFilter(img, -1, (side, side), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        out = cv2.boxFilter(img, -1, (side, side), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        return out.ravel()[at]
 
-    cols, rows = uv[:, 0].astype(int), uv[:, 1].astype(int)
-    n = box(m)[rows, cols]
-    s = box(X)[rows, cols]  # (M, 3)
-    pairs = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)]
-    cov = np.stack([box(X[..., i] * X[..., j])[rows, cols] for i, j in pairs], -1)
+    n = box(m.astype(np.float64))
     with np.errstate(divide="ignore", invalid="ignore"):
-        mean = s / n[:, None]
-        cov = cov / n[:, None] - np.stack([mean[:, i] * mean[:, j] for i, j in pairs], -1)
-    normals = _smallest_eigenvectors(cov)
-    rays = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(dm.camera.K).T @ dm.camera.R  # world, away from camera
-    bad = (n < 3) | ~np.any(normals, axis=1)
-    normals[bad] = -rays[bad] / np.linalg.norm(rays[bad], axis=1, keepdims=True)
-    flip = np.sum(normals * rays, axis=1) > 0  # towards the camera
-    normals[flip] *= -1
-    return normals
+        mean = [box(c) / n for c in X]
+        pairs = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)]
+        cov = [box(X[i] * X[j]) / n - mean[i] * mean[j] for i, j in pairs]
+    normal = _smallest_eigenvectors(cov)
+    ray = [Kinv[k, 0] * ru + Kinv[k, 1] * rv + Kinv[k, 2] for k in range(3)]  # away from the camera
+    bad = (n < 3) | ((normal[0] == 0) & (normal[1] == 0) & (normal[2] == 0))
+    length = np.sqrt(ray[0] * ray[0] + ray[1] * ray[1] + ray[2] * ray[2])
+    normal = [np.where(bad, -r / length, x) for r, x in zip(ray, normal, strict=True)]
+    flip = normal[0] * ray[0] + normal[1] * ray[1] + normal[2] * ray[2] > 0  # towards the camera
+    out = np.stack([np.where(flip, -x, x) for x in normal], -1)
+    return out @ dm.camera.R  # R^T n: into the world
 
 
 @functools.cache
@@ -389,19 +489,87 @@ def _unpacked(packed: np.ndarray | None, n: int) -> np.ndarray:
     return np.zeros(n, bool) if packed is None else np.unpackbits(packed, count=n).view(bool)
 
 
+def _spans(n: int) -> list[tuple[int, int]]:
+    return [(lo, min(lo + SPAN, n)) for lo in range(0, n, SPAN)]
+
+
+def _check_span(
+    cam: Camera,
+    pts: np.ndarray,
+    ed: np.ndarray,
+    span: tuple[int, int],
+    part: list[tuple[int, _Neighbour]],
+    acc: np.ndarray,
+    count: np.ndarray,
+    opts: FuseOptions,
+    init: bool,
+) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """Check the points ``span`` of a view against the maps ``part`` in order, adding the agreeing points
+    to ``acc`` (3, M) and ``count`` (M,) there (after the view's own points when ``init``). Returns
+    (map id, the agreeing points' indices, their pixels in that map (raveled)) per map."""
+    lo, hi = span
+    p, e, a, c = pts[:, lo:hi], ed[lo:hi], acc[:, lo:hi], count[lo:hi]
+    if init:
+        a[:] = _world(_rays(cam), cam.center, p[0], p[1], p[2])
+    out = []
+    for j, nb in part:
+        idx, uj, vj, dj = _agreeing(p, e, nb, opts)
+        X = _world(nb.rays, nb.center, uj, vj, dj)
+        for k in range(3):  # each index once: adds X exactly, faster than a[k][idx] += X[k]
+            a[k] += np.bincount(idx, X[k], hi - lo)
+        c += np.bincount(idx, minlength=hi - lo).astype(c.dtype)
+        flat = vj.astype(np.int64) * nb.disparity.shape[1] + uj.astype(np.int64)
+        out.append((j, idx + lo, flat))
+    return out
+
+
+def _check_view(
+    dm: DepthMap,
+    fresh: np.ndarray,
+    ids: list[int],
+    get: Callable[[int], tuple[DepthMap, np.ndarray]],
+    step: int,
+    pool: ThreadPoolExecutor | None,
+    options: FuseOptions,
+) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, np.ndarray, np.ndarray]]]:
+    """Check the pixels ``fresh`` (raveled indices) of ``dm`` against the maps ``ids`` (``step`` held at a
+    time), in spans on ``pool``. Returns (per point: how many maps agree, the sum of its point and theirs
+    (3, M)), and per map and span in order: (map id, its pixel count, the indices of the agreeing points,
+    their pixels there)."""
+    pts = _pixels(dm, fresh)
+    ed = np.float32(options.max_depth_error) * pts[2]
+    acc = np.empty((3, len(fresh)))
+    count = np.zeros(len(fresh), np.int32)
+    spans = _spans(len(fresh))
+    hits = []
+    for b in range(0, max(len(ids), 1), step):
+        part = [(j, _Neighbour.of(dm.camera, *get(j))) for j in ids[b : b + step]]
+        sizes = {j: nb.valid.size for j, nb in part}
+
+        def check(
+            span: tuple[int, int], part: list[tuple[int, _Neighbour]] = part, init: bool = b == 0
+        ) -> list:
+            return _check_span(dm.camera, pts, ed, span, part, acc, count, options, init)
+
+        found = pool.map(check, spans) if pool is not None and len(spans) > 1 else map(check, spans)
+        hits += [(j, sizes[j], idx, flat) for span_hits in found for j, idx, flat in span_hits]
+    return count, acc, hits
+
+
 def _fuse_views(
     ws: Workspace,
     order: list[int],
     nbrs: dict[int, list[int]],
     get: Callable[[int], tuple[DepthMap, np.ndarray]],
     options: FuseOptions,
-    emit: Callable[[DepthMap, np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, ...]], None],
+    emit: Callable[[DepthMap, np.ndarray, np.ndarray, np.ndarray, np.ndarray], None],
     batch: Callable[[tuple[DepthMap, np.ndarray]], int],
 ) -> FuseReport:
     """The fusion loop: the views ``order``, their maps from ``get`` (map, valid mask), each view's fused
-    points to ``emit(map, their pixels, points, colours, (valid mask, the valid pixels' points, the
-    consistent pixels: fused by then))``; at most ``batch(entry of the view)`` neighbour maps are held
-    at a time."""
+    points to ``emit(map, their pixels (raveled indices), points (K, 3), colours (K, 3), the consistent
+    pixels: fused by then (H, W))``; at most ``batch(entry of the view)`` neighbour maps are held at a
+    time. With more than one thread the points are checked in spans of :data:`SPAN` in parallel, and a
+    view is emitted (colours, view normals, spill) on a thread of its own while the next one is checked."""
     if options.min_views < 0:
         raise InputError("--min-views must be >= 0")
     rep = FuseReport(num_views=len(order))
@@ -409,6 +577,8 @@ def _fuse_views(
     consumed: dict[int, np.ndarray] = {}  # packed bits of the maps not fused yet
     threads = options.threads or os.cpu_count() or 1
     pool = ThreadPoolExecutor(threads) if threads > 1 else None
+    writer = ThreadPoolExecutor(1) if threads > 1 else None
+    pending = None  # the previous view's emit
     try:
         with console.progress() as prog, _single_threaded_blas():
             task = prog.add_task("fuse", total=len(order))
@@ -422,51 +592,49 @@ def _fuse_views(
                 rep.removed_no_depth += int(finite.size - np.count_nonzero(finite))
                 rep.removed_low_confidence += int(np.count_nonzero(finite & ~valid))
                 rep.removed_consumed += int(np.count_nonzero(valid & used))
-                Xall, uv_all = backproject(dm, valid)  # every valid pixel, for the normals too
-                fresh = ~used[valid]
-                Xw, uv = Xall[fresh], uv_all[fresh]
-                count = np.zeros(len(Xw), np.int64)
-                acc = Xw.copy()
-                hits = []  # (map id, its pixel count, indices of the agreeing points, their pixels there)
-                ids, step = nbrs[i], max(1, batch(entry))
-                for b in range(0, len(ids), step):
-                    part = [(j, get(j)) for j in ids[b : b + step]]
-
-                    def check(item: tuple[int, tuple[DepthMap, np.ndarray]]) -> tuple[np.ndarray, ...]:
-                        return _agreeing(Xw, uv, dm.camera, item[1][0], item[1][1], options)  # noqa: B023
-
-                    found = pool.map(check, part) if pool is not None and len(part) > 1 else map(check, part)
-                    for (j, (other, _)), (idx, pts, rows, cols) in zip(part, found, strict=True):
-                        count[idx] += 1
-                        acc[idx] += pts
-                        if j not in done:
-                            w = other.disparity.shape[1]
-                            hits.append((j, other.disparity.size, idx, (rows * w + cols).astype(np.int32)))
-                    del part
+                fresh = np.flatnonzero(valid & ~used)
+                count, acc, hits = _check_view(dm, fresh, nbrs[i], get, max(1, batch(entry)), pool, options)
                 keep = count >= options.min_views
                 rep.removed_inconsistent += int(len(keep) - np.count_nonzero(keep))
-                for j, n, idx, flat in hits:
-                    sel = keep[idx]
-                    if sel.any():
-                        mask = _unpacked(consumed.get(j), n)
-                        mask[flat[sel]] = True
+                marks: dict[int, tuple[int, list[np.ndarray]]] = {}
+                for j, size, idx, flat in hits:
+                    if j not in done:
+                        marks.setdefault(j, (size, []))[1].append(flat[keep[idx]])
+                for j, (size, parts) in marks.items():
+                    flat = np.concatenate(parts)
+                    if len(flat):
+                        mask = _unpacked(consumed.get(j), size)
+                        mask[flat] = True
                         consumed[j] = np.packbits(mask)
-                del hits
-                uv = uv[keep]
+                del hits, marks
+                pix = fresh[keep]
+                P = (acc[:, keep] / (count[keep] + 1)).T.copy()
+                del acc, count
                 consistent = valid & used  # the pixels fused before, and those fused now
-                consistent[uv[:, 1].astype(int), uv[:, 0].astype(int)] = True
-                emit(
-                    dm,
-                    uv,
-                    acc[keep] / (count[keep, None] + 1),
-                    _colors_at(ws, dm, uv),
-                    (valid, Xall, consistent),
-                )
+                consistent.ravel()[pix] = True
+                if pending is not None:
+                    pending.result()  # one view in the writer at a time
+                    pending = None
+                args = (ws, emit, dm, pix, P, consistent)
+                if writer is None:
+                    _emit_view(*args)
+                else:
+                    pending = writer.submit(_emit_view, *args)
                 prog.advance(task)
+            if pending is not None:
+                pending.result()
     finally:
         if pool is not None:
             pool.shutdown()
+        if writer is not None:
+            writer.shutdown()
     return rep
+
+
+def _emit_view(
+    ws: Workspace, emit: Callable, dm: DepthMap, pix: np.ndarray, P: np.ndarray, mask: np.ndarray
+) -> None:
+    emit(dm, pix, P, _colors_at(ws, dm, pix), mask)
 
 
 def fuse_maps(
@@ -480,7 +648,7 @@ def fuse_maps(
     entries = [MapEntry(m.image_id, m.name, m.camera.center) for m in maps]
     pts_all, col_all, cen_all = [], [], []
 
-    def emit(dm: DepthMap, uv: np.ndarray, P: np.ndarray, C: np.ndarray, _: tuple[np.ndarray, ...]) -> None:
+    def emit(dm: DepthMap, pix: np.ndarray, P: np.ndarray, C: np.ndarray, _: np.ndarray) -> None:
         pts_all.append(P)
         col_all.append(C)
         cen_all.append(np.repeat(dm.camera.center[None], len(P), 0))
@@ -515,13 +683,13 @@ class _Spill:
         self.hi = np.full(3, -np.inf)
 
     def add(
-        self, dm: DepthMap, uv: np.ndarray, P: np.ndarray, C: np.ndarray, pixels: tuple[np.ndarray, ...]
+        self, dm: DepthMap, pix: np.ndarray, P: np.ndarray, C: np.ndarray, consistent: np.ndarray
     ) -> None:
         if not len(P):
             return
         rec = np.empty(len(P), SPILL_DTYPE)
-        rec["xyz"], rec["rgb"], rec["view"] = P, C, len(self.centers)
-        rec["normal"] = 0.0 if self.knn is None else view_normals(dm, pixels[2], uv, self.knn, pixels[:2])
+        rec["xyz"], rec["rgb"], rec["view"] = P, _color_bytes(C), len(self.centers)
+        rec["normal"] = 0.0 if self.knn is None else view_normals(dm, consistent, pix, self.knn)
         self.centers.append(dm.camera.center)
         self.file.write(rec.tobytes())
         self.count += len(P)
@@ -613,14 +781,15 @@ def _slab_normals(spill: _Spill, options: FuseOptions, tile_points: int) -> Iter
         yield _ply_records(rec, n)
 
 
-def _ply_records(rec: np.ndarray, normals: np.ndarray) -> np.ndarray:
+def _ply_records(rec: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+    """PLY records of spilled points (their own normals, or ``normals``)."""
     out = np.empty(len(rec), PLY_DTYPE)
-    for a, key in enumerate("xyz"):
-        out[key] = rec["xyz"][:, a]
-        out["n" + key] = normals[:, a]
-    rgb = _color_bytes(rec["rgb"])
-    for a, key in enumerate(("red", "green", "blue")):
-        out[key] = rgb[:, a]
+    out.view(np.uint8).reshape(-1, PLY_DTYPE.itemsize)[:] = rec.view(np.uint8).reshape(
+        -1, SPILL_DTYPE.itemsize
+    )[:, : PLY_DTYPE.itemsize]
+    if normals is not None:
+        for a, key in enumerate(("nx", "ny", "nz")):
+            out[key] = normals[:, a]
     return out
 
 
@@ -757,7 +926,7 @@ def _write_cloud(out: Path, spill: _Spill, options: FuseOptions, tile_points: in
         mode = "cloud" if spill.count <= tile_points or spill.knn is None else "view"
     if options.voxel_size or (mode == "cloud" and spill.count <= tile_points):
         rec = spill.all()
-        P, C = np.ascontiguousarray(rec["xyz"]), np.ascontiguousarray(rec["rgb"])
+        P, C = np.ascontiguousarray(rec["xyz"]), rec["rgb"] / 255.0
         O = np.stack(spill.centers)[rec["view"]]
         del rec
         pcd = make_point_cloud(P, C, O, options)
@@ -768,7 +937,7 @@ def _write_cloud(out: Path, spill: _Spill, options: FuseOptions, tile_points: in
         records = _slab_normals(spill, options, tile_points)
         slabs = math.ceil(spill.count / tile_points)
     else:
-        records = (_ply_records(rec, rec["normal"]) for rec in spill.blocks())
+        records = (_ply_records(rec) for rec in spill.blocks())
         slabs = 0
     write_verified(out, lambda t: _write_streamed(t, spill.count, records), "fused cloud")
     return spill.count, mode, slabs
