@@ -13,7 +13,9 @@ fusion runs in its own subprocess (`--child`), which reports its wall time and i
 including the Python, numpy and open3d imports, also printed alone as "imports"). ``--profile`` prints
 a cProfile of one run. The machine is often shared: the load average is printed before and after, and
 "probe" is the seconds of a fixed numpy workload in the same process (compare it between rows and
-runs: larger means the run got less CPU).
+runs: larger means the run got less CPU), and "cpu" the user + system seconds of the fusion itself (all
+its threads; on 2 cores the wall time is at least half of it, whatever else runs). ``PYTHONPATH=<tree>/src``
+runs another tree's fusion (a "before" copy) on the same workspaces.
 """
 
 from __future__ import annotations
@@ -159,6 +161,7 @@ def child(root: Path, options: dict, profile: bool) -> None:
     rss_imports = _peak_rss_mb()
     probe = _probe()
     opts = FuseOptions(**options)
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
     if profile:
         import cProfile
@@ -171,11 +174,15 @@ def child(root: Path, options: dict, profile: bool) -> None:
         pr.disable()
         pstats.Stats(pr, stream=sys.stderr).sort_stats("tottime").print_stats(15)
     secs = time.perf_counter() - t0
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = cpu1.ru_utime - cpu0.ru_utime + cpu1.ru_stime - cpu0.ru_stime
     rss = _peak_rss_mb()
     print(
         json.dumps(
             {
                 "seconds": secs,
+                "cpu": cpu,
+                "load": os.getloadavg()[0],
                 "peak_rss_mb": rss,
                 "imports_rss_mb": rss_imports,
                 "points": rep.num_points,
@@ -207,9 +214,10 @@ def main() -> None:
     counts = [int(s) for s in args.views.split(",")]
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores; load {os.getloadavg()}")
     print(f"# size {width}x{height}, options {options or 'default'}")
-    cols = "views | points | seconds | peak RSS (MB) | imports RSS (MB) | scan / fuse / normals+write (s)"
-    print(f"| {cols} | normals | probe (s) |")
-    print("|---:|---:|---:|---:|---:|---|---|---:|")
+    cols = "views | points | seconds | cpu (s) | peak RSS (MB) | imports RSS (MB)"
+    cols += " | scan / fuse / normals+write (s)"
+    print(f"| {cols} | normals | probe (s) | load |")
+    print("|---:|---:|---:|---:|---:|---:|---|---|---:|---:|")
     with tempfile.TemporaryDirectory() as tmp:
         base = args.keep or Path(tmp)
         for n in counts:
@@ -232,11 +240,13 @@ def main() -> None:
                 str(n),
                 f"{r['points']:,}",
                 f"{r['seconds']:.1f}",
+                f"{r.get('cpu', 0):.1f}",
                 f"{r['peak_rss_mb']:.0f}",
                 f"{r['imports_rss_mb']:.0f}",
                 " / ".join(f"{tm.get(k, 0):.1f}" for k in ("load", "fuse", "normals_write")),
                 r.get("normals", ""),
                 f"{r.get('probe', 0):.2f}",
+                f"{r.get('load', 0):.1f}",
             ]
             print("| " + " | ".join(cells) + " |", flush=True)
     print(f"# load after: {os.getloadavg()}")

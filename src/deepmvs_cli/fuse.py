@@ -429,19 +429,34 @@ def view_normals(dm: DepthMap, valid: np.ndarray, pix: np.ndarray, knn: int) -> 
         out = cv2.boxFilter(img, -1, (side, side), normalize=False, borderType=cv2.BORDER_CONSTANT)
         return out.ravel()[at]
 
-    n = box(m.astype(np.float64))
+    pairs = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)]
+    sums = np.stack([box(m.astype(np.float64))] + [box(c) for c in X] + [box(X[i] * X[j]) for i, j in pairs])
+    out = np.empty((len(pix), 3))
+    for lo in range(0, len(pix), _NORMALS_CHUNK):  # the arrays of a chunk stay in the cache
+        part = slice(lo, lo + _NORMALS_CHUNK)
+        out[part] = _window_normals(sums[:, part], ru[part], rv[part], Kinv)
+    return out @ dm.camera.R  # R^T n: into the world
+
+
+_NORMALS_CHUNK = 8192
+
+
+def _window_normals(sums: np.ndarray, u: np.ndarray, v: np.ndarray, Kinv: np.ndarray) -> np.ndarray:
+    """(M, 3) camera-frame normals from the window sums (10, M) of :func:`view_normals` (count, x, y, z,
+    xx, yy, zz, xy, xz, yz) at the pixels (u, v), oriented towards the camera (the viewing ray where the
+    window has fewer than three points or no single direction of least spread)."""
+    n = sums[0]
     with np.errstate(divide="ignore", invalid="ignore"):
-        mean = [box(c) / n for c in X]
+        mean = [sums[1 + k] / n for k in range(3)]
         pairs = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)]
-        cov = [box(X[i] * X[j]) / n - mean[i] * mean[j] for i, j in pairs]
+        cov = [sums[4 + k] / n - mean[i] * mean[j] for k, (i, j) in enumerate(pairs)]
     normal = _smallest_eigenvectors(cov)
-    ray = [Kinv[k, 0] * ru + Kinv[k, 1] * rv + Kinv[k, 2] for k in range(3)]  # away from the camera
+    ray = [Kinv[k, 0] * u + Kinv[k, 1] * v + Kinv[k, 2] for k in range(3)]  # away from the camera
     bad = (n < 3) | ((normal[0] == 0) & (normal[1] == 0) & (normal[2] == 0))
     length = np.sqrt(ray[0] * ray[0] + ray[1] * ray[1] + ray[2] * ray[2])
     normal = [np.where(bad, -r / length, x) for r, x in zip(ray, normal, strict=True)]
     flip = normal[0] * ray[0] + normal[1] * ray[1] + normal[2] * ray[2] > 0  # towards the camera
-    out = np.stack([np.where(flip, -x, x) for x in normal], -1)
-    return out @ dm.camera.R  # R^T n: into the world
+    return np.stack([np.where(flip, -x, x) for x in normal], -1)
 
 
 @functools.cache
