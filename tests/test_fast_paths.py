@@ -159,3 +159,21 @@ def test_the_fused_guided_crf_pass_equals_aggregation_then_refine(use_crf):
     # the CRF on a coarser grid than the matcher's: close to the stride-2 answer
     coarse, _ = crf.aggregate_and_refine(lp, image, 2.0, replace(opts, crf_stride=4))
     assert (coarse.labels == fused.labels).mean() > 0.95
+
+
+def test_the_fused_pass_does_not_depend_on_the_thread_count():
+    """A Ray task (one thread) must write the serial run's map bit for bit."""
+    from deepmvs_cli.crf import guided_crf_refine
+
+    lp, image = _grid_problem()
+    old = torch.get_num_threads()
+    try:
+        out = []
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            out.append(guided_crf_refine(lp, image, 2.0))
+    finally:
+        torch.set_num_threads(old)
+    for r in out[1:]:
+        assert np.array_equal(r.disparity, out[0].disparity)
+        assert np.array_equal(r.confidence, out[0].confidence)

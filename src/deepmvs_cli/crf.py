@@ -104,15 +104,22 @@ def _messages(num_labels: int, options: CRFOptions) -> tuple[torch.Tensor, torch
     return (-coef * lab * lab)[:, None, None], (2.0 * coef * lab)[:, None, None]
 
 
+PLANE_CHUNKS = 8  # the plane loops' fixed split (sums over planes add up in the same order on any threads)
+
+
 def _over_planes(fn: Callable[[range], Any], num_planes: int) -> list[Any]:
-    """``fn`` on contiguous chunks of range(num_planes), one per torch thread (a Ray task with
-    --ray-cpus 1 sets 1), in order. OpenCV and numpy release the GIL, so the chunks overlap."""
-    threads = max(1, min(torch.get_num_threads(), num_planes))
+    """``fn`` on :data:`PLANE_CHUNKS` contiguous chunks of range(num_planes), in order, spread over
+    torch's threads (a Ray task with --ray-cpus 1 sets 1). The chunks do not depend on the thread
+    count, so neither do the results (a Ray run equals the serial run bit for bit). OpenCV and numpy
+    release the GIL, so the chunks overlap."""
+    n = max(1, min(PLANE_CHUNKS, num_planes))
+    cuts = np.linspace(0, num_planes, n + 1).round().astype(int)
+    chunks = [range(cuts[i], cuts[i + 1]) for i in range(n)]
+    threads = max(1, min(torch.get_num_threads(), n))
     if threads == 1:
-        return [fn(range(num_planes))]
-    cuts = np.linspace(0, num_planes, threads + 1).round().astype(int)
+        return [fn(c) for c in chunks]
     with ThreadPoolExecutor(threads) as pool:
-        return list(pool.map(fn, [range(cuts[i], cuts[i + 1]) for i in range(threads)]))
+        return list(pool.map(fn, chunks))
 
 
 def _expected_label(

@@ -180,25 +180,32 @@ def prepare_sweep(
 
 
 CONSISTENCY_SCALE = 0.05  # relative depth disagreement at which the confidence falls to 1/e
+CONSISTENCY_CHUNK = 25  # views per Ray task of the consistency pass (each task reads a map once)
 
 
-def update_consistency(ws: Workspace, names: list[str], num_neighbors: int) -> list[str]:
-    """Fold multi-view consistency into the confidence of the maps of ``names`` and of the maps that
-    have one of them as a neighbour: confidence = photometric confidence x exp(-disagreement / 0.05),
-    the disagreement being :func:`fuse.depth_disagreement` against the view's first
-    ``num_neighbors`` neighbours that have maps. The photometric confidence is kept as
-    ``confidence_photometric`` (so this is idempotent) and the disagreement as ``disagreement``.
-    Maps without any neighbour map keep their confidence. Returns the names updated.
-
-    On the DeMoN dev samples this halves the gap to an honest confidence: the most confident half of
-    the pixels has 0.66x the abs_rel of all pixels, against 0.86x for the CRF marginal alone.
-    """
-    from .fuse import depth_disagreement
-
+def consistency_plan(ws: Workspace, names: list[str], num_neighbors: int) -> list[tuple[str, list[str]]]:
+    """The maps whose confidence :func:`update_consistency` rewrites for ``names``: each (view, its
+    first ``num_neighbors`` neighbours that have maps), for the views of ``names`` and the views that
+    have one of them as a neighbour; maps without any neighbour map are left out. Sorted by name."""
     views = load_views(ws)
     nbrs = {e.name: e.neighbor_names(num_neighbors) for e in views}
     touched = set(names) | {n for n, nb in nbrs.items() if set(nb) & set(names)}
-    maps: dict[str, DepthMap] = {}  # each map read once, however many views it is a neighbour of
+    plan = []
+    for name in sorted(touched):
+        others = [n for n in nbrs.get(name, []) if ws.depth_path(n).exists()]
+        if ws.depth_path(name).exists() and others:
+            plan.append((name, others))
+    return plan
+
+
+def apply_consistency(ws: Workspace, plan: list[tuple[str, list[str]]]) -> list[str]:
+    """Fold the consistency into the maps of ``plan`` (:func:`consistency_plan`), each map read once
+    however many of the views have it as a neighbour. Each view's update depends only on the
+    disparities (which it never changes), so parts of a plan may run in parallel (the Ray path).
+    Returns the names updated."""
+    from .fuse import depth_disagreement
+
+    maps: dict[str, DepthMap] = {}
 
     def load(n: str) -> DepthMap:
         if n not in maps:
@@ -206,11 +213,8 @@ def update_consistency(ws: Workspace, names: list[str], num_neighbors: int) -> l
         return maps[n]
 
     done = []
-    for name in sorted(touched):
+    for name, others in plan:
         path = ws.depth_path(name)
-        others = [n for n in nbrs.get(name, []) if ws.depth_path(n).exists()]
-        if not path.exists() or not others:
-            continue
         rel = depth_disagreement(load(name), [load(n) for n in others])
         arrays = read_arrays(path)
         photo = arrays.get(CONFIDENCE_PHOTOMETRIC, arrays[CONFIDENCE]).astype(np.float32)
@@ -223,6 +227,35 @@ def update_consistency(ws: Workspace, names: list[str], num_neighbors: int) -> l
         write_arrays(path, arrays)
         done.append(name)
     return done
+
+
+def update_consistency(
+    ws: Workspace, names: list[str], num_neighbors: int, options: DepthOptions | None = None
+) -> list[str]:
+    """Fold multi-view consistency into the confidence of the maps of ``names`` and of the maps that
+    have one of them as a neighbour: confidence = photometric confidence x exp(-disagreement / 0.05),
+    the disagreement being :func:`fuse.depth_disagreement` against the view's first
+    ``num_neighbors`` neighbours that have maps. The photometric confidence is kept as
+    ``confidence_photometric`` (so this is idempotent) and the disagreement as ``disagreement``.
+    Maps without any neighbour map keep their confidence. Returns the names updated. With
+    ``options.ray`` the views are split into contiguous chunks run as Ray tasks (the same result).
+
+    On the DeMoN dev samples this halves the gap to an honest confidence: the most confident half of
+    the pixels has 0.66x the abs_rel of all pixels, against 0.86x for the CRF marginal alone.
+    """
+    plan = consistency_plan(ws, names, num_neighbors)
+    if options is None or not options.ray or len(plan) < 2:
+        return apply_consistency(ws, plan)
+    from .distributed import map_on_ray
+
+    n = min(len(plan), max(2, math.ceil(len(plan) / CONSISTENCY_CHUNK)))
+    cuts = np.linspace(0, len(plan), n + 1).round().astype(int)
+    chunks = [plan[cuts[i] : cuts[i + 1]] for i in range(n)]
+    fn = functools.partial(apply_consistency, ws)
+    done: list[str] = []
+    for part in map_on_ray(fn, chunks, options.ray, options.ray_cpus, 0.0, "consistency"):
+        done += part
+    return sorted(done)
 
 
 @dataclass
@@ -390,7 +423,7 @@ def run_depth(
         pending = [] if options.shard else consistency_pending(ws, rep.skipped)
         if options.consistency and not options.shard and (rep.done or pending):
             t0 = time.perf_counter()
-            updated = update_consistency(ws, rep.done + pending, options.num_neighbors)
+            updated = update_consistency(ws, rep.done + pending, options.num_neighbors, options)
             rep.add_time("consistency", time.perf_counter() - t0)
             if updated:
                 console.info(

@@ -6,8 +6,9 @@ process) holds the workspace lock and submits one task per view that is not done
 exactly the code the local loop runs for that view, writing its map atomically into the workspace,
 which every Ray node must see at the same path (shared storage). A task killed mid-view leaves no
 partial map (maps are renamed into place only when complete) and Ray reruns it; a rerun of the
-command redoes whatever is still missing. The multi-view consistency pass runs in the driver after
-all tasks, as in the local loop, so the maps equal the serial run's bit for bit.
+command redoes whatever is still missing. The multi-view consistency pass runs after all view tasks,
+as chunks of views in tasks of their own (each view's update reads the disparities only, which no
+task changes), so the maps equal the serial run's bit for bit.
 """
 
 from __future__ import annotations
@@ -46,14 +47,31 @@ def _connect(address: str) -> Any:
 TaskResult = tuple[str, dict[str, float], str | None, bool]  # name, timings, error, is an input error
 
 
-def _task(view: Callable[[Any], TaskResult], entry: Any, threads: int) -> TaskResult:
-    """One view in a Ray worker: ``view(entry)`` with this worker's thread budget."""
+def _task(fn: Callable[[Any], Any], item: Any, threads: int) -> Any:
+    """One task in a Ray worker: ``fn(item)`` with this worker's thread budget."""
     import cv2
     import torch
 
     torch.set_num_threads(threads)  # workers sharing a node must not fight over its cores
     cv2.setNumThreads(threads)
-    return view(entry)
+    return fn(item)
+
+
+def map_on_ray(
+    fn: Callable[[Any], Any], items: list[Any], address: str, cpus: float, gpus: float, what: str
+) -> Iterator[Any]:
+    """``fn(item)`` for every item as a Ray task (``cpus`` / ``gpus`` each, torch and OpenCV threads
+    set to the task's CPUs); yields the results as tasks finish. ``fn`` is shipped to the cluster
+    once. ``what`` names the tasks in the log line."""
+    ray = _connect(address)
+    remote = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=TASK_RETRIES)(_task)
+    fn_ref = ray.put(fn)  # shipped once (with the model and the matcher), not once per task
+    threads = max(1, int(cpus))
+    pending = [remote.remote(fn_ref, e, threads) for e in items]
+    console.info(f"ray: {len(pending)} {what} task(s), {cpus:g} CPU / {gpus:g} GPU each")
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        yield ray.get(ready[0])
 
 
 def run_views_on_ray(
@@ -62,12 +80,4 @@ def run_views_on_ray(
     """Run ``view(entry)`` (the local loop's per-view function: it computes and writes one map, and
     returns (name, timings, error, is_input_error)) for every entry as a Ray task; yields the results
     as tasks finish."""
-    ray = _connect(address)
-    remote = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=TASK_RETRIES)(_task)
-    view_ref = ray.put(view)  # shipped once (with the model and the matcher), not once per task
-    threads = max(1, int(cpus))
-    pending = [remote.remote(view_ref, e, threads) for e in entries]
-    console.info(f"ray: {len(pending)} view task(s), {cpus:g} CPU / {gpus:g} GPU each")
-    while pending:
-        ready, pending = ray.wait(pending, num_returns=1)
-        yield ray.get(ready[0])
+    return map_on_ray(view, entries, address, cpus, gpus, "view")
