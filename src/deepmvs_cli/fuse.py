@@ -61,8 +61,11 @@ from .workspace import TMP_MARK, Workspace, atomic_path, locked
 PLY_DTYPE = np.dtype(
     [(k, "<f8") for k in ("x", "y", "z", "nx", "ny", "nz")] + [(k, "u1") for k in ("red", "green", "blue")]
 )
-# a spilled point: a PLY record (the same bytes: position, normal, colour bytes) and its view
-SPILL_DTYPE = np.dtype([("xyz", "<f8", (3,)), ("normal", "<f8", (3,)), ("rgb", "u1", (3,)), ("view", "<i4")])
+_PLY_FIELDS = np.dtype(
+    [("xyz", "<f8", (3,)), ("normal", "<f8", (3,)), ("rgb", "u1", (3,))]
+)  # PLY_DTYPE's bytes
+# a spilled point read back: its PLY record and its view
+SPILL_DTYPE = np.dtype(_PLY_FIELDS.descr + [("view", "<i4")])
 NORMALS_BYTES_PER_POINT = 300  # peak of estimate_normals + the arrays around it (measured: 264)
 _BLOCK = 1 << 18  # spill records read at a time
 
@@ -685,15 +688,17 @@ def fuse_maps(
 
 
 class _Spill:
-    """Fused points appended to an unnamed temporary file in ``directory`` (it disappears when closed,
-    also when the process is killed); read back with plain reads, so the cloud never counts towards
-    the resident memory as a mapped file would."""
+    """Fused points appended to an unnamed temporary file in ``directory`` as PLY records (it disappears
+    when closed, also when the process is killed; the view of each point is kept as a count per view);
+    read back with plain reads, so the cloud never counts towards the resident memory as a mapped file
+    would, or copied by the kernel into the PLY when the normals are the views' (:meth:`copy_to`)."""
 
     def __init__(self, directory: Path, knn: int | None) -> None:
         self.knn = knn  # view normals with this window (None: none, the cloud's are estimated later)
         self.file: BinaryIO = tempfile.TemporaryFile(prefix=TMP_MARK + "fuse.", dir=directory)  # noqa: SIM115
         self.count = 0
         self.centers: list[np.ndarray] = []  # camera centre of each view that emitted points
+        self.ends: list[int] = []  # after how many points each of those views' points end
         self.lo = np.full(3, np.inf)
         self.hi = np.full(3, -np.inf)
 
@@ -702,24 +707,48 @@ class _Spill:
     ) -> None:
         if not len(P):
             return
-        rec = np.empty(len(P), SPILL_DTYPE)
-        rec["xyz"], rec["rgb"], rec["view"] = P, _color_bytes(C), len(self.centers)
+        rec = np.empty(len(P), _PLY_FIELDS)
+        rec["xyz"], rec["rgb"] = P, _color_bytes(C)
         rec["normal"] = 0.0 if self.knn is None else view_normals(dm, consistent, pix, self.knn)
+        self.file.write(rec.data)
         self.centers.append(dm.camera.center)
-        self.file.write(rec.tobytes())
         self.count += len(P)
+        self.ends.append(self.count)
         self.lo = np.minimum(self.lo, P.min(0))
         self.hi = np.maximum(self.hi, P.max(0))
 
     def blocks(self, size: int = _BLOCK) -> Iterator[np.ndarray]:
+        """The points as SPILL_DTYPE records, ``size`` at a time."""
         self.file.flush()
-        fd, item = self.file.fileno(), SPILL_DTYPE.itemsize
+        fd, item, ends = self.file.fileno(), PLY_DTYPE.itemsize, np.asarray(self.ends)
         for start in range(0, self.count, size):
             n = min(size, self.count - start)
-            yield np.frombuffer(os.pread(fd, n * item, start * item), SPILL_DTYPE)
+            rec = np.empty(n, SPILL_DTYPE)
+            raw = np.frombuffer(os.pread(fd, n * item, start * item), np.uint8).reshape(n, item)
+            rec.view(np.uint8).reshape(n, SPILL_DTYPE.itemsize)[:, :item] = raw
+            rec["view"] = np.searchsorted(ends, np.arange(start, start + n), side="right")
+            yield rec
 
     def all(self) -> np.ndarray:
         return np.concatenate(list(self.blocks())) if self.count else np.zeros(0, SPILL_DTYPE)
+
+    def copy_to(self, out: BinaryIO) -> None:
+        """Append the PLY records (with the view normals) to the file ``out``."""
+        self.file.flush()
+        out.flush()
+        size, done = self.count * PLY_DTYPE.itemsize, 0
+        try:
+            while done < size:
+                sent = os.sendfile(out.fileno(), self.file.fileno(), done, size - done)
+                if sent == 0:
+                    break
+                done += sent
+        except OSError:  # no file-to-file sendfile here: plain reads and writes
+            if done:
+                raise
+        if done < size:
+            self.file.seek(done)
+            shutil.copyfileobj(self.file, out, 1 << 24)
 
     def close(self) -> None:
         self.file.close()
@@ -829,7 +858,7 @@ def _write_streamed(path: str, count: int, records: Iterator[np.ndarray]) -> boo
     with open(path, "wb") as f:
         f.write(_ply_header(count))
         for rec in records:
-            f.write(rec.tobytes())
+            f.write(np.ascontiguousarray(rec).data)
             written += len(rec)
     if written != count:
         raise PipelineError(f"internal error: {written} of {count} fused points reached {path}")
@@ -950,12 +979,17 @@ def _write_cloud(out: Path, spill: _Spill, options: FuseOptions, tile_points: in
         return len(pcd.points), "cloud", 0
     if mode == "cloud":
         records = _slab_normals(spill, options, tile_points)
-        slabs = math.ceil(spill.count / tile_points)
-    else:
-        records = (_ply_records(rec) for rec in spill.blocks())
-        slabs = 0
-    write_verified(out, lambda t: _write_streamed(t, spill.count, records), "fused cloud")
-    return spill.count, mode, slabs
+        write_verified(out, lambda t: _write_streamed(t, spill.count, records), "fused cloud")
+        return spill.count, mode, math.ceil(spill.count / tile_points)
+
+    def write(path: str) -> bool:
+        with open(path, "wb") as f:
+            f.write(_ply_header(spill.count))
+            spill.copy_to(f)
+        return True
+
+    write_verified(out, write, "fused cloud")
+    return spill.count, mode, 0
 
 
 # ------------------------------------------------------------------------------------------------
