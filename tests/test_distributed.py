@@ -127,6 +127,39 @@ def test_ray_tasks_equal_the_serial_run_and_survive_a_dying_worker(three, tmp_pa
         ray.shutdown()
 
 
+def test_views_computed_while_ray_starts_equal_the_serial_run(three, monkeypatch, capsys):
+    """While Ray starts, the driver computes views itself; the rest go to Ray; the maps are the
+    serial run's. A slow start is simulated: Ray comes up once the driver has written a map."""
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'deepmvs-cli[ray]')")
+    import time
+
+    from deepmvs_cli import distributed
+
+    serial, on_ray, _ = three
+    names = ["a.png", "b.png", "c.png"]
+    run_depth(serial, [], True, OPTS)
+    assert not ray.is_initialized()
+
+    def slow_start(address):  # noqa: ANN001
+        if ray.is_initialized():  # the consistency pass's tasks, after the views
+            return ray
+        t0 = time.monotonic()
+        while not any(on_ray.depth_path(n).exists() for n in names) and time.monotonic() - t0 < 120:
+            time.sleep(0.02)
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        return ray
+
+    monkeypatch.setattr(distributed, "_connect", slow_start)
+    try:
+        rep = run_depth(on_ray, [], True, dataclasses.replace(OPTS, ray="auto"))
+    finally:
+        ray.shutdown()
+    assert sorted(rep.done) == names
+    err = capsys.readouterr().err
+    assert "computed by the driver while Ray started" in err
+    _same_maps(serial, on_ray, names)
+
+
 def test_shards_share_the_lock_and_exclude_other_writers(three):
     import subprocess
     import sys

@@ -14,6 +14,7 @@ task changes), so the maps equal the serial run's bit for bit.
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -24,13 +25,18 @@ from .errors import InputError
 TASK_RETRIES = 3
 
 
-def _connect(address: str) -> Any:
+def _ray() -> Any:
     try:
         import ray
     except ImportError as exc:
         raise InputError(
             "--ray needs Ray: pip install 'deepmvs-cli[ray]' (or pip install ray), or drop --ray"
         ) from exc
+    return ray
+
+
+def _connect(address: str) -> Any:
+    ray = _ray()
     if not ray.is_initialized():
         kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
         if address == "auto" and not os.environ.get("RAY_ADDRESS"):
@@ -57,6 +63,23 @@ def _task(fn: Callable[[Any], Any], item: Any, threads: int) -> Any:
     return fn(item)
 
 
+def _submit(
+    ray: Any, fn: Callable[[Any], Any], items: list[Any], cpus: float, gpus: float, what: str
+) -> list[Any]:
+    remote = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=TASK_RETRIES)(_task)
+    fn_ref = ray.put(fn)  # shipped once (with the model and the matcher), not once per task
+    threads = max(1, int(cpus))
+    pending = [remote.remote(fn_ref, e, threads) for e in items]
+    console.info(f"ray: {len(pending)} {what} task(s), {cpus:g} CPU / {gpus:g} GPU each")
+    return pending
+
+
+def _collect(ray: Any, pending: list[Any]) -> Iterator[Any]:
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        yield ray.get(ready[0])
+
+
 def map_on_ray(
     fn: Callable[[Any], Any], items: list[Any], address: str, cpus: float, gpus: float, what: str
 ) -> Iterator[Any]:
@@ -64,14 +87,7 @@ def map_on_ray(
     set to the task's CPUs); yields the results as tasks finish. ``fn`` is shipped to the cluster
     once. ``what`` names the tasks in the log line."""
     ray = _connect(address)
-    remote = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=TASK_RETRIES)(_task)
-    fn_ref = ray.put(fn)  # shipped once (with the model and the matcher), not once per task
-    threads = max(1, int(cpus))
-    pending = [remote.remote(fn_ref, e, threads) for e in items]
-    console.info(f"ray: {len(pending)} {what} task(s), {cpus:g} CPU / {gpus:g} GPU each")
-    while pending:
-        ready, pending = ray.wait(pending, num_returns=1)
-        yield ray.get(ready[0])
+    yield from _collect(ray, _submit(ray, fn, items, cpus, gpus, what))
 
 
 def run_views_on_ray(
@@ -79,5 +95,46 @@ def run_views_on_ray(
 ) -> Iterator[TaskResult]:
     """Run ``view(entry)`` (the local loop's per-view function: it computes and writes one map, and
     returns (name, timings, error, is_input_error)) for every entry as a Ray task; yields the results
-    as tasks finish."""
-    return map_on_ray(view, entries, address, cpus, gpus, "view")
+    as tasks finish.
+
+    Starting Ray takes seconds (6-10 s for a local one on two cores), so while ``ray.init`` runs, a
+    thread of this process computes views from the front of the list exactly as the local loop
+    does; the views it has not started by then go to Ray. A view's map does not depend on where it
+    ran (tests compare with the serial run bit for bit)."""
+    if _ray().is_initialized():
+        yield from map_on_ray(view, entries, address, cpus, gpus, "view")
+        return
+    queue = list(reversed(entries))
+    lock = threading.Lock()
+    stop = threading.Event()
+    done: list[TaskResult] = []
+    crashed: list[BaseException] = []
+
+    def local() -> None:
+        while True:
+            with lock:
+                if stop.is_set() or not queue:
+                    return
+                entry = queue.pop()
+            try:
+                done.append(view(entry))
+            except BaseException as exc:  # noqa: BLE001 - re-raised in the driver below
+                crashed.append(exc)
+                return
+
+    worker = threading.Thread(target=local, name="deepmvs-views-while-ray-starts", daemon=True)
+    worker.start()
+    try:
+        ray = _connect(address)
+    finally:
+        with lock:
+            stop.set()
+            rest = list(reversed(queue))
+    pending = _submit(ray, view, rest, cpus, gpus, "view") if rest else []
+    worker.join()  # the view it was computing when Ray came up
+    if crashed:
+        raise crashed[0]
+    if done:
+        console.info(f"ray: {len(done)} view(s) computed by the driver while Ray started")
+    yield from done
+    yield from _collect(ray, pending)
