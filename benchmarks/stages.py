@@ -5,9 +5,10 @@ Usage: .venv/bin/python benchmarks/stages.py [--device cpu|cuda] [--repeats 3] [
 
 Prints:
 - the stages as ``run_depth`` runs them (``prepare_sweep`` = reading the images and setting up the
-  sweep, the matcher on its grid, the guided aggregation, the DenseCRF + sub-plane refinement, writing
-  the map), each the best of ``--repeats``, plus the end-to-end wall time of ``run_depth`` for the one
-  reference (``deepmvs depth --ref view_002.png``, consistency off: no neighbour has a map);
+  sweep, the matcher on its grid, the guided aggregation + DenseCRF + sub-plane refinement as the one
+  pass ``crf.aggregate_and_refine`` runs, writing the map), each the best of ``--repeats``, plus
+  the end-to-end wall time of ``run_depth`` for the one reference (``deepmvs depth --ref
+  view_002.png``, consistency off: no neighbour has a map);
 - a single-thread profile of the CPU matcher's pieces (OpenCV warps and validity masks, the integer
   box sums, the ZNCC arithmetic, the top-k over neighbours), from cProfile (CPU seconds, one thread);
 - the same reference with ``--method deepmvs --model MODEL`` (the step's own timings: sweep setup,
@@ -35,8 +36,7 @@ from pathlib import Path
 
 import torch
 
-from deepmvs_cli.aggregate import aggregate_log_probs
-from deepmvs_cli.crf import refine
+from deepmvs_cli.crf import aggregate_and_refine
 from deepmvs_cli.depth import DepthOptions, prepare_sweep, run_depth, write_depth
 from deepmvs_cli.matching import ClassicalMatcher
 from deepmvs_cli.select_views import load_views, run_select
@@ -48,7 +48,8 @@ from deepmvs_cli.workspace import Workspace
 # cProfile rows (C functions called from Python) -> matcher pieces
 PIECES = {
     "warpPerspective": "warps (cv2.warpPerspective)",
-    "valid_mask": "validity masks",
+    "valid_bounds": "validity masks",
+    "fill_mask": "validity masks",
     "boxFilter": "ZNCC box sums (integer)",
     "multiply": "ZNCC arithmetic",
     "subtract": "ZNCC arithmetic",
@@ -82,7 +83,7 @@ def matcher_profile(sweep, matcher: ClassicalMatcher) -> dict[str, float]:  # no
         if key is None:
             continue
         # Python helpers: their own time plus the numpy calls inside them (cumulative)
-        t = ct if fn in ("_insert_top", "_top_mean", "valid_mask") else tt
+        t = ct if fn in ("_insert_top", "_top_mean", "valid_bounds", "fill_mask") else tt
         out[key] = out.get(key, 0.0) + t
         total += t
     out["total (one thread, profiled)"] = sum(
@@ -127,20 +128,16 @@ def main() -> None:
             lp = matcher.grid_log_probs(sweep)
             _sync(dev)
             t2 = time.perf_counter()
-            lpa = aggregate_log_probs(lp, sweep.ref_rgb, opts.aggregate)
-            _sync(dev)
-            t3 = time.perf_counter()
-            res = refine(lpa, sweep.ref_rgb, sweep.max_disparity, opts.use_crf, opts.subplane, opts.crf)
+            res, _ = aggregate_and_refine(lp, sweep.ref_rgb, sweep.max_disparity, opts)
             t4 = time.perf_counter()
             write_depth(ws, entry, sweep.ref_camera, res, {"max_disparity": sweep.max_disparity})
             t5 = time.perf_counter()
             add("I/O: read images + sweep setup", t1 - t0)
             add("matcher (warp + ZNCC + top-k)", t2 - t1)
-            add("guided aggregation", t3 - t2)
-            add("DenseCRF + sub-plane", t4 - t3)
+            add("guided aggregation + DenseCRF + sub-plane (one pass)", t4 - t2)
             add("I/O: write map + preview", t5 - t4)
             add("sum of the stages", t5 - t0)
-            del sweep, lp, lpa
+            del sweep, lp, res
         for _ in range(args.repeats):
             t0 = time.perf_counter()
             run_depth(ws, ["view_002.png"], False, replace(opts, overwrite=True))
