@@ -181,7 +181,7 @@ def test_the_spill_holds_ply_records(tmp_path):
         maps = _row_maps(1)
         P = np.arange(12, dtype=np.float64).reshape(4, 3)
         C = np.array([[0, 0.5, 1], [1, 1, 1], [0.2, 0.4, 0.6], [0.999, 0.001, 0.5]])
-        spill.add(maps[0], np.arange(4), P, C, np.zeros((120, 160), bool))
+        spill.add(maps[0], P, C, None)
         (rec,) = list(spill.blocks())
         ply = fuse._ply_records(rec)
         assert np.array_equal(np.stack([ply[k] for k in "xyz"], -1), P)
@@ -199,3 +199,28 @@ def test_a_map_without_points_fuses_nothing_and_counts_it(tmp_path):
     )
     P, _, _, rep = fuse_maps(Workspace(tmp_path), maps, FuseOptions(min_views=1, threads=2))
     assert rep.removed_no_depth == 160 * 120 and rep.num_points == len(P) > 0
+
+
+def test_threads_do_not_change_a_view_normals_ply(tmp_path, monkeypatch):
+    """Normals computed in row bands on the threads while the next view is checked: the same bytes."""
+    ws, _ = _row_workspace(tmp_path, views_json=True)
+    monkeypatch.setattr(fuse, "NORMAL_ROWS", 16)
+    plys = []
+    for threads in (1, 2, 3):
+        out = tmp_path / f"view{threads}.ply"
+        rep = fuse.run_fuse(
+            ws, out, FuseOptions(min_views=2, min_confidence=0.2, normals="view", threads=threads)
+        )
+        assert rep.normals == "view" and rep.num_points > 10_000
+        plys.append(out.read_bytes())
+    assert plys[0] == plys[1] == plys[2]
+
+
+def test_row_bands_cover_the_pixels_in_order():
+    dm = _row_maps(1)[0]
+    pix = np.flatnonzero(np.random.default_rng(0).random(120 * 160) < 0.3)
+    bands = fuse._row_bands(pix, dm)
+    assert np.array_equal(np.concatenate([pix[s] for s in bands]), pix)
+    rows = [np.unique(pix[s] // 160 // fuse.NORMAL_ROWS) for s in bands]
+    assert all(len(r) == 1 for r in rows) and len(bands) == -(-120 // fuse.NORMAL_ROWS)
+    assert fuse._row_bands(pix[:0], dm) == []

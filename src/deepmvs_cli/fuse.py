@@ -39,7 +39,7 @@ import tempfile
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import BinaryIO
@@ -580,14 +580,17 @@ def _fuse_views(
     nbrs: dict[int, list[int]],
     get: Callable[[int], tuple[DepthMap, np.ndarray]],
     options: FuseOptions,
-    emit: Callable[[DepthMap, np.ndarray, np.ndarray, np.ndarray, np.ndarray], None],
+    emit: Callable[[DepthMap, np.ndarray, np.ndarray, np.ndarray | None], None],
     batch: Callable[[tuple[DepthMap, np.ndarray]], int],
+    knn: int | None = None,
 ) -> FuseReport:
     """The fusion loop: the views ``order``, their maps from ``get`` (map, valid mask), each view's fused
-    points to ``emit(map, their pixels (raveled indices), points (K, 3), colours (K, 3), the consistent
-    pixels: fused by then (H, W))``; at most ``batch(entry of the view)`` neighbour maps are held at a
-    time. With more than one thread the points are checked in spans of :data:`SPAN` in parallel, and a
-    view is emitted (colours, view normals, spill) on a thread of its own while the next one is checked."""
+    points to ``emit(map, points (K, 3), colours (K, 3), view normals (K, 3) with a window of ``knn``
+    pixels, None without knn)``, in view order; at most ``batch(entry of the view)`` neighbour maps are
+    held at a time. With more than one thread the points are checked in spans of :data:`SPAN`, and a
+    view's colours and normals (in bands of :data:`NORMAL_ROWS` rows) computed while the next view is
+    checked, on the same threads; a view's points, colours and normals are the same whatever the number
+    of threads."""
     if options.min_views < 0:
         raise InputError("--min-views must be >= 0")
     rep = FuseReport(num_views=len(order))
@@ -595,8 +598,15 @@ def _fuse_views(
     consumed: dict[int, np.ndarray] = {}  # packed bits of the maps not fused yet
     threads = options.threads or os.cpu_count() or 1
     pool = ThreadPoolExecutor(threads) if threads > 1 else None
-    writer = ThreadPoolExecutor(1) if threads > 1 else None
-    pending = None  # the previous view's emit
+    submit = pool.submit if pool is not None else _done
+    pending: list[tuple] = []  # the view checked last: (map, points, futures of its colours, of its normals)
+
+    def flush() -> None:
+        for dm, P, colours, normals in pending:
+            N = None if normals is None else np.concatenate([f.result() for f in normals])
+            emit(dm, P, colours.result(), N)
+        pending.clear()
+
     try:
         with console.progress() as prog, _single_threaded_blas():
             task = prog.add_task("fuse", total=len(order))
@@ -628,31 +638,38 @@ def _fuse_views(
                 pix = fresh[keep]
                 P = (acc[:, keep] / (count[keep] + 1)).T.copy()
                 del acc, count
-                consistent = valid & used  # the pixels fused before, and those fused now
-                consistent.ravel()[pix] = True
-                if pending is not None:
-                    pending.result()  # one view in the writer at a time
-                    pending = None
-                args = (ws, emit, dm, pix, P, consistent)
-                if writer is None:
-                    _emit_view(*args)
-                else:
-                    pending = writer.submit(_emit_view, *args)
+                flush()  # the previous view: its colours and normals were computed meanwhile
+                colours = submit(_colors_at, ws, dm, pix)
+                normals = None
+                if knn is not None:
+                    consistent = valid & used  # the pixels fused before, and those fused now
+                    consistent.ravel()[pix] = True
+                    normals = [submit(view_normals, dm, consistent, pix[s], knn) for s in _row_bands(pix, dm)]
+                pending.append((dm, P, colours, normals))
                 prog.advance(task)
-            if pending is not None:
-                pending.result()
+            flush()
     finally:
         if pool is not None:
-            pool.shutdown()
-        if writer is not None:
-            writer.shutdown()
+            pool.shutdown(cancel_futures=True)
     return rep
 
 
-def _emit_view(
-    ws: Workspace, emit: Callable, dm: DepthMap, pix: np.ndarray, P: np.ndarray, mask: np.ndarray
-) -> None:
-    emit(dm, pix, P, _colors_at(ws, dm, pix), mask)
+NORMAL_ROWS = 60  # view normals are computed in bands of this many image rows (in parallel)
+
+
+def _row_bands(pix: np.ndarray, dm: DepthMap) -> list[slice]:
+    """The pixels ``pix`` (raveled, ascending) of ``dm`` in bands of NORMAL_ROWS image rows."""
+    h, w = dm.disparity.shape
+    cuts = np.searchsorted(pix, np.arange(NORMAL_ROWS, h, NORMAL_ROWS) * w)
+    edges = [0, *cuts.tolist(), len(pix)]
+    return [slice(a, b) for a, b in zip(edges[:-1], edges[1:], strict=True) if b > a]
+
+
+def _done(fn: Callable, *args: object) -> Future:
+    """``fn(*args)`` run now, as a finished future (no pool)."""
+    out: Future = Future()
+    out.set_result(fn(*args))
+    return out
 
 
 def fuse_maps(
@@ -666,7 +683,7 @@ def fuse_maps(
     entries = [MapEntry(m.image_id, m.name, m.camera.center) for m in maps]
     pts_all, col_all, cen_all = [], [], []
 
-    def emit(dm: DepthMap, pix: np.ndarray, P: np.ndarray, C: np.ndarray, _: np.ndarray) -> None:
+    def emit(dm: DepthMap, P: np.ndarray, C: np.ndarray, _: np.ndarray | None) -> None:
         pts_all.append(P)
         col_all.append(C)
         cen_all.append(np.repeat(dm.camera.center[None], len(P), 0))
@@ -702,14 +719,12 @@ class _Spill:
         self.lo = np.full(3, np.inf)
         self.hi = np.full(3, -np.inf)
 
-    def add(
-        self, dm: DepthMap, pix: np.ndarray, P: np.ndarray, C: np.ndarray, consistent: np.ndarray
-    ) -> None:
+    def add(self, dm: DepthMap, P: np.ndarray, C: np.ndarray, N: np.ndarray | None) -> None:
+        """Append the points ``P`` of ``dm``, their colours ``C`` in [0, 1] and normals ``N`` (None: 0)."""
         if not len(P):
             return
         rec = np.empty(len(P), _PLY_FIELDS)
-        rec["xyz"], rec["rgb"] = P, _color_bytes(C)
-        rec["normal"] = 0.0 if self.knn is None else view_normals(dm, consistent, pix, self.knn)
+        rec["xyz"], rec["rgb"], rec["normal"] = P, _color_bytes(C), 0.0 if N is None else N
         self.file.write(rec.data)
         self.centers.append(dm.camera.center)
         self.count += len(P)
@@ -941,6 +956,7 @@ def run_fuse(
             options,
             spill.add,
             lambda entry: int(held // MapCache.entry_bytes(entry)) - 1,
+            spill.knn,
         )
         rep.maps_loaded, rep.cache_peak_maps = cache.loads, cache.peak_entries
         del cache
@@ -962,13 +978,14 @@ def run_fuse(
 def _write_cloud(out: Path, spill: _Spill, options: FuseOptions, tile_points: int) -> tuple[int, str, int]:
     """Write the spilled cloud to the PLY ``out`` (verified, atomically). Cloud normals: in one piece
     through open3d when it has at most ``tile_points`` points or is voxel down-sampled, else slab by
-    slab; view normals: the spilled ones, in view order. Returns (points written, normals, slabs)."""
-    import open3d as o3d
-
+    slab; view normals: the spilled ones, in view order (without importing open3d: seconds). Returns
+    (points written, normals, slabs)."""
     mode = options.normals
     if mode == "auto":  # without spilled view normals (maps larger than the first): the cloud's, in slabs
         mode = "cloud" if spill.count <= tile_points or spill.knn is None else "view"
     if options.voxel_size or (mode == "cloud" and spill.count <= tile_points):
+        import open3d as o3d
+
         rec = spill.all()
         P, C = np.ascontiguousarray(rec["xyz"]), rec["rgb"] / 255.0
         O = np.stack(spill.centers)[rec["view"]]
