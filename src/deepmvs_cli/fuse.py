@@ -209,7 +209,8 @@ def _agreeing(
     and its point there reprojects into the view within max_reproj_error pixels. Returns (their indices
     (ascending), those pixels of ``nb`` (column, row: float32), its disparities there)."""
     h = nb.to_j @ pts
-    x, y = h[0] / h[2], h[1] / h[2]
+    with np.errstate(divide="ignore", invalid="ignore"):  # in the camera plane: not finite, not seen
+        x, y = h[0] / h[2], h[1] / h[2]
     dj = _nearest(nb.disparity, x, y)
     t = dj * h[2]
     t -= pts[2]
@@ -223,9 +224,10 @@ def _agreeing(
     np.rint(y[cand], out=back[1])
     back[2], back[3] = dj[cand], 1.0
     q = nb.to_i @ back
-    ex = q[0] / q[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ex = q[0] / q[2]
+        ey = q[1] / q[2]
     ex -= pts[0][cand]
-    ey = q[1] / q[2]
     ey -= pts[1][cand]
     ex *= ex
     ey *= ey
@@ -258,10 +260,10 @@ def depth_disagreement(dm: DepthMap, others: list[DepthMap]) -> np.ndarray:
             out = np.full(p.shape[1], np.inf, np.float32)
             for P, disp in mats:
                 h = P @ p
-                dj = _nearest(disp, h[0] / h[2], h[1] / h[2])
-                with np.errstate(invalid="ignore"):
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    dj = _nearest(disp, h[0] / h[2], h[1] / h[2])
                     rel = np.abs(h[2] * dj / p[2] - 1.0)  # |z_j / z_map - 1|, z_j = h[2] / d, z_map = 1 / dj
-                    rel[~((h[2] > 0) & (dj > 0) & np.isfinite(dj))] = np.inf
+                rel[~((h[2] > 0) & (dj > 0) & np.isfinite(dj))] = np.inf
                 np.minimum(out, rel, out=out)
             best[flat[lo : lo + SPAN]] = out
     return best.reshape(H, W)
@@ -516,28 +518,30 @@ def _check_span(
     pts: np.ndarray,
     ed: np.ndarray,
     span: tuple[int, int],
-    part: list[tuple[int, _Neighbour]],
+    part: list[tuple[int, _Neighbour, bool]],
     acc: np.ndarray,
     count: np.ndarray,
     opts: FuseOptions,
     init: bool,
 ) -> list[tuple[int, np.ndarray, np.ndarray]]:
-    """Check the points ``span`` of a view against the maps ``part`` in order, adding the agreeing points
-    to ``acc`` (3, M) and ``count`` (M,) there (after the view's own points when ``init``). Returns
-    (map id, the agreeing points' indices, their pixels in that map (raveled)) per map."""
+    """Check the points ``span`` of a view against the maps ``part`` (id, map, whether its pixels are
+    wanted) in order, adding the agreeing points to ``acc`` (3, M) and ``count`` (M,) there (after the
+    view's own points when ``init``). Returns (map id, the agreeing points' indices, their pixels in that
+    map (raveled), both int32) per map whose pixels are wanted."""
     lo, hi = span
     p, e, a, c = pts[:, lo:hi], ed[lo:hi], acc[:, lo:hi], count[lo:hi]
     if init:
         a[:] = _world(_rays(cam), cam.center, p[0], p[1], p[2])
     out = []
-    for j, nb in part:
+    for j, nb, wanted in part:
         idx, uj, vj, dj = _agreeing(p, e, nb, opts)
         X = _world(nb.rays, nb.center, uj, vj, dj)
         for k in range(3):  # each index once: adds X exactly, faster than a[k][idx] += X[k]
             a[k] += np.bincount(idx, X[k], hi - lo)
         c += np.bincount(idx, minlength=hi - lo).astype(c.dtype)
-        flat = vj.astype(np.int64) * nb.disparity.shape[1] + uj.astype(np.int64)
-        out.append((j, idx + lo, flat))
+        if wanted:
+            flat = vj.astype(np.int32) * np.int32(nb.disparity.shape[1]) + uj.astype(np.int32)
+            out.append((j, (idx + lo).astype(np.int32), flat))
     return out
 
 
@@ -549,11 +553,12 @@ def _check_view(
     step: int,
     pool: ThreadPoolExecutor | None,
     options: FuseOptions,
+    done: set[int],
 ) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, np.ndarray, np.ndarray]]]:
     """Check the pixels ``fresh`` (raveled indices) of ``dm`` against the maps ``ids`` (``step`` held at a
     time), in spans on ``pool``. Returns (per point: how many maps agree, the sum of its point and theirs
-    (3, M)), and per map and span in order: (map id, its pixel count, the indices of the agreeing points,
-    their pixels there)."""
+    (3, M)), and per map not in ``done`` and span in order: (map id, its pixel count, the indices of the
+    agreeing points, their pixels there)."""
     pts = _pixels(dm, fresh)
     ed = np.float32(options.max_depth_error) * pts[2]
     acc = np.empty((3, len(fresh)))
@@ -561,11 +566,11 @@ def _check_view(
     spans = _spans(len(fresh))
     hits = []
     for b in range(0, max(len(ids), 1), step):
-        part = [(j, _Neighbour.of(dm.camera, *get(j))) for j in ids[b : b + step]]
-        sizes = {j: nb.valid.size for j, nb in part}
+        part = [(j, _Neighbour.of(dm.camera, *get(j)), j not in done) for j in ids[b : b + step]]
+        sizes = {j: nb.valid.size for j, nb, _ in part}
 
         def check(
-            span: tuple[int, int], part: list[tuple[int, _Neighbour]] = part, init: bool = b == 0
+            span: tuple[int, int], part: list[tuple[int, _Neighbour, bool]] = part, init: bool = b == 0
         ) -> list:
             return _check_span(dm.camera, pts, ed, span, part, acc, count, options, init)
 
@@ -621,13 +626,14 @@ def _fuse_views(
                 rep.removed_low_confidence += int(np.count_nonzero(finite & ~valid))
                 rep.removed_consumed += int(np.count_nonzero(valid & used))
                 fresh = np.flatnonzero(valid & ~used)
-                count, acc, hits = _check_view(dm, fresh, nbrs[i], get, max(1, batch(entry)), pool, options)
+                count, acc, hits = _check_view(
+                    dm, fresh, nbrs[i], get, max(1, batch(entry)), pool, options, done
+                )
                 keep = count >= options.min_views
                 rep.removed_inconsistent += int(len(keep) - np.count_nonzero(keep))
                 marks: dict[int, tuple[int, list[np.ndarray]]] = {}
                 for j, size, idx, flat in hits:
-                    if j not in done:
-                        marks.setdefault(j, (size, []))[1].append(flat[keep[idx]])
+                    marks.setdefault(j, (size, []))[1].append(flat[keep[idx]])
                 for j, (size, parts) in marks.items():
                     flat = np.concatenate(parts)
                     if len(flat):
