@@ -117,13 +117,15 @@ SPAN = 16384  # points a check task takes at a time (cv2.remap takes them as one
 _REMAP_MAX = 32766  # cv2.remap asserts sizes below SHRT_MAX
 
 
-def _pixel_matrix(to: Camera, frm: Camera) -> np.ndarray:
+def _pixel_matrix(to: Camera, frm: Camera, frm_Kinv: np.ndarray | None = None) -> np.ndarray:
     """3 x 4 ``P`` with ``P @ (u, v, d, 1) = K_to X_to / z`` for the pixel (u, v) of ``frm`` at depth z
     (disparity d = 1 / z), X_to being that point in ``to``'s frame: the homogeneous pixel of ``to``, whose
-    third coordinate is z_to / z."""
+    third coordinate is z_to / z. ``frm_Kinv``: the inverse of ``frm.K`` when at hand."""
     R, t = to.relative_to(frm)
-    A = to.K @ R @ np.linalg.inv(frm.K)
-    return np.c_[A[:, :2], to.K @ t, A[:, 2]]
+    A = to.K @ R @ (np.linalg.inv(frm.K) if frm_Kinv is None else frm_Kinv)
+    out = np.empty((3, 4))
+    out[:, :2], out[:, 2], out[:, 3] = A[:, :2], to.K @ t, A[:, 2]
+    return out
 
 
 def _nearest(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -160,9 +162,10 @@ def _pixels(dm: DepthMap, flat: np.ndarray) -> np.ndarray:
     return pts
 
 
-def _rays(cam: Camera) -> np.ndarray:
-    """(3, 3) ``R^T K^-1``: the world direction of a pixel (u, v, 1) of ``cam`` at depth 1."""
-    return cam.R.T @ np.linalg.inv(cam.K)
+def _rays(cam: Camera, Kinv: np.ndarray | None = None) -> np.ndarray:
+    """(3, 3) ``R^T K^-1``: the world direction of a pixel (u, v, 1) of ``cam`` at depth 1 (``Kinv``: the
+    inverse of ``cam.K`` when at hand)."""
+    return cam.R.T @ (np.linalg.inv(cam.K) if Kinv is None else Kinv)
 
 
 def _world(rays: np.ndarray, center: np.ndarray, u: np.ndarray, v: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -190,11 +193,14 @@ class _Neighbour:
     valid: np.ndarray  # (H, W) uint8: 1 where valid
 
     @classmethod
-    def of(cls, cam_i: Camera, other: DepthMap, valid: np.ndarray) -> _Neighbour:
+    def of(
+        cls, cam_i: Camera, other: DepthMap, valid: np.ndarray, Kinv_i: np.ndarray | None = None
+    ) -> _Neighbour:
+        Kinv_j = np.linalg.inv(other.camera.K)
         return cls(
-            _pixel_matrix(other.camera, cam_i).astype(np.float32),
-            _pixel_matrix(cam_i, other.camera).astype(np.float32),
-            _rays(other.camera),
+            _pixel_matrix(other.camera, cam_i, Kinv_i).astype(np.float32),
+            _pixel_matrix(cam_i, other.camera, Kinv_j).astype(np.float32),
+            _rays(other.camera, Kinv_j),
             other.camera.center,
             np.ascontiguousarray(other.disparity, np.float32),
             np.ascontiguousarray(valid).view(np.uint8),
@@ -425,9 +431,7 @@ def view_normals(dm: DepthMap, valid: np.ndarray, pix: np.ndarray, knn: int) -> 
     z[m] = 1.0 / dm.disparity[r0:r1, c0:c1][m].astype(np.float64)
     Kinv = np.linalg.inv(dm.camera.K)
     u, v = np.arange(c0, c1, dtype=np.float64)[None, :], np.arange(r0, r1, dtype=np.float64)[:, None]
-    X = [
-        (Kinv[k, 0] * u + Kinv[k, 1] * v + Kinv[k, 2]) * z for k in range(3)
-    ]  # camera frame, 0 where not valid
+    X = [_ray_plane(Kinv[k], u, v) * z for k in range(3)]  # camera frame, 0 where not valid
     at = (rv - r0) * (c1 - c0) + (ru - c0)
 
     def box(img: np.ndarray) -> np.ndarray:
@@ -444,6 +448,13 @@ def view_normals(dm: DepthMap, valid: np.ndarray, pix: np.ndarray, knn: int) -> 
 
 
 _NORMALS_CHUNK = 8192
+
+
+def _ray_plane(row: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray | float:
+    """``row @ (u, v, 1)`` for the columns ``u`` (1, W) and rows ``v`` (H, 1), without the terms that are 0
+    (a row, a column or a number when K has no skew; the same values)."""
+    out = row[0] * u + row[2] if row[0] else row[2]
+    return out + row[1] * v if row[1] else out
 
 
 def _window_normals(sums: np.ndarray, u: np.ndarray, v: np.ndarray, Kinv: np.ndarray) -> np.ndarray:
@@ -515,6 +526,7 @@ def _spans(n: int) -> list[tuple[int, int]]:
 
 def _check_span(
     cam: Camera,
+    Kinv: np.ndarray,
     pts: np.ndarray,
     ed: np.ndarray,
     span: tuple[int, int],
@@ -531,7 +543,7 @@ def _check_span(
     lo, hi = span
     p, e, a, c = pts[:, lo:hi], ed[lo:hi], acc[:, lo:hi], count[lo:hi]
     if init:
-        a[:] = _world(_rays(cam), cam.center, p[0], p[1], p[2])
+        a[:] = _world(_rays(cam, Kinv), cam.center, p[0], p[1], p[2])
     out = []
     for j, nb, wanted in part:
         idx, uj, vj, dj = _agreeing(p, e, nb, opts)
@@ -565,14 +577,15 @@ def _check_view(
     count = np.zeros(len(fresh), np.int32)
     spans = _spans(len(fresh))
     hits = []
+    Kinv = np.linalg.inv(dm.camera.K)
     for b in range(0, max(len(ids), 1), step):
-        part = [(j, _Neighbour.of(dm.camera, *get(j)), j not in done) for j in ids[b : b + step]]
+        part = [(j, _Neighbour.of(dm.camera, *get(j), Kinv), j not in done) for j in ids[b : b + step]]
         sizes = {j: nb.valid.size for j, nb, _ in part}
 
         def check(
             span: tuple[int, int], part: list[tuple[int, _Neighbour, bool]] = part, init: bool = b == 0
         ) -> list:
-            return _check_span(dm.camera, pts, ed, span, part, acc, count, options, init)
+            return _check_span(dm.camera, Kinv, pts, ed, span, part, acc, count, options, init)
 
         found = pool.map(check, spans) if pool is not None and len(spans) > 1 else map(check, spans)
         hits += [(j, sizes[j], idx, flat) for span_hits in found for j, idx, flat in span_hits]
@@ -604,13 +617,13 @@ def _fuse_views(
     threads = options.threads or os.cpu_count() or 1
     pool = ThreadPoolExecutor(threads) if threads > 1 else None
     submit = pool.submit if pool is not None else _done
-    pending: list[tuple] = []  # the view checked last: (map, points, futures of its colours, of its normals)
+    pending: list[tuple] = []  # views not emitted yet: (map, points, futures of its colours, of its normals)
 
-    def flush() -> None:
-        for dm, P, colours, normals in pending:
+    def flush(keep_last: bool) -> None:
+        while len(pending) > keep_last:
+            dm, P, colours, normals = pending.pop(0)
             N = None if normals is None else np.concatenate([f.result() for f in normals])
             emit(dm, P, colours.result(), N)
-        pending.clear()
 
     try:
         with console.progress() as prog, _single_threaded_blas():
@@ -631,6 +644,16 @@ def _fuse_views(
                 )
                 keep = count >= options.min_views
                 rep.removed_inconsistent += int(len(keep) - np.count_nonzero(keep))
+                pix = fresh[keep]
+                P = (acc[:, keep] / (count[keep] + 1)).T.copy()
+                del acc, count
+                colours = submit(_colors_at, ws, dm, pix)
+                normals = None
+                if knn is not None:
+                    consistent = valid & used  # the pixels fused before, and those fused now
+                    consistent.ravel()[pix] = True
+                    normals = [submit(view_normals, dm, consistent, pix[s], knn) for s in _row_bands(pix, dm)]
+                pending.append((dm, P, colours, normals))
                 marks: dict[int, tuple[int, list[np.ndarray]]] = {}
                 for j, size, idx, flat in hits:
                     marks.setdefault(j, (size, []))[1].append(flat[keep[idx]])
@@ -641,19 +664,9 @@ def _fuse_views(
                         mask[flat] = True
                         consumed[j] = np.packbits(mask)
                 del hits, marks
-                pix = fresh[keep]
-                P = (acc[:, keep] / (count[keep] + 1)).T.copy()
-                del acc, count
-                flush()  # the previous view: its colours and normals were computed meanwhile
-                colours = submit(_colors_at, ws, dm, pix)
-                normals = None
-                if knn is not None:
-                    consistent = valid & used  # the pixels fused before, and those fused now
-                    consistent.ravel()[pix] = True
-                    normals = [submit(view_normals, dm, consistent, pix[s], knn) for s in _row_bands(pix, dm)]
-                pending.append((dm, P, colours, normals))
+                flush(keep_last=True)  # the previous view: its colours and normals were computed meanwhile
                 prog.advance(task)
-            flush()
+            flush(keep_last=False)
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
