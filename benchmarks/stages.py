@@ -156,13 +156,13 @@ def main() -> None:
         f"load average at start {load:.2f}"
     )
     print(f"sfm (5 images, once): {t_sfm:.2f} s")
-    print(f"{'stage':40s} {'seconds (best of ' + str(args.repeats) + ')':>24s}")
+    print(f"{'stage':52s} {'seconds (best of ' + str(args.repeats) + ')':>24s}")
     for k, v in t.items():
-        print(f"{k:40s} {min(v):24.2f}")
+        print(f"{k:52s} {min(v):24.2f}")
     if prof:
-        print(f"\n{'matcher piece (one thread, cProfile)':40s} {'CPU seconds':>24s}")
+        print(f"\n{'matcher piece (one thread, cProfile)':52s} {'CPU seconds':>24s}")
         for k, v in prof.items():
-            print(f"{k:40s} {v:24.2f}")
+            print(f"{k:52s} {v:24.2f}")
     if args.et:
         et_run()
 
