@@ -383,6 +383,8 @@ def guided_crf_refine(
     bm = b_t.contiguous().numpy()
     vol = np.empty((D, H, W), np.float32)
 
+    small = D <= 256  # labels fit uint8: two byte-wide OpenCV ops per plane instead of a masked store
+
     def planes(ds: range) -> tuple[np.ndarray, np.ndarray]:
         a = np.empty((H, W), np.float32)
         best = lab = None
@@ -391,9 +393,13 @@ def guided_crf_refine(
             x = cv2.resize(bm[d], (W, H), dst=vol[d], interpolation=cv2.INTER_LINEAR)
             cv2.accumulateProduct(a, grey, x)  # x += a * grey, in one pass
             if best is None:
-                best, lab = x.copy(), np.full((H, W), d, np.int64)
+                best, lab = x.copy(), np.full((H, W), d, np.uint8 if small else np.int64)
             else:
-                lab[cv2.compare(x, best, cv2.CMP_GT).view(bool)] = d
+                gt = cv2.compare(x, best, cv2.CMP_GT)  # 255 where plane d is the new best
+                if small:  # d exceeds every label so far: label = max(label, d where better)
+                    cv2.max(lab, cv2.bitwise_and(gt, d), dst=lab)
+                else:
+                    lab[gt.view(bool)] = d
                 cv2.max(best, x, dst=best)
         return best, lab
 
@@ -403,6 +409,7 @@ def guided_crf_refine(
         gt = b2 > best
         labels = np.where(gt, l2, labels)
         best = np.maximum(best, b2)
+    labels = labels.astype(np.int64)
 
     def mass(ds: range) -> np.ndarray:
         S = np.zeros((H, W), np.float32)
