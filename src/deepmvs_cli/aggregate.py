@@ -184,13 +184,16 @@ def guided_coefficients(
     options: GuidedOptions,
     hw: tuple[int, int],
     emit: Callable[[int, np.ndarray, np.ndarray], None],
+    out: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> None:
     """The guided filter's box-mean coefficients per plane on the (h, w) grid ``hw`` (CPU): for each
     plane d of the (D, h', w') ``cost`` (area-resized to ``hw`` if needed), ``emit(d, mean_a, mean_b)``
     with (h, w) float32 arrays such that the filtered plane is ``up(mean_a) * grey + up(mean_b)``
     (``grey``: the (H, W) full-resolution guide in [0, 1]; ``up``: bilinear, pixel centres kept).
     The planes are spread over torch's thread count (a Ray task with --ray-cpus 1 sets 1); ``emit``
-    runs on those threads, one plane at a time, and may keep or overwrite the arrays it is given."""
+    runs on those threads, one plane at a time, and may keep or overwrite the arrays it is given.
+    ``out``: two (D, h, w) float32 arrays the coefficients are written into (``emit`` then gets
+    their planes)."""
     H, W = grey.shape
     h, w = hw
     D = cost.shape[0]
@@ -212,7 +215,10 @@ def guided_coefficients(
         mp = mean(p)
         a = cv2.divide(cv2.subtract(mean(cv2.multiply(p, g)), cv2.multiply(mp, mg)), vg_eps)
         b = cv2.subtract(mp, cv2.multiply(a, mg))
-        emit(d, mean(a, a), mean(b, b))
+        if out is None:
+            emit(d, mean(a, a), mean(b, b))
+        else:
+            emit(d, mean(a, out[0][d]), mean(b, out[1][d]))
 
     threads = max(1, min(torch.get_num_threads(), D))
     if threads == 1:

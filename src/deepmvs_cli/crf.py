@@ -355,42 +355,50 @@ def guided_crf_refine(
     H, W = grey.shape
     ma = np.empty((D, h, w), np.float32)
     mb = np.empty((D, h, w), np.float32)
+    crf = use_crf and options.iterations > 0
+    hc, wc = (max(1, round(H / crf_stride)), max(1, round(W / crf_stride))) if crf else (h, w)
+    g = cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA)
+    low = np.empty((D, hc, wc), np.float32) if crf else None
 
     def keep(d: int, a: np.ndarray, b: np.ndarray) -> None:
-        ma[d], mb[d] = a, b
+        # the coefficients arrive in ma[d], mb[d]; the CRF's grid gets the aggregated plane a g + b
+        if low is not None:
+            gc = cv2.add(cv2.multiply(a, g), b)
+            if (hc, wc) == (h, w):
+                low[d] = gc
+            else:
+                cv2.resize(gc, (wc, hc), dst=low[d], interpolation=cv2.INTER_AREA)
 
-    guided_coefficients(lp, grey, guided or GuidedOptions(), (h, w), keep)
-    a_t, b_t = torch.from_numpy(ma), torch.from_numpy(mb)
+    guided_coefficients(lp, grey, guided or GuidedOptions(), (h, w), keep, out=(ma, mb))
     f0 = f1 = None
-    if use_crf and options.iterations > 0:
-        g = torch.from_numpy(cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA))
-        low = torch.log_softmax(torch.addcmul(b_t, a_t, g), dim=0).clamp_(-1e4, 0.0)
-        hc, wc = max(1, round(H / crf_stride)), max(1, round(W / crf_stride))
-        if (hc, wc) != (h, w):  # the CRF on its own grid
-            low = torch.from_numpy(_resize_planes(low.numpy(), (hc, wc), cv2.INTER_AREA))
+    alpha = beta = np.zeros(D, np.float32)
+    F0m = F1m = np.zeros((h, w), np.float32)
+    if low is not None:
+        unary = torch.log_softmax(torch.from_numpy(low), dim=0).clamp_(-1e4, 0.0)
+        del low
         guide = cv2.resize(
             np.ascontiguousarray(image, dtype=np.uint8), (wc, hc), interpolation=cv2.INTER_AREA
         )
-        f0, f1 = _mean_field(low, guide, options, W)
-        del low
-        if (hc, wc) != (h, w):
-            f0, f1 = (
-                torch.from_numpy(cv2.resize(f.numpy(), (w, h), interpolation=cv2.INTER_LINEAR))
-                for f in (f0, f1)
-            )
-        alpha, beta = _messages(D, options)
-        b_t = torch.addcmul(b_t, alpha, f0).addcmul_(beta, f1)  # b_d + the message, on the grid
-    bm = b_t.contiguous().numpy()
+        f0, f1 = _mean_field(unary, guide, options, W)
+        del unary
+        F0m, F1m = (
+            f.numpy() if (hc, wc) == (h, w) else cv2.resize(f.numpy(), (w, h), interpolation=cv2.INTER_LINEAR)
+            for f in (f0, f1)
+        )
+        alpha, beta = (t.numpy().ravel() for t in _messages(D, options))
     vol = np.empty((D, H, W), np.float32)
 
     small = D <= 256  # labels fit uint8: two byte-wide OpenCV ops per plane instead of a masked store
 
     def planes(ds: range) -> tuple[np.ndarray, np.ndarray]:
         a = np.empty((H, W), np.float32)
+        bm = np.empty((h, w), np.float32)
         best = lab = None
         for d in ds:
             cv2.resize(ma[d], (W, H), dst=a, interpolation=cv2.INTER_LINEAR)
-            x = cv2.resize(bm[d], (W, H), dst=vol[d], interpolation=cv2.INTER_LINEAR)
+            # b_d + the CRF message on the grid, then up: upsampling is linear
+            cv2.scaleAdd(F1m, float(beta[d]), cv2.scaleAdd(F0m, float(alpha[d]), mb[d], dst=bm), dst=bm)
+            x = cv2.resize(bm, (W, H), dst=vol[d], interpolation=cv2.INTER_LINEAR)
             cv2.accumulateProduct(a, grey, x)  # x += a * grey, in one pass
             if best is None:
                 best, lab = x.copy(), np.full((H, W), d, np.uint8 if small else np.int64)
@@ -424,12 +432,10 @@ def guided_crf_refine(
         lab = np.clip(labels, 1, D - 2)
         three = [np.take_along_axis(vol, (lab + k)[None], 0)[0] for k in (-1, 0, 1)]
         if f0 is not None:  # back to the aggregated log-probabilities: minus each plane's message
-            alpha, beta = _messages(D, options)
             F0 = cv2.resize(f0.numpy(), (W, H), interpolation=cv2.INTER_LINEAR)
             F1 = cv2.resize(f1.numpy(), (W, H), interpolation=cv2.INTER_LINEAR)
-            al, be = alpha.numpy().ravel(), beta.numpy().ravel()
             three = [
-                t - (al[lab + k] * F0 + be[lab + k] * F1) for t, k in zip(three, (-1, 0, 1), strict=True)
+                t - (alpha[lab + k] * F0 + beta[lab + k] * F1) for t, k in zip(three, (-1, 0, 1), strict=True)
             ]
         off = _parabola(*three, labels == lab)
     return _refined(labels, off, conf, max_disparity, D)
