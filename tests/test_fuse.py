@@ -110,10 +110,12 @@ def test_fuse_without_depth_maps(tmp_path):
 #
 # The reference is the float64 algorithm as it was before the streaming rewrite. Fusion now checks the
 # neighbours in float32 (see the numerics note in deepmvs_cli.fuse), so a point whose projection lies
-# within about 1e-4 px of a pixel border, or whose errors lie that close to a threshold, may be decided
+# within about 1e-4 px of a pixel border is looked up at the adjacent pixel (which moves its average and
+# may change which pixels are consumed), one whose errors lie that close to a threshold may be decided
 # otherwise: the clouds are compared with a tolerance (point counts within 0.5 %, 99.5 % of the
-# reference's points with a fused point within 1e-5 relative). What must not change at all is tested
-# byte for byte: the number of threads, the cache size and the normals mode do not change the points.
+# reference's points with a fused point within 1e-5 relative; on fuse_scale's 6.18 M points 0.1 % move).
+# What must not change at all is tested byte for byte: the number of threads and the cache size do not
+# change the PLY, the normals mode does not change the points.
 
 
 def _lookup(other, Xw):

@@ -1,8 +1,8 @@
 """The float32 / OpenCV paths of fusion (issue 12) against the float64 code they replaced.
 
-Tolerances, not bytes, where the arithmetic changed (float32 neighbour checks: decided otherwise only
-within about 1e-4 px of a pixel border or as close to a threshold); bytes where it must not change
-(threads, spans)."""
+Tolerances, not bytes, where the arithmetic changed (float32 neighbour checks: another pixel or
+another decision only within about 1e-4 px of a pixel border or as close to a threshold); bytes where
+it must not change (threads, spans)."""
 
 import numpy as np
 import pytest

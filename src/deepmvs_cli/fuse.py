@@ -7,24 +7,27 @@ are more): the point projects inside that view in front of it, the relative dept
 view's map is <= ``max_depth_error``, and the point that view's map gives there reprojects into the
 first view within ``max_reproj_error`` pixels. Points with at least ``min_views`` agreeing other views
 are kept, averaged with the agreeing views' points, and the agreeing pixels are marked consumed so
-the same surface is not emitted again by a later view.
+the same surface is not emitted again by a later view. The checks run in float32 on (u, v, disparity)
+with one 3 x 4 matrix per pair of views (numerics: see "Neighbour checks" below), in spans of points
+on ``threads`` threads; the output is the same bytes whatever the number of threads.
 
 Memory (``run_fuse``; bounded by ``--max-memory``, not by the number of views): the views are streamed
 in image-id order. The maps a view is checked against come through a least-recently-used cache
 (:class:`MapCache`) of a quarter of ``max_memory`` (at least two maps; a cached map keeps its disparity
 and valid mask, not its confidence). Each view's fused points are appended to an unnamed temporary
-file beside the output (55 bytes a point, with its view normal). The consumed-pixel masks of the
-views not fused yet are kept in memory as packed bits (H x W / 8 bytes a view: 38 MB for 1,000 views
-at 640 x 480) and dropped when their view is fused.
+file beside the output (51 bytes a point: its PLY record, with its view normal). The consumed-pixel
+masks of the views not fused yet are kept in memory as packed bits (H x W / 8 bytes a view: 38 MB for
+1,000 views at 640 x 480) and dropped when their view is fused.
 
 Normals (``--normals``): ``cloud`` estimates them from the ``normals_knn`` nearest fused points, in
 one piece when the cloud fits in half of ``max_memory`` (about 300 bytes a point; the PLY is then
-exactly what it was when every map was held in memory), else in slabs along its longest axis
+the same bytes whatever the map cache holds), else in slabs along its longest axis
 (:func:`_slab_normals`: each slab with a margin that holds the neighbours of its points near a face,
 so the normals are the whole cloud's up to summation order; the PLY lists the points slab by slab).
-``view`` (:func:`view_normals`) takes them from each view's own map as it is fused and streams the
-points into the PLY in view order. ``auto``: ``cloud`` when the cloud fits, else ``view``.
-``--voxel-size`` down-samples the whole cloud in memory. :func:`fuse_maps` fuses maps already in memory.
+``view`` (:func:`view_normals`) takes them from each view's own map as it is fused (in row bands, on
+the threads, while the next view is checked); the PLY is then its header and the spill file.
+``auto``: ``cloud`` when the cloud fits, else ``view``. ``--voxel-size`` down-samples the whole cloud
+in memory. :func:`fuse_maps` fuses maps already in memory.
 """
 
 from __future__ import annotations
@@ -110,9 +113,11 @@ def backproject(dm: DepthMap, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 # h[2] = z_j / z. The relative depth test |z_j - 1/d_j| <= e / d_j is then |h[2] d_j - d| <= e d (both
 # sides times d d_j > 0), and the reprojection of j's point back into i is the same product the other
 # way round. These run in float32 (pixels to about 1e-4 px at 640 x 480, relative depths to about 1e-6),
-# so a point within that of a pixel border or of a threshold may be decided otherwise than in float64;
-# the points that are kept are averaged in float64. Same input, same bytes: every point's checks and sums
-# run in the same order whatever the number of threads (spans of a fixed size, neighbours in order).
+# so a point that projects within that of a pixel border is looked up at the adjacent pixel (4e-5 of
+# the lookups on the fuse_scale scene), one that close to a threshold may be decided otherwise than in
+# float64; the points that are kept are averaged in float64. Same input, same bytes: every point's
+# checks and sums run in the same order whatever the number of threads (spans of a fixed size,
+# neighbours in order).
 SPAN = 16384  # points a check task takes at a time (cv2.remap takes them as one row: < 32767)
 _REMAP_MAX = 32766  # cv2.remap asserts sizes below SHRT_MAX
 
