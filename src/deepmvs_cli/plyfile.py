@@ -25,14 +25,18 @@ _SIZES = {
 def expected_size(path: Path) -> tuple[int, int]:
     """(size the header promises, actual size) of a binary PLY. Elements with list properties (faces)
     are counted as triangles (a count byte + 3 indices), which is what open3d writes."""
-    data = Path(path).read_bytes()
+    size = os.stat(path).st_size
+    data = b""
+    with open(path, "rb") as f:  # the header only: a fused cloud is hundreds of MB
+        while b"end_header\n" not in data and len(data) < size:
+            data += f.read(65536)
     end = data.find(b"end_header\n")
     if not data.startswith(b"ply") or end < 0:
         raise PipelineError(f"{path}: not a PLY file (no complete header)")
     header = data[: end + len(b"end_header\n")]
     lines = header.decode("ascii", "replace").splitlines()
     if not any(ln.startswith("format binary") for ln in lines):
-        return len(data), len(data)  # ASCII: nothing to check by size
+        return size, size  # ASCII: nothing to check by size
     total, count, record = len(header), 0, 0
     for ln in lines:
         parts = ln.split()
@@ -44,7 +48,7 @@ def expected_size(path: Path) -> tuple[int, int]:
         elif parts[:1] == ["property"]:
             record += _SIZES[parts[1]]
     total += count * record
-    return total, len(data)
+    return total, size
 
 
 def check_complete(tmp: Path, final: Path, what: str) -> None:
