@@ -80,6 +80,7 @@ def test_run_fuse_writes_binary_ply_with_normals(tmp_path):
     _store(ws, maps)
     out = tmp_path / "cloud.ply"
     rep = run_fuse(ws, out, FuseOptions(min_views=2))
+    assert rep.normals == "view"  # the default: each point's normal from its own depth map
     assert out.read_bytes()[:200].find(b"binary_little_endian") > 0
     pcd = o3d.io.read_point_cloud(str(out))
     assert len(pcd.points) == rep.num_points and pcd.has_normals() and pcd.has_colors()
@@ -279,7 +280,7 @@ def test_streaming_fusion_writes_the_in_memory_algorithms_cloud(tmp_path, views_
     ws, maps = _row_workspace(tmp_path, views_json)
     plys = []
     for threads in (1, 2, 1):
-        opts = FuseOptions(min_views=2, min_confidence=0.2, threads=threads)
+        opts = FuseOptions(min_views=2, min_confidence=0.2, threads=threads, normals="cloud")
         out = tmp_path / f"cloud{len(plys)}.ply"
         rep = run_fuse(ws, out, opts)
         assert rep.num_points > 10_000 and rep.removed_consumed > 0 and rep.removed_inconsistent > 0
@@ -313,7 +314,7 @@ def test_a_two_map_cache_rereads_maps_and_changes_nothing(tmp_path, monkeypatch)
     ws, maps = _row_workspace(tmp_path, views_json=True)
     monkeypatch.setattr(fuse, "NORMALS_BYTES_PER_POINT", 1e-6)  # normals in one piece: the bytes compare
     entry = 160 * 120 * (4 + 1)  # disparity float32 + valid mask
-    opts = FuseOptions(min_views=2, min_confidence=0.2, max_memory=2.5 * entry * 4 / 2**20)
+    opts = FuseOptions(min_views=2, min_confidence=0.2, max_memory=2.5 * entry * 4 / 2**20, normals="cloud")
     out = tmp_path / "cloud.ply"
     rep = run_fuse(ws, out, opts)
     assert rep.cache_peak_maps == 2  # the cache bound: 2.5 maps' worth holds 2

@@ -51,7 +51,7 @@ import numpy as np
 
 from . import console
 from .camera import Camera
-from .depthmap import CAM_FROM_WORLD, DISPARITY, IMAGE_ID, DepthMap, read_arrays
+from .depthmap import CAM_FROM_WORLD, IMAGE_ID, DepthMap, read_arrays
 from .depthmap import load_depth_maps as load_depth_maps  # re-exported (its old home)
 from .errors import InputError, PipelineError, WorkspaceError
 from .images import try_read_rgb
@@ -627,7 +627,9 @@ def _fuse_views(
     def flush(keep_last: bool) -> None:
         while len(pending) > keep_last:
             dm, P, colours, normals = pending.pop(0)
-            N = None if normals is None else np.concatenate([f.result() for f in normals])
+            N = None
+            if normals is not None:  # a view with no point has no band
+                N = np.concatenate([f.result() for f in normals] or [np.zeros((0, 3))])
             emit(dm, P, colours.result(), N)
 
     try:
@@ -965,11 +967,9 @@ def run_fuse(
     t1 = time.perf_counter()
     out.parent.mkdir(parents=True, exist_ok=True)
     tile_points = max(1, int(budget / 2 / NORMALS_BYTES_PER_POINT))
-    # view normals cost a pass per view: skip them when even a cloud of every pixel of every map (the
-    # first map's size times the maps) gets the cloud's normals in one piece
-    h, w = read_arrays(ws.depth_path(entries[0].name), (DISPARITY,))[DISPARITY].shape
-    small = options.normals == "auto" and len(entries) * h * w <= tile_points
-    spill = _Spill(out.parent, None if options.normals == "cloud" or small else options.normals_knn)
+    # auto: each point's normal from its own depth map as it is fused (COLMAP's fusion also takes
+    # them from the views), streamed; the cloud's k nearest neighbours cost seconds per million points
+    spill = _Spill(out.parent, None if options.normals == "cloud" else options.normals_knn)
     held = cache.capacity
     try:
         rep = _fuse_views(
@@ -1005,8 +1005,8 @@ def _write_cloud(out: Path, spill: _Spill, options: FuseOptions, tile_points: in
     slab; view normals: the spilled ones, in view order (without importing open3d: seconds). Returns
     (points written, normals, slabs)."""
     mode = options.normals
-    if mode == "auto":  # without spilled view normals (maps larger than the first): the cloud's, in slabs
-        mode = "cloud" if spill.count <= tile_points or spill.knn is None else "view"
+    if mode == "auto":
+        mode = "cloud" if spill.knn is None else "view"
     if options.voxel_size or (mode == "cloud" and spill.count <= tile_points):
         import open3d as o3d
 

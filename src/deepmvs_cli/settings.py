@@ -23,7 +23,7 @@ DEVICES = ("auto", "cpu", "cuda")
 AGGREGATIONS = ("none", "sgm", "guided")
 SFM_MATCHERS = ("exhaustive", "sequential", "spatial")
 MATCH_STRIDE = 2  # the classical matcher's grid (matching.ClassicalMatcher.stride)
-CRF_STRIDE = 4  # the DenseCRF iterations' grid (crf.refine; its messages are 80 px wide, so smooth at stride 4)
+CRF_STRIDE = 4  # the DenseCRF iterations' grid (crf.refine; its 80 px wide messages are smooth there)
 
 
 @dataclass(frozen=True)
@@ -292,7 +292,7 @@ class FuseOptions:
         "--normals",
         choices=("auto", "cloud", "view"),
         help="cloud: k nearest fused points (slow on big clouds); view: each depth map's own, as it is "
-        "fused (fast); auto: cloud when it fits in half of --max-memory, else view.",
+        "fused (fast, as COLMAP's fusion); auto: view (cloud with --voxel-size).",
     )
     threads: int = 0  # neighbour checks run in parallel on this many threads (0: one per core)
     max_normal_error: float = cli_field(
