@@ -1,6 +1,7 @@
 """How honest is the confidence? Sparsification on ../shared/data/demon_test_dev (given poses).
 
 Usage: .venv/bin/python benchmarks/confidence.py [--aggregate guided|sgm|none]
+       [--prior [--prior-options JSON]]
 Every view of each sample gets a depth map (so each has its neighbour's map for the multi-view
 consistency check); view 0 is scored. Prints, per sample and on average, abs_rel of the most confident
 50 % of pixels and of all pixels, for the stored confidence (photometric x consistency) and for the
@@ -10,6 +11,7 @@ photometric confidence alone (the CRF marginal). Height 480, max disparity 2, GT
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 from pathlib import Path
@@ -21,7 +23,9 @@ from deepmvs_cli.datasets import load_demon_sample, write_posed_workspace
 from deepmvs_cli.depth import DepthOptions, run_depth
 from deepmvs_cli.depthmap import read_arrays
 from deepmvs_cli.metrics import sparsification
+from deepmvs_cli.prior import triangulate_posed_workspace
 from deepmvs_cli.select_views import SelectOptions, run_select
+from deepmvs_cli.settings import PriorOptions
 from deepmvs_cli.workspace import Workspace
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demon_test_dev"
@@ -34,18 +38,30 @@ def _up(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--aggregate", default="guided", choices=["none", "sgm", "guided"])
+    ap.add_argument("--prior", action="store_true", help="sfm --known-poses points, then depth --prior")
+    ap.add_argument("--prior-options", default="{}", help="PriorOptions fields as JSON")
     args = ap.parse_args()
     if not DATA.is_dir():
         sys.exit(f"skipped: {DATA} not found")
-    opts = DepthOptions(image_height=480, max_disparity=2.0, aggregate=args.aggregate, overwrite=True)
+    opts = DepthOptions(
+        image_height=480,
+        max_disparity=2.0,
+        aggregate=args.aggregate,
+        overwrite=True,
+        prior=args.prior,
+        prior_options=PriorOptions(**json.loads(args.prior_options)),
+    )
     rows = []
     print(f"{'sample':24s} {'all':>7s} {'conf50':>7s} {'photo50':>8s}")
     with tempfile.TemporaryDirectory() as tmp:
         for name in (DATA / "samples.txt").read_text().split():
             s = load_demon_sample(DATA / name)
             ws = Workspace(Path(tmp) / name)
-            write_posed_workspace(ws, s, overwrite=True)
-            run_select(ws, SelectOptions())
+            if args.prior:
+                triangulate_posed_workspace(ws, s)
+            else:
+                write_posed_workspace(ws, s, overwrite=True)
+                run_select(ws, SelectOptions())
             run_depth(ws, [], True, opts)
             gt = s.depths[0]
             z = read_arrays(ws.depth_path(s.names[0]), ("disparity", "confidence", "confidence_photometric"))

@@ -1,13 +1,14 @@
 """abs_rel etc. on ../shared/data/demon_test_dev with the given poses (view 0 = reference).
 
 Usage: .venv/bin/python benchmarks/demon_dev.py [--method classical] [--image-height 480] [--no-crf]
-       [--aggregate none|sgm|guided]
+       [--aggregate none|sgm|guided] [--prior [--prior-options JSON]]
 Prints one row per sample and the per-group means (GT masked to [0.5, 10] m, max disparity 2).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 from pathlib import Path
@@ -16,6 +17,7 @@ import numpy as np
 
 from deepmvs_cli.depth import DepthOptions
 from deepmvs_cli.eval import evaluate_posed_sample
+from deepmvs_cli.settings import PriorOptions
 from deepmvs_cli.workspace import Workspace
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demon_test_dev"
@@ -28,6 +30,8 @@ def main() -> None:
     ap.add_argument("--no-crf", action="store_true")
     ap.add_argument("--no-subplane", action="store_true")
     ap.add_argument("--aggregate", default="guided", choices=["none", "sgm", "guided"])
+    ap.add_argument("--prior", action="store_true", help="sfm --known-poses points, then depth --prior")
+    ap.add_argument("--prior-options", default="{}", help="PriorOptions fields as JSON")
     args = ap.parse_args()
     if not DATA.is_dir():
         sys.exit(f"skipped: {DATA} not found")
@@ -38,6 +42,8 @@ def main() -> None:
         subplane=not args.no_subplane,
         aggregate=args.aggregate,
         device="auto",
+        prior=args.prior,
+        prior_options=PriorOptions(**json.loads(args.prior_options)),
     )
     rows = []
     print(

@@ -560,8 +560,13 @@ def score_posed_sample(
     from .depth import run_depth
     from .select_views import run_select
 
-    write_posed_workspace(ws, sample, overwrite=True)
-    run_select(ws, SelectOptions())
+    if depth_options.prior:  # the prior needs sparse points: triangulate them as sfm --known-poses does
+        from .prior import triangulate_posed_workspace
+
+        triangulate_posed_workspace(ws, sample)
+    else:
+        write_posed_workspace(ws, sample, overwrite=True)
+        run_select(ws, SelectOptions())
     if depth_options.max_disparity is None:
         depth_options = dataclasses.replace(depth_options, max_disparity=1.0 / min_depth)
     t0 = time.perf_counter()
