@@ -42,6 +42,7 @@ from .devices import resolve_device  # also re-exported (old home)
 from .errors import DeepMVSError, InputError, PipelineError, WorkspaceError
 from .images import read_rgb, workspace_rgb  # noqa: F401 - read_rgb re-exported (old name)
 from .matchers import get_matcher
+from .prior import apply_prior
 from .select_views import (  # resolve_refs: also re-exported (old home)
     ViewEntry,
     load_views,
@@ -406,6 +407,7 @@ def run_depth(
                 del lp
                 sweep = sweep.with_max_disparity(narrow)
                 lp = _infer(matcher, sweep)
+        lp = apply_prior(lp, model, entry, sweep, options, meta_extra)  # --prior: the sparse points' planes
         t2 = time.perf_counter()
         res, steps = aggregate_and_refine(lp, sweep.ref_rgb, sweep.max_disparity, options)
         t4 = time.perf_counter()
