@@ -185,6 +185,7 @@ def guided_coefficients(
     hw: tuple[int, int],
     emit: Callable[[int, np.ndarray, np.ndarray], None],
     out: tuple[np.ndarray, np.ndarray] | None = None,
+    threads: int = 0,
 ) -> None:
     """The guided filter's box-mean coefficients per plane on the (h, w) grid ``hw`` (CPU): for each
     plane d of the (D, h', w') ``cost`` (area-resized to ``hw`` if needed), ``emit(d, mean_a, mean_b)``
@@ -193,7 +194,7 @@ def guided_coefficients(
     The planes are spread over torch's thread count (a Ray task with --ray-cpus 1 sets 1); ``emit``
     runs on those threads, one plane at a time, and may keep or overwrite the arrays it is given.
     ``out``: two (D, h, w) float32 arrays the coefficients are written into (``emit`` then gets
-    their planes)."""
+    their planes). ``threads``: at most this many (0: torch's count)."""
     H, W = grey.shape
     h, w = hw
     D = cost.shape[0]
@@ -220,7 +221,7 @@ def guided_coefficients(
         else:
             emit(d, mean(a, out[0][d]), mean(b, out[1][d]))
 
-    threads = max(1, min(torch.get_num_threads(), D))
+    threads = max(1, min(threads or torch.get_num_threads(), D))
     if threads == 1:
         for d in range(D):
             plane(d)

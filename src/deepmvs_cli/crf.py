@@ -104,18 +104,21 @@ def _messages(num_labels: int, options: CRFOptions) -> tuple[torch.Tensor, torch
     return (-coef * lab * lab)[:, None, None], (2.0 * coef * lab)[:, None, None]
 
 
+# images under this many pixels refine on one thread: thread pools cost more than they gain there
+# (160 x 120: 0.077 s on one thread, 0.132 s on two; 320 x 240: 0.189 / 0.200; 480 x 360: 0.371 / 0.305)
+FUSED_SMALL = 100_000
 PLANE_CHUNKS = 8  # the plane loops' fixed split (sums over planes add up in the same order on any threads)
 
 
-def _over_planes(fn: Callable[[range], Any], num_planes: int) -> list[Any]:
+def _over_planes(fn: Callable[[range], Any], num_planes: int, threads: int = 0) -> list[Any]:
     """``fn`` on :data:`PLANE_CHUNKS` contiguous chunks of range(num_planes), in order, spread over
     torch's threads (a Ray task with --ray-cpus 1 sets 1). The chunks do not depend on the thread
     count, so neither do the results (a Ray run equals the serial run bit for bit). OpenCV and numpy
-    release the GIL, so the chunks overlap."""
+    release the GIL, so the chunks overlap. ``threads``: at most this many (0: torch's count)."""
     n = max(1, min(PLANE_CHUNKS, num_planes))
     cuts = np.linspace(0, num_planes, n + 1).round().astype(int)
     chunks = [range(cuts[i], cuts[i + 1]) for i in range(n)]
-    threads = max(1, min(torch.get_num_threads(), n))
+    threads = max(1, min(threads or torch.get_num_threads(), n))
     if threads == 1:
         return [fn(c) for c in chunks]
     with ThreadPoolExecutor(threads) as pool:
@@ -145,7 +148,8 @@ def _expected_label(
             m = x_all[d].copy() if m is None else cv2.max(m, x_all[d], dst=m)
         return m
 
-    parts = _over_planes(logits, D)
+    threads = 1 if low[0].size < FUSED_SMALL else 0  # the CRF's grid: small planes, one thread
+    parts = _over_planes(logits, D, threads)
     m = parts[0]
     for p in parts[1:]:
         cv2.max(m, p, dst=m)
@@ -160,7 +164,7 @@ def _expected_label(
             cv2.scaleAdd(e, float(d), M, dst=M)
         return S, M
 
-    sums = _over_planes(moments, D)
+    sums = _over_planes(moments, D, threads)
     S = sum(p[0] for p in sums)
     M = sum(p[1] for p in sums)
     return M / S
@@ -353,6 +357,7 @@ def guided_crf_refine(
     D, h, w = lp.shape
     grey = _grey(image)
     H, W = grey.shape
+    threads = 1 if H * W < FUSED_SMALL else 0
     ma = np.empty((D, h, w), np.float32)
     mb = np.empty((D, h, w), np.float32)
     crf = use_crf and options.iterations > 0
@@ -369,7 +374,7 @@ def guided_crf_refine(
             else:
                 cv2.resize(gc, (wc, hc), dst=low[d], interpolation=cv2.INTER_AREA)
 
-    guided_coefficients(lp, grey, guided or GuidedOptions(), (h, w), keep, out=(ma, mb))
+    guided_coefficients(lp, grey, guided or GuidedOptions(), (h, w), keep, out=(ma, mb), threads=threads)
     f0 = f1 = None
     alpha = beta = np.zeros(D, np.float32)
     F0m = F1m = np.zeros((h, w), np.float32)
@@ -411,7 +416,7 @@ def guided_crf_refine(
                 cv2.max(best, x, dst=best)
         return best, lab
 
-    parts = _over_planes(planes, D)
+    parts = _over_planes(planes, D, threads)
     best, labels = parts[0]
     for b2, l2 in parts[1:]:  # later chunks win only strictly (the first maximum, as torch.max)
         gt = b2 > best
@@ -426,7 +431,7 @@ def guided_crf_refine(
             cv2.add(S, cv2.exp(cv2.subtract(vol[d], best, dst=e), dst=e), dst=S)
         return S
 
-    conf = 1.0 / sum(_over_planes(mass, D))  # the posterior of the chosen plane
+    conf = 1.0 / sum(_over_planes(mass, D, threads))  # the posterior of the chosen plane
     off = None
     if subplane:
         lab = np.clip(labels, 1, D - 2)
