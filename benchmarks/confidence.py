@@ -19,11 +19,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from deepmvs_cli.datasets import load_demon_sample, write_posed_workspace
+from deepmvs_cli.datasets import load_demon_sample, triangulate_posed_workspace, write_posed_workspace
 from deepmvs_cli.depth import DepthOptions, run_depth
 from deepmvs_cli.depthmap import read_arrays
 from deepmvs_cli.metrics import sparsification
-from deepmvs_cli.prior import triangulate_posed_workspace
 from deepmvs_cli.select_views import SelectOptions, run_select
 from deepmvs_cli.settings import PriorOptions
 from deepmvs_cli.workspace import Workspace

@@ -33,7 +33,7 @@ import torch
 
 from deepmvs_cli.camera import Camera
 from deepmvs_cli.crf import aggregate_and_refine
-from deepmvs_cli.datasets import PosedSample
+from deepmvs_cli.datasets import PosedSample, triangulate_posed_workspace
 from deepmvs_cli.depth import _infer, prepare_sweep
 from deepmvs_cli.eval import image_metrics
 from deepmvs_cli.images import read_rgb, read_unchanged
@@ -42,7 +42,6 @@ from deepmvs_cli.prior import (
     PriorOptions,
     apply_prior_arrays,
     calibrated_weight,
-    triangulate_posed_workspace,
     view_points,
 )
 from deepmvs_cli.select_views import load_views

@@ -556,13 +556,11 @@ def score_posed_sample(
     """The one per-sample evaluation (``deepmvs eval --demon`` and the benchmarks): write the sample as
     a posed workspace, select, run ``depth`` on view 0 (max disparity 1 / ``min_depth`` unless the
     options set one) and score it with :func:`image_metrics` (``seconds`` = the depth step)."""
-    from .datasets import write_posed_workspace
+    from .datasets import triangulate_posed_workspace, write_posed_workspace
     from .depth import run_depth
     from .select_views import run_select
 
     if depth_options.prior:  # the prior needs sparse points: triangulate them as sfm --known-poses does
-        from .prior import triangulate_posed_workspace
-
         triangulate_posed_workspace(ws, sample)
     else:
         write_posed_workspace(ws, sample, overwrite=True)

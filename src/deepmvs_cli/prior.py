@@ -30,9 +30,6 @@ reference, ``disp`` inverse depths in model units; planes d_k = k max / (D - 1).
 from __future__ import annotations
 
 import math
-import shutil
-import tempfile
-from pathlib import Path
 from typing import Any
 
 import cv2
@@ -55,7 +52,6 @@ __all__ = [
     "evidence_at",
     "evidence_error",
     "plane_prior",
-    "triangulate_posed_workspace",
     "view_points",
 ]
 
@@ -370,23 +366,3 @@ def apply_prior(
         meta["prior_weight"] = float(popt.weight)
     out = apply_prior_arrays(log_probs, uv, disp, sweep.hw, sweep.max_disparity, popt, sweep.ref_rgb)
     return out.to(log_probs.device)
-
-
-def triangulate_posed_workspace(ws: Any, sample: Any) -> int:
-    """A posed sample (datasets.PosedSample) -> ``ws`` as ``sfm --known-poses`` makes it (images,
-    sparse points triangulated with the poses held fixed, views.json); returns the number of points.
-    The benchmarks' way of giving a posed pair its sparse points, as a user would."""
-    from .datasets import write_posed_workspace
-    from .select_views import run_select
-    from .settings import SfmOptions
-    from .sfm import run_sfm
-    from .workspace import Workspace
-
-    with tempfile.TemporaryDirectory(prefix="deepmvs-posed-") as tmp:
-        posed = Workspace(Path(tmp) / "posed")
-        write_posed_workspace(posed, sample, overwrite=True)
-        res = run_sfm(posed.images_dir, ws, SfmOptions(known_poses=posed.sparse_dir, overwrite=True))
-        for name in sample.names:  # PINHOLE undistortion is the identity: keep the images' bytes
-            shutil.copyfile(posed.image_path(name), ws.image_path(name))
-    run_select(ws)
-    return int(res.num_points3D)
