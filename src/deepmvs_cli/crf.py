@@ -340,9 +340,10 @@ def guided_crf_refine(
 
     - the guided filter's coefficients (a_d, b_d) are fitted on the grid; the aggregated plane is
       G_d = up(a_d) I + up(b_d) (bilinear ``up``, full-resolution guide I);
-    - the mean field runs on the grid from the unary -log_softmax(a_d g + b_d) (g the guide on the
-      grid) -- the generic path area-resizes the full-resolution unary instead, which differs at
-      the grid's sub-pixel level only;
+    - the mean field runs on the CRF's grid (``crf_stride``) from the unary -log_softmax of the
+      planes a_d g + b_d (g the guide on the matching grid) area-resized there -- the generic path
+      area-resizes the full-resolution unary instead, which differs at the grid's sub-pixel level
+      only;
     - the log-marginal of plane d is G_d + alpha_d F0 + beta_d F1 up to a per-pixel constant (the
       log_softmax normaliser of G cancels in the argmax, the posterior and the parabola). The
       messages F0, F1 are upsampled bilinearly, as in :func:`dense_crf_logits`, and bilinear

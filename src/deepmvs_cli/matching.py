@@ -253,9 +253,6 @@ def _top_mean(top: list[np.ndarray] | torch.Tensor) -> np.ndarray | torch.Tensor
         count = finite.sum(0)
         total = torch.where(finite, top, torch.zeros_like(top)).sum(0)
         return torch.where(count > 0, total / count.clamp_min(1), torch.zeros_like(total))
-    if len(top) == 1:
-        return np.where(np.isfinite(top[0]), top[0], np.float32(0.0))
-    # the lists are sorted descending and -inf marks "not scored": the finite entries come first
     total = np.zeros_like(top[0])
     count = np.zeros_like(top[0])
     f = np.empty(top[0].shape, bool)
