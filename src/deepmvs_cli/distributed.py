@@ -13,8 +13,11 @@ task changes), so the maps equal the serial run's bit for bit.
 
 from __future__ import annotations
 
+import functools
+import math
 import os
 import threading
+import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -23,6 +26,12 @@ from .errors import InputError
 
 #: How often Ray retries a task whose worker process died (a task that raised is not retried).
 TASK_RETRIES = 3
+#: Views are grouped so that one task runs for about this long (measured on the views the driver
+#: computes while Ray starts): a one-view task at 160 x 120 (0.35 s) pays about 8 % in Ray's per-task
+#: cost, a 2 s group does not. A retried group recomputes its views (same bytes, written atomically).
+TASK_SECONDS = 2.0
+#: ... but never fewer than this many tasks per worker, so the last ones finish together.
+TASKS_PER_SLOT = 4
 
 
 def _ray() -> Any:
@@ -44,6 +53,9 @@ def _connect(address: str) -> Any:
             try:
                 ray.init(address="auto", **kw)
             except (ConnectionError, RuntimeError):
+                # our own one-machine cluster: its workers are the work, so they run at the driver's
+                # priority (Ray's default starts them at nice 15, under the driver and Ray's daemons)
+                os.environ.setdefault("RAY_worker_niceness", "0")
                 ray.init(**kw)
         else:
             ray.init(address=None if address == "auto" else address, **kw)
@@ -80,6 +92,29 @@ def _collect(ray: Any, pending: list[Any]) -> Iterator[Any]:
         yield ray.get(ready[0])
 
 
+def _views(view: Callable[[Any], TaskResult], entries: list[Any]) -> list[TaskResult]:
+    """One task's group of views, one after the other (each map written as it is done)."""
+    return [view(e) for e in entries]
+
+
+def group_size(num_views: int, seconds_per_view: float | None, slots: int) -> int:
+    """How many views one Ray task runs: about ``TASK_SECONDS`` of work, at least ``TASKS_PER_SLOT``
+    tasks per worker slot, and one view per task when nothing was measured."""
+    if not seconds_per_view or num_views <= 0:
+        return 1
+    by_time = max(1, int(TASK_SECONDS / seconds_per_view))
+    by_balance = max(1, math.ceil(num_views / (TASKS_PER_SLOT * max(1, slots))))
+    return min(by_time, by_balance)
+
+
+def _slots(ray: Any, cpus: float, gpus: float) -> int:
+    res = ray.cluster_resources()
+    fits = [res.get("CPU", 1.0) / cpus] if cpus > 0 else []
+    if gpus > 0:
+        fits.append(res.get("GPU", 0.0) / gpus)
+    return max(1, int(min(fits))) if fits else 1
+
+
 def map_on_ray(
     fn: Callable[[Any], Any], items: list[Any], address: str, cpus: float, gpus: float, what: str
 ) -> Iterator[Any]:
@@ -100,7 +135,8 @@ def run_views_on_ray(
     Starting Ray takes seconds (6-10 s for a local one on two cores), so while ``ray.init`` runs, a
     thread of this process computes views from the front of the list exactly as the local loop
     does; the views it has not started by then go to Ray. A view's map does not depend on where it
-    ran (tests compare with the serial run bit for bit)."""
+    ran (tests compare with the serial run bit for bit). The rest go to Ray in groups of about
+    ``TASK_SECONDS`` of work each (``group_size``), timed on the views the driver computed."""
     if _ray().is_initialized():
         yield from map_on_ray(view, entries, address, cpus, gpus, "view")
         return
@@ -108,6 +144,7 @@ def run_views_on_ray(
     lock = threading.Lock()
     stop = threading.Event()
     done: list[TaskResult] = []
+    seconds: list[float] = []
     crashed: list[BaseException] = []
 
     def local() -> None:
@@ -117,7 +154,9 @@ def run_views_on_ray(
                     return
                 entry = queue.pop()
             try:
+                t0 = time.perf_counter()
                 done.append(view(entry))
+                seconds.append(time.perf_counter() - t0)
             except BaseException as exc:  # noqa: BLE001 - re-raised in the driver below
                 crashed.append(exc)
                 return
@@ -130,11 +169,17 @@ def run_views_on_ray(
         with lock:
             stop.set()
             rest = list(reversed(queue))
-    pending = _submit(ray, view, rest, cpus, gpus, "view") if rest else []
+    # the views the driver finished say how long one takes (its first one includes warming up)
+    per_view = min(seconds) if seconds else None
+    k = group_size(len(rest), per_view, _slots(ray, cpus, gpus))
+    groups = [rest[i : i + k] for i in range(0, len(rest), k)]
+    what = f"view-group ({k} views each)" if k > 1 else "view"
+    pending = _submit(ray, functools.partial(_views, view), groups, cpus, gpus, what) if groups else []
     worker.join()  # the view it was computing when Ray came up
     if crashed:
         raise crashed[0]
     if done:
         console.info(f"ray: {len(done)} view(s) computed by the driver while Ray started")
     yield from done
-    yield from _collect(ray, pending)
+    for group in _collect(ray, pending):
+        yield from group
