@@ -127,6 +127,53 @@ def test_ray_tasks_equal_the_serial_run_and_survive_a_dying_worker(three, tmp_pa
         ray.shutdown()
 
 
+def test_group_size_aims_at_task_seconds_but_keeps_every_worker_busy():
+    from deepmvs_cli.distributed import TASK_SECONDS, TASKS_PER_SLOT, group_size
+
+    assert group_size(1000, None, 2) == 1  # nothing measured: one view a task
+    assert group_size(1000, TASK_SECONDS / 5, 2) == 5  # small views: about TASK_SECONDS a task
+    assert group_size(1000, TASK_SECONDS * 3, 2) == 1  # big views: one each
+    assert group_size(20, TASK_SECONDS / 50, 2) == -(-20 // (TASKS_PER_SLOT * 2))  # balance wins
+    assert group_size(0, 0.1, 2) == 1
+
+
+def test_views_go_to_ray_in_groups_and_each_comes_back_once(tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'deepmvs-cli[ray]')")
+    from deepmvs_cli import distributed
+
+    assert not ray.is_initialized()
+    sizes = []
+
+    def size(n, sec, slots):  # noqa: ANN001, ANN202
+        sizes.append((n, sec, slots))
+        return 3
+
+    def connect(address):  # noqa: ANN001, ANN202 - the brief's local test cluster
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        return ray
+
+    def touch(entry):  # noqa: ANN001, ANN202 - a stand-in for the per-view function
+        import time
+
+        time.sleep(0.2)
+        Path(entry["dir"], entry["name"]).write_text(str(os.getpid()))
+        return entry["name"], {"t": 0.2}, None, False
+
+    monkeypatch.setattr(distributed, "group_size", size)
+    monkeypatch.setattr(distributed, "_connect", connect)
+    entries = [{"dir": str(tmp_path), "name": f"{i:02d}"} for i in range(60)]
+    try:
+        out = list(distributed.run_views_on_ray(touch, entries, "auto", 1, 0))
+    finally:
+        ray.shutdown()
+    assert sorted(r[0] for r in out) == [e["name"] for e in entries]  # each view once
+    assert all(r[2] is None for r in out) and all((tmp_path / e["name"]).exists() for e in entries)
+    (n, sec, slots), = sizes
+    assert n > 0 and slots == 2 and sec is not None and sec >= 0.2  # timed on the driver's views
+    pids = {(tmp_path / e["name"]).read_text() for e in entries}
+    assert str(os.getpid()) in pids and len(pids) > 1  # the driver and Ray workers both ran views
+
+
 def test_views_computed_while_ray_starts_equal_the_serial_run(three, monkeypatch, capsys):
     """While Ray starts, the driver computes views itself; the rest go to Ray; the maps are the
     serial run's. A slow start is simulated: Ray comes up once the driver has written a map."""

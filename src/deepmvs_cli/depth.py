@@ -155,6 +155,27 @@ def narrowed_range(log_probs: torch.Tensor, max_disparity: float, options: Depth
     return new if new < 0.8 * max_disparity else None
 
 
+def _checked_cameras(ws: Workspace, ref, ref_rgb: np.ndarray, nviews: list, nbr_rgbs: list) -> list[Camera]:  # noqa: ANN001
+    """The neighbours' cameras for the sweep: the given ones, or where :mod:`posecheck` finds a
+    given relative pose that misses the images, the corrected one (logged)."""
+    from .posecheck import check_pair
+
+    cams = []
+    for v, rgb in zip(nviews, nbr_rgbs, strict=True):
+        chk = check_pair(ref_rgb, ref.camera, rgb, v.camera, (str(ws.root), ref.name), (str(ws.root), v.name))
+        if chk is not None and chk.corrected is not None:
+            console.warn(
+                f"depth: {ref.name}: the given pose of neighbour {v.name} misses the images by "
+                f"{chk.given_px:.2f} px (median Sampson distance, {chk.inliers} SIFT inliers); sweeping with "
+                f"the re-estimated relative pose ({chk.fitted_px:.2f} px; rotation {chk.rotation_change:.2f} "
+                f"deg, direction {chk.direction_change:.1f} deg changed, given scale; --no-pose-check keeps it)"
+            )
+            cams.append(chk.corrected)
+        else:
+            cams.append(v.camera)
+    return cams
+
+
 def prepare_sweep(
     ws: Workspace, model: SparseModel, entry: dict[str, Any], options: DepthOptions
 ) -> PlaneSweep:
@@ -168,12 +189,17 @@ def prepare_sweep(
         )
     ref = model.view(entry.id)
     nviews = [model.view(n.id) for n in nbrs]
+    ref_rgb = _image_for(ws, ref.name, ref.camera)
+    nbr_rgbs = [_image_for(ws, v.name, v.camera) for v in nviews]
+    cams = [v.camera for v in nviews]
+    if options.pose_check:
+        cams = _checked_cameras(ws, ref, ref_rgb, nviews, nbr_rgbs)
     return build_sweep(
-        _image_for(ws, ref.name, ref.camera),
+        ref_rgb,
         ref.camera,
-        [_image_for(ws, v.name, v.camera) for v in nviews],
-        [v.camera for v in nviews],
-        _max_disparity(entry, options, ref.camera, [v.camera for v in nviews]),
+        nbr_rgbs,
+        cams,
+        _max_disparity(entry, options, ref.camera, cams),
         options.num_disparities,
         options.image_height,
         resolve_device(options.device),

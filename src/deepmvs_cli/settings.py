@@ -85,7 +85,6 @@ class SfmOptions:
         known_poses: COLMAP model folder (text or binary) whose cameras and poses are trusted; points
             are triangulated with these poses and intrinsics held fixed instead of running incremental
             mapping. Only the model's images are used; ``camera_model`` and ``single_camera`` are ignored.
-        num_threads: CPU threads (-1: all cores).
         overlap: sequential / spatial matchers: how many other images each image is matched with.
         num_threads: CPU threads (-1: all cores).
         overwrite: recompute even if the workspace already holds a sparse model.
@@ -291,6 +290,13 @@ class DepthOptions:
     consistency: bool = True  # fold multi-view consistency into the confidence where neighbours have maps
     # a weak prior over the planes from the reference's sparse points (prior.py), added before the
     # aggregation; off by default: it does not win on every measured set (see prior.py)
+    pose_check: bool = cli_field(
+        True,
+        "--pose-check/--no-pose-check",
+        group="range",
+        help="Check each neighbour's given pose against SIFT matches with the reference; where it "
+        "clearly misses them (SLAM/RGB-D poses), sweep with the re-estimated relative pose (given scale).",
+    )
     prior: bool = cli_field(
         False,
         "--prior/--no-prior",

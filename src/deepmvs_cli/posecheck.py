@@ -1,0 +1,169 @@
+"""Checking each neighbour's given pose against the images before the plane sweep.
+
+Given poses are often a little off: RGB-D SLAM drift, a time offset between the colour frames and
+the pose stream, a rig calibrated once. A plane sweep with a relative pose that misses the images by
+a few pixels answers whole regions at the wrong depth, and with a small baseline a few pixels are
+most of the disparity range. On the DeMoN dev pairs the given relative pose of the SUN3D and TUM
+RGB-D samples misses their own SIFT matches by 1.0-8.6 px (median Sampson distance), where the MVS
+and synthetic samples' poses fit them to 0.1-0.2 px (``benchmarks/pose_check.py``).
+
+For each (reference, neighbour) pair: SIFT features and a ratio-test match (OpenCV), the essential
+matrix by RANSAC (OpenCV's five-point solver) in normalised coordinates, the relative pose it implies
+(``cv2.recoverPose``). Only where the given pose clearly misses the matches and the estimated one
+fits them (:data:`GIVEN_MISS_PX`, :data:`FIT_RATIO`, at least :data:`MIN_INLIERS` inliers, a bounded
+change) the neighbour is swept with a corrected camera: the estimated relative rotation and
+translation direction with the given translation length (the metric scale stays the given one) and
+the given intrinsics; the reference camera is never changed, so the map stays in its frame.
+
+Conventions: ``Camera.K`` and OpenCV keypoints both put pixel centres at integer coordinates;
+``cam_from_world`` maps world points to camera coordinates (x' = R x + t).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .camera import Camera
+
+#: The given pose "misses" the matches above this median Sampson distance (px) ...
+GIVEN_MISS_PX = 0.5
+#: ... and is replaced only if the estimated pose's median is at most this fraction of it,
+FIT_RATIO = 0.5
+#: with at least this many RANSAC inliers,
+MIN_INLIERS = 30
+#: and a change of at most this many degrees of rotation / translation direction.
+MAX_ROTATION_CHANGE = 5.0
+MAX_DIRECTION_CHANGE = 45.0
+#: Features per image; images are matched at most this many pixels on their long side.
+NUM_FEATURES = 4000
+MAX_SIDE = 1024
+_CACHE_SIZE = 32
+
+
+@dataclass(frozen=True)
+class PoseCheck:
+    """One neighbour's check: median Sampson distances (px, over the RANSAC inliers) of the given
+    and the estimated relative pose, the inlier count, the changes, and the corrected neighbour
+    camera (None: the given one is kept)."""
+
+    inliers: int
+    given_px: float
+    fitted_px: float
+    rotation_change: float
+    direction_change: float
+    corrected: Camera | None
+
+
+_features: OrderedDict[tuple, tuple[np.ndarray, np.ndarray, float]] = OrderedDict()
+
+
+def _grey(rgb: np.ndarray) -> tuple[np.ndarray, float]:
+    g = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
+    scale = min(1.0, MAX_SIDE / max(g.shape))
+    if scale < 1.0:
+        g = cv2.resize(g, (round(g.shape[1] * scale), round(g.shape[0] * scale)), interpolation=cv2.INTER_AREA)
+    return g, scale
+
+
+def features(rgb: np.ndarray, key: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 2) SIFT keypoints in ``rgb``'s pixel coordinates and their (n, 128) descriptors; cached
+    per ``key`` (an image is the neighbour of several references in one ``depth --all``)."""
+    if key is not None and key in _features:
+        _features.move_to_end(key)
+        pts, desc, _ = _features[key]
+        return pts, desc
+    g, scale = _grey(rgb)
+    kps, desc = cv2.SIFT_create(NUM_FEATURES).detectAndCompute(g, None)
+    # keypoints of a resized image: back to full-resolution pixel centres
+    pts = (np.array([k.pt for k in kps], np.float64).reshape(-1, 2) + 0.5) / scale - 0.5
+    desc = np.zeros((0, 128), np.float32) if desc is None else desc
+    if key is not None:
+        _features[key] = (pts, desc, scale)
+        while len(_features) > _CACHE_SIZE:
+            _features.popitem(last=False)
+    return pts, desc
+
+
+def _skew(t: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+
+
+def sampson_px(F: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """First-order geometric (Sampson) distance, in pixels, of the correspondences a <-> b (n, 2) to
+    the fundamental matrix F (b^T F a = 0)."""
+    x1 = np.c_[a, np.ones(len(a))]
+    x2 = np.c_[b, np.ones(len(b))]
+    Fx1 = F @ x1.T
+    Ftx2 = F.T @ x2.T
+    num = np.sum(x2.T * Fx1, 0) ** 2
+    den = Fx1[0] ** 2 + Fx1[1] ** 2 + Ftx2[0] ** 2 + Ftx2[1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-300))
+
+
+def _fundamental(K1: np.ndarray, K2: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return np.linalg.inv(K2).T @ _skew(t) @ R @ np.linalg.inv(K1)
+
+
+def _angle(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def check_pair(
+    ref_rgb: np.ndarray,
+    ref_cam: Camera,
+    nbr_rgb: np.ndarray,
+    nbr_cam: Camera,
+    ref_key: tuple | None = None,
+    nbr_key: tuple | None = None,
+) -> PoseCheck | None:
+    """Check ``nbr_cam``'s pose relative to ``ref_cam`` against the two images (each at its camera's
+    size). None where there are too few matches to tell."""
+    pa, da = features(ref_rgb, ref_key)
+    pb, db = features(nbr_rgb, nbr_key)
+    if len(pa) < MIN_INLIERS or len(pb) < MIN_INLIERS:
+        return None
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=2)
+    good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
+    if len(good) < MIN_INLIERS:
+        return None
+    a = pa[[m.queryIdx for m in good]]
+    b = pb[[m.trainIdx for m in good]]
+    K1, K2 = ref_cam.K, nbr_cam.K
+    na = cv2.undistortPoints(a.reshape(-1, 1, 2), K1, None).reshape(-1, 2)
+    nb = cv2.undistortPoints(b.reshape(-1, 1, 2), K2, None).reshape(-1, 2)
+    f = 0.5 * (K1[0, 0] + K1[1, 1] + K2[0, 0] + K2[1, 1]) / 2.0
+    try:  # OpenCV's RANSAC state is fixed per call: the same images give the same answer
+        E, mask = cv2.findEssentialMat(na, nb, np.eye(3), cv2.RANSAC, 0.999, 1.0 / f)
+        if E is None or E.shape != (3, 3) or mask is None:
+            return None
+        _, R_est, t_est, mask = cv2.recoverPose(E, na, nb, np.eye(3), mask=mask.copy())
+    except cv2.error:  # degenerate samples (the five-point solver's polynomial has no roots)
+        return None
+    inl = mask.ravel() > 0
+    if inl.sum() < MIN_INLIERS:
+        return None
+    R_given = nbr_cam.R @ ref_cam.R.T
+    t_given = nbr_cam.t - R_given @ ref_cam.t
+    t_est = t_est.ravel()
+    given = float(np.median(sampson_px(_fundamental(K1, K2, R_given, t_given), a[inl], b[inl])))
+    fitted = float(np.median(sampson_px(_fundamental(K1, K2, R_est, t_est), a[inl], b[inl])))
+    rot = _angle(R_est @ R_given.T)
+    length = float(np.linalg.norm(t_given))
+    cosd = float(t_est @ t_given) / max(length, 1e-12)
+    direction = float(np.degrees(np.arccos(np.clip(cosd, -1.0, 1.0))))
+    corrected = None
+    if (
+        given > GIVEN_MISS_PX
+        and fitted <= FIT_RATIO * given
+        and rot <= MAX_ROTATION_CHANGE
+        and direction <= MAX_DIRECTION_CHANGE
+        and length > 0
+    ):
+        R_new = R_est @ ref_cam.R
+        t_new = R_est @ ref_cam.t + length * t_est
+        corrected = Camera(nbr_cam.K, np.c_[R_new, t_new], nbr_cam.width, nbr_cam.height)
+    return PoseCheck(int(inl.sum()), given, fitted, rot, direction, corrected)
