@@ -168,7 +168,7 @@ def test_views_go_to_ray_in_groups_and_each_comes_back_once(tmp_path, monkeypatc
         ray.shutdown()
     assert sorted(r[0] for r in out) == [e["name"] for e in entries]  # each view once
     assert all(r[2] is None for r in out) and all((tmp_path / e["name"]).exists() for e in entries)
-    (n, sec, slots), = sizes
+    ((n, sec, slots),) = sizes
     assert n > 0 and slots == 2 and sec is not None and sec >= 0.2  # timed on the driver's views
     pids = {(tmp_path / e["name"]).read_text() for e in entries}
     assert str(os.getpid()) in pids and len(pids) > 1  # the driver and Ray workers both ran views

@@ -12,6 +12,7 @@ metadata; plus a colour-mapped ``.png`` preview beside it.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
@@ -155,9 +156,18 @@ def narrowed_range(log_probs: torch.Tensor, max_disparity: float, options: Depth
     return new if new < 0.8 * max_disparity else None
 
 
-def _checked_cameras(ws: Workspace, ref, ref_rgb: np.ndarray, nviews: list, nbr_rgbs: list) -> list[Camera]:  # noqa: ANN001
+def _checked_cameras(
+    ws: Workspace,
+    ref,  # noqa: ANN001 - a sparse.View
+    ref_rgb: np.ndarray,
+    nviews: list,
+    nbr_rgbs: list,
+    corrected: dict[str, Any],
+) -> list[Camera]:
     """The neighbours' cameras for the sweep: the given ones, or where :mod:`posecheck` finds a
-    given relative pose that misses the images, the corrected one (logged)."""
+    given relative pose that misses the images, the corrected one (logged, and recorded in
+    ``corrected``: neighbour name -> its check and the ``cam_from_world`` swept with, which the map's
+    meta keeps so the consistency pass compares the views the way they were swept)."""
     from .posecheck import check_pair
 
     cams = []
@@ -168,18 +178,33 @@ def _checked_cameras(ws: Workspace, ref, ref_rgb: np.ndarray, nviews: list, nbr_
                 f"depth: {ref.name}: the given pose of neighbour {v.name} misses the images by "
                 f"{chk.given_px:.2f} px (median Sampson distance, {chk.inliers} SIFT inliers); sweeping with "
                 f"the re-estimated relative pose ({chk.fitted_px:.2f} px; rotation {chk.rotation_change:.2f} "
-                f"deg, direction {chk.direction_change:.1f} deg changed, given scale; --no-pose-check keeps it)"
+                f"deg, direction {chk.direction_change:.1f} deg changed, given scale; "
+                "--no-pose-check keeps it)"
             )
             cams.append(chk.corrected)
+            corrected[v.name] = {
+                "cam_from_world": chk.corrected.cam_from_world.tolist(),
+                "given_px": round(chk.given_px, 3),
+                "fitted_px": round(chk.fitted_px, 3),
+                "inliers": chk.inliers,
+                "rotation_change_deg": round(chk.rotation_change, 3),
+                "direction_change_deg": round(chk.direction_change, 2),
+            }
         else:
             cams.append(v.camera)
     return cams
 
 
 def prepare_sweep(
-    ws: Workspace, model: SparseModel, entry: dict[str, Any], options: DepthOptions
+    ws: Workspace,
+    model: SparseModel,
+    entry: dict[str, Any],
+    options: DepthOptions,
+    pose_check: dict[str, Any] | None = None,
 ) -> PlaneSweep:
-    """Load the reference and its first ``num_neighbors`` neighbours and set up the plane sweep."""
+    """Load the reference and its first ``num_neighbors`` neighbours and set up the plane sweep
+    (``options.pose_check``: neighbours whose given pose misses the images are swept with a
+    corrected one, recorded into ``pose_check`` by name)."""
     entry = ViewEntry.of(entry)
     nbrs = entry.neighbors[: options.num_neighbors]
     if not nbrs:
@@ -193,7 +218,7 @@ def prepare_sweep(
     nbr_rgbs = [_image_for(ws, v.name, v.camera) for v in nviews]
     cams = [v.camera for v in nviews]
     if options.pose_check:
-        cams = _checked_cameras(ws, ref, ref_rgb, nviews, nbr_rgbs)
+        cams = _checked_cameras(ws, ref, ref_rgb, nviews, nbr_rgbs, {} if pose_check is None else pose_check)
     return build_sweep(
         ref_rgb,
         ref.camera,
@@ -239,11 +264,22 @@ def apply_consistency(ws: Workspace, plan: list[tuple[str, list[str]]]) -> list[
             maps[n] = DepthMap.load(ws.depth_path(n))
         return maps[n]
 
+    def swept(n: str, fixed: dict[str, Any]) -> DepthMap:
+        # a neighbour the view was swept against with a corrected pose (depth --pose-check) is
+        # compared at that pose: its map's own camera is the given one
+        dm = load(n)
+        if n not in fixed:
+            return dm
+        c = dm.camera
+        pose = np.asarray(fixed[n]["cam_from_world"], np.float64)
+        return dataclasses.replace(dm, camera=Camera(c.K, pose, c.width, c.height))
+
     done = []
     for name, others in plan:
         path = ws.depth_path(name)
-        rel = depth_disagreement(load(name), [load(n) for n in others])
         arrays = read_arrays(path)
+        fixed = meta_of(arrays).get("pose_check", {})
+        rel = depth_disagreement(load(name), [swept(n, fixed) for n in others])
         photo = arrays.get(CONFIDENCE_PHOTOMETRIC, arrays[CONFIDENCE]).astype(np.float32)
         arrays[CONFIDENCE_PHOTOMETRIC] = photo
         arrays[CONFIDENCE] = (photo * np.exp(-rel / CONSISTENCY_SCALE)).astype(np.float32)
@@ -421,11 +457,12 @@ def run_depth(
 
     def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:
         t0 = time.perf_counter()
-        sweep = prepare_sweep(ws, model, entry, options)
+        checked: dict[str, Any] = {}
+        sweep = prepare_sweep(ws, model, entry, options, checked)
         check_memory(entry.name, sweep.hw, options)
         t1 = time.perf_counter()
         lp = _infer(matcher, sweep)
-        meta_extra: dict[str, Any] = {}
+        meta_extra: dict[str, Any] = {"pose_check": checked} if checked else {}
         if options.two_pass_range:
             narrow = narrowed_range(lp, sweep.max_disparity, options)
             meta_extra["first_max_disparity"] = sweep.max_disparity
@@ -479,7 +516,8 @@ def run_sweep(
 
     def work(model: SparseModel, entry: ViewEntry, rep: StageReport) -> None:
         t0 = time.perf_counter()
-        sweep = prepare_sweep(ws, model, entry, options)
+        checked: dict[str, Any] = {}
+        sweep = prepare_sweep(ws, model, entry, options, checked)
         vols = np.stack([encode_volume(*sweep.warp(n)) for n in range(sweep.num_neighbors)])
         if vols.nbytes > SWEEP_SIZE_WARNING_BYTES:
             console.warn(
@@ -494,6 +532,7 @@ def run_sweep(
             K=sweep.ref_camera.K,
             cam_from_world=sweep.ref_camera.cam_from_world,
             neighbors=np.array(entry.neighbor_names(options.num_neighbors)),
+            pose_check=np.str_(json.dumps(checked)),
         )
         rep.add_time("sweep", time.perf_counter() - t0)
 
@@ -531,11 +570,17 @@ def run_infer(
 
     def work(model: SparseModel, entry: ViewEntry, rep: StageReport) -> None:
         t0 = time.perf_counter()
+        checked: dict[str, Any] = {}
         if ws.sweep_path(entry.name).exists():
             sweep = load_stored_sweep(ws, entry.name, device)
+            with np.load(ws.sweep_path(entry.name)) as z:
+                checked = json.loads(str(z["pose_check"])) if "pose_check" in z.files else {}
         else:
-            sweep = prepare_sweep(ws, model, entry, options)
+            sweep = prepare_sweep(ws, model, entry, options, checked)
         lp = matcher(sweep)
+        meta = _meta(entry, sweep, options, matcher.name)
+        if checked:
+            meta["pose_check"] = checked
         write_npz(
             ws.probs_path(entry.name),
             log_probs=lp.cpu().numpy().astype(np.float16),
@@ -543,7 +588,7 @@ def run_infer(
             disparities=sweep.disparities,
             K=sweep.ref_camera.K,
             cam_from_world=sweep.ref_camera.cam_from_world,
-            meta=np.str_(json.dumps(_meta(entry, sweep, options, matcher.name))),
+            meta=np.str_(json.dumps(meta)),
         )
         rep.add_time("infer", time.perf_counter() - t0)
 

@@ -65,7 +65,8 @@ def _grey(rgb: np.ndarray) -> tuple[np.ndarray, float]:
     g = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
     scale = min(1.0, MAX_SIDE / max(g.shape))
     if scale < 1.0:
-        g = cv2.resize(g, (round(g.shape[1] * scale), round(g.shape[0] * scale)), interpolation=cv2.INTER_AREA)
+        size = (round(g.shape[1] * scale), round(g.shape[0] * scale))
+        g = cv2.resize(g, size, interpolation=cv2.INTER_AREA)
     return g, scale
 
 

@@ -1,0 +1,82 @@
+"""depth's pose check: true poses are kept; a pose a degree off is re-estimated at the given scale."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deepmvs_cli import posecheck
+from deepmvs_cli.camera import Camera
+from deepmvs_cli.posecheck import check_pair
+
+
+def _rot(axis: int, deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    c, s = np.cos(a), np.sin(a)
+    i, j = [k for k in range(3) if k != axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def _rel(ref: Camera, nbr: Camera) -> tuple[np.ndarray, np.ndarray]:
+    R = nbr.R @ ref.R.T
+    return R, nbr.t - R @ ref.t
+
+
+def _angle(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+@pytest.fixture(scope="module")
+def pair():
+    from deepmvs_cli.synth import make_scene
+
+    scene = make_scene(seed=5, num_views=3, width=480, height=360, supersample=1)
+    return scene.views[0], scene.views[1]
+
+
+def test_true_poses_are_kept(pair):
+    ref, nbr = pair
+    chk = check_pair(ref.image, ref.camera, nbr.image, nbr.camera)
+    assert chk is not None and chk.inliers >= posecheck.MIN_INLIERS
+    assert chk.given_px < posecheck.GIVEN_MISS_PX and chk.corrected is None
+
+
+def test_a_pose_a_degree_off_is_re_estimated_with_the_given_scale(pair):
+    ref, nbr = pair
+    R_true, t_true = _rel(ref.camera, nbr.camera)
+    # the neighbour's given pose pitched by 1.2 degrees (in its own frame): the images move across
+    # the (near horizontal) epipolar lines. A yaw error moves them along the lines, where it looks
+    # like depth: the Sampson distance hardly sees it (0.29 px for 1.2 degrees here), so it is kept.
+    D = _rot(0, 1.2)
+    off = Camera(nbr.camera.K, np.c_[D @ nbr.camera.R, D @ nbr.camera.t], nbr.camera.width, nbr.camera.height)
+    chk = check_pair(ref.image, ref.camera, nbr.image, off)
+    assert chk is not None and chk.given_px > posecheck.GIVEN_MISS_PX and chk.corrected is not None
+    assert chk.fitted_px < 0.5 * chk.given_px
+    R_new, t_new = _rel(ref.camera, chk.corrected)
+    R_off, t_off = _rel(ref.camera, off)
+    assert _angle(R_new @ R_true.T) < 0.3 < _angle(R_off @ R_true.T)  # back near the truth
+    assert np.isclose(np.linalg.norm(t_new), np.linalg.norm(t_off))  # the given metric scale
+    cos = t_new @ t_true / np.linalg.norm(t_new) / np.linalg.norm(t_true)
+    assert np.degrees(np.arccos(min(1.0, cos))) < 3.0
+    assert np.array_equal(chk.corrected.K, off.K)
+
+
+def test_blank_images_cannot_be_checked(pair):
+    ref, nbr = pair
+    blank = np.full_like(ref.image, 128)
+    assert check_pair(blank, ref.camera, blank, nbr.camera) is None
+
+
+def test_features_are_cached_per_key(pair, monkeypatch):
+    ref, _ = pair
+    posecheck._features.clear()
+    a = posecheck.features(ref.image, ("ws", "a"))
+
+    def grey(*_):  # noqa: ANN002, ANN202
+        raise AssertionError("features recomputed")
+
+    monkeypatch.setattr(posecheck, "_grey", grey)
+    b = posecheck.features(ref.image, ("ws", "a"))
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
