@@ -1,7 +1,7 @@
 """abs_rel etc. on ../shared/data/demon_test_dev with the given poses (view 0 = reference).
 
 Usage: .venv/bin/python benchmarks/demon_dev.py [--method classical] [--image-height 480] [--no-crf]
-       [--aggregate none|sgm|guided] [--prior [--prior-options JSON]]
+       [--aggregate none|sgm|guided] [--prior [--prior-options JSON]] [--no-pose-check]
 Prints one row per sample and the per-group means (GT masked to [0.5, 10] m, max disparity 2).
 """
 
@@ -32,6 +32,7 @@ def main() -> None:
     ap.add_argument("--aggregate", default="guided", choices=["none", "sgm", "guided"])
     ap.add_argument("--prior", action="store_true", help="sfm --known-poses points, then depth --prior")
     ap.add_argument("--prior-options", default="{}", help="PriorOptions fields as JSON")
+    ap.add_argument("--no-pose-check", action="store_true", help="sweep with the given poses as they are")
     args = ap.parse_args()
     if not DATA.is_dir():
         sys.exit(f"skipped: {DATA} not found")
@@ -43,6 +44,7 @@ def main() -> None:
         aggregate=args.aggregate,
         device="auto",
         prior=args.prior,
+        pose_check=not args.no_pose_check,
         prior_options=PriorOptions(**json.loads(args.prior_options)),
     )
     rows = []

@@ -156,6 +156,17 @@ def narrowed_range(log_probs: torch.Tensor, max_disparity: float, options: Depth
     return new if new < 0.8 * max_disparity else None
 
 
+def poses_from_mapping(ws: Workspace) -> bool:
+    """Whether ``deepmvs sfm`` estimated this workspace's poses from its images (incremental mapping
+    with bundle adjustment, no ``--known-poses``): they fit the images by construction, so the pose
+    check is skipped. Given poses (``--known-poses``, a written posed workspace) are checked."""
+    try:
+        log = json.loads(ws.log_path("sfm").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(log, dict) and not (log.get("options") or {}).get("known_poses")
+
+
 def _checked_cameras(
     ws: Workspace,
     ref,  # noqa: ANN001 - a sparse.View
@@ -217,7 +228,7 @@ def prepare_sweep(
     ref_rgb = _image_for(ws, ref.name, ref.camera)
     nbr_rgbs = [_image_for(ws, v.name, v.camera) for v in nviews]
     cams = [v.camera for v in nviews]
-    if options.pose_check:
+    if options.pose_check and not poses_from_mapping(ws):
         cams = _checked_cameras(ws, ref, ref_rgb, nviews, nbr_rgbs, {} if pose_check is None else pose_check)
     return build_sweep(
         ref_rgb,
