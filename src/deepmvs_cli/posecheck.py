@@ -8,12 +8,15 @@ RGB-D samples misses their own SIFT matches by 1.0-8.6 px (median Sampson distan
 and synthetic samples' poses fit them to 0.1-0.2 px (``benchmarks/pose_check.py``).
 
 For each (reference, neighbour) pair: SIFT features and a ratio-test match (OpenCV), the essential
-matrix by RANSAC (OpenCV's five-point solver) in normalised coordinates, the relative pose it implies
-(``cv2.recoverPose``). Only where the given pose clearly misses the matches and the estimated one
-fits them (:data:`GIVEN_MISS_PX`, :data:`FIT_RATIO`, at least :data:`MIN_INLIERS` inliers, a bounded
-change) the neighbour is swept with a corrected camera: the estimated relative rotation and
-translation direction with the given translation length (the metric scale stays the given one) and
-the given intrinsics; the reference camera is never changed, so the map stays in its frame.
+matrix by RANSAC (OpenCV's USAC, five-point solver) in normalised coordinates for the inliers, and
+the given relative pose moved as little as those inliers need (:func:`refine_relative_pose`). Only
+where the given pose clearly misses the matches and the moved one fits them (:data:`GIVEN_MISS_PX`,
+:data:`FIT_RATIO`, at least :data:`MIN_INLIERS` inliers, a bounded change) the neighbour is swept
+with the corrected camera: the new relative rotation and translation direction with the given
+translation length (the metric scale stays the given one) and the given intrinsics; the reference
+camera is never changed, so the map stays in its frame. On 19 posed RGB-D pairs of
+``../shared/data/train`` the check takes abs_rel from 0.359 to 0.227 and leaves the exactly posed
+(rendered) pairs alone.
 
 Conventions: ``Camera.K`` and OpenCV keypoints both put pixel centres at integer coordinates;
 ``cam_from_world`` maps world points to camera coordinates (x' = R x + t).
@@ -38,6 +41,14 @@ MIN_INLIERS = 30
 #: and a change of at most this many degrees of rotation / translation direction.
 MAX_ROTATION_CHANGE = 5.0
 MAX_DIRECTION_CHANGE = 45.0
+#: The corrected pose is the given one moved as little as the matches need: least squares on their
+#: Sampson distances plus a prior of this standard deviation (radians) on the rotation change and on
+#: the translation direction's change. Chosen on 19 posed RGB-D pairs of ../shared/data/train
+#: (benchmarks/pose_check.py --train): abs_rel 0.359 without the check, 0.227 with this prior, 0.243
+#: starting from RANSAC's pose without one (with a small baseline the matches hardly fix the
+#: translation direction, and RANSAC's varies by 10-20 degrees between samples).
+PRIOR_ROTATION = np.radians(0.5)
+PRIOR_DIRECTION = np.radians(5.0)
 #: Features per image; images are matched at most this many pixels on their long side.
 NUM_FEATURES = 4000
 MAX_SIDE = 1024
@@ -109,6 +120,47 @@ def _fundamental(K1: np.ndarray, K2: np.ndarray, R: np.ndarray, t: np.ndarray) -
     return np.linalg.inv(K2).T @ _skew(t) @ R @ np.linalg.inv(K1)
 
 
+def _signed_sampson(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    Fx1 = F @ x1
+    Ftx2 = F.T @ x2
+    num = np.sum(x2 * Fx1, 0)
+    return num / np.sqrt(np.maximum(Fx1[0] ** 2 + Fx1[1] ** 2 + Ftx2[0] ** 2 + Ftx2[1] ** 2, 1e-300))
+
+
+def refine_relative_pose(
+    K1: np.ndarray, K2: np.ndarray, R: np.ndarray, t: np.ndarray, a: np.ndarray, b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Move a relative pose (R, t) as little as the correspondences a <-> b (pixels) need: least
+    squares (scipy, robust soft-L1 loss at 1 px) on their Sampson distances plus the priors
+    :data:`PRIOR_ROTATION` / :data:`PRIOR_DIRECTION` on a rotation increment and on the change of
+    the translation direction. Returns (R', unit t'). Hand-written because OpenCV has no calibrated
+    two-view pose refinement and pycolmap's bundle adjustment needs triangulated tracks, which a
+    pose a few pixels off does not give (they are filtered against that pose)."""
+    from scipy.optimize import least_squares
+
+    t = t / np.linalg.norm(t)
+    u1 = np.cross(t, [1.0, 0.0, 0.0] if abs(t[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u1 /= np.linalg.norm(u1)
+    u2 = np.cross(t, u1)
+    x1 = np.c_[a, np.ones(len(a))].T
+    x2 = np.c_[b, np.ones(len(b))].T
+
+    def pose(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        dR, _ = cv2.Rodrigues(p[:3])
+        tt = t + p[3] * u1 + p[4] * u2
+        return dR @ R, tt / np.linalg.norm(tt)
+
+    def res(p: np.ndarray) -> np.ndarray:
+        Rp, tp = pose(p)
+        return _signed_sampson(_fundamental(K1, K2, Rp, tp), x1, x2)
+
+    def res_prior(p: np.ndarray) -> np.ndarray:
+        return np.r_[res(p), p[:3] / PRIOR_ROTATION, p[3:] / PRIOR_DIRECTION]
+
+    sol = least_squares(res_prior, np.zeros(5), loss="soft_l1", f_scale=1.0, method="trf", x_scale=1e-2)
+    return pose(sol.x)
+
+
 def _angle(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
@@ -137,19 +189,22 @@ def check_pair(
     na = cv2.undistortPoints(a.reshape(-1, 1, 2), K1, None).reshape(-1, 2)
     nb = cv2.undistortPoints(b.reshape(-1, 1, 2), K2, None).reshape(-1, 2)
     f = 0.5 * (K1[0, 0] + K1[1, 1] + K2[0, 0] + K2[1, 1]) / 2.0
-    try:  # OpenCV's RANSAC state is fixed per call: the same images give the same answer
-        E, mask = cv2.findEssentialMat(na, nb, np.eye(3), cv2.RANSAC, 0.999, 1.0 / f)
+    # OpenCV's USAC (its RANSAC framework, five-point minimal solver, seeded per call: the same
+    # images give the same answer). Plain cv2.RANSAC aborts the whole estimation on one degenerate
+    # minimal sample (an assertion in its polynomial solver) on 2 of the 12 DeMoN dev pairs.
+    try:
+        E, mask = cv2.findEssentialMat(na, nb, np.eye(3), cv2.USAC_DEFAULT, 0.999, 1.0 / f)
         if E is None or E.shape != (3, 3) or mask is None:
             return None
-        _, R_est, t_est, mask = cv2.recoverPose(E, na, nb, np.eye(3), mask=mask.copy())
-    except cv2.error:  # degenerate samples (the five-point solver's polynomial has no roots)
+    except cv2.error:  # a degenerate configuration (e.g. every match on one line)
         return None
     inl = mask.ravel() > 0
     if inl.sum() < MIN_INLIERS:
         return None
     R_given = nbr_cam.R @ ref_cam.R.T
     t_given = nbr_cam.t - R_given @ ref_cam.t
-    t_est = t_est.ravel()
+    # RANSAC's pose only tells the inliers apart; the correction starts from the given pose
+    R_est, t_est = refine_relative_pose(K1, K2, R_given, t_given, a[inl], b[inl])
     given = float(np.median(sampson_px(_fundamental(K1, K2, R_given, t_given), a[inl], b[inl])))
     fitted = float(np.median(sampson_px(_fundamental(K1, K2, R_est, t_est), a[inl], b[inl])))
     rot = _angle(R_est @ R_given.T)

@@ -1,0 +1,92 @@
+"""How far the given poses of the DeMoN dev pairs miss their own images (``depth --pose-check``).
+
+Usage: .venv/bin/python benchmarks/pose_check.py [--train]
+
+For each sample (view 0 = reference, view 1 its neighbour, given poses, full resolution): the
+pose check of ``deepmvs_cli.posecheck.check_pair`` -- RANSAC inliers, the median Sampson distance (px)
+of the given and of the re-estimated relative pose, the change in rotation and translation direction,
+and whether ``depth`` would sweep with the re-estimated pose. With ``../shared/data`` absent it says
+so and stops.
+
+``--train``: the tuning set instead (no evaluation data): the 19 posed RGB-D pairs that
+``benchmarks/tune_prior.py`` draws from ``../shared/data/train`` by its fixed rule, each scored as a
+DeMoN-style pair (max disparity 2, height 480, GT in [0.5, 10] m) with ``--no-pose-check`` and with
+the check: abs_rel per pair and the mean.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from deepmvs_cli.datasets import load_demon_sample
+from deepmvs_cli.posecheck import check_pair
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demon_test_dev"
+
+
+def train() -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import tune_prior as tp
+
+    from deepmvs_cli.depth import DepthOptions
+    from deepmvs_cli.eval import score_posed_sample
+    from deepmvs_cli.workspace import Workspace
+
+    if not tp.TRAIN.is_dir():
+        sys.exit(f"skipped: {tp.TRAIN} not found")
+    rows = []
+    print(f"{'sequence':20s} {'i':>3s} {'j':>3s} {'motion px':>9s} {'off':>6s} {'on':>6s}  check")
+    for seq_name, count in tp.PAIRS_PER_SEQUENCE.items():
+        seq = tp.TRAIN / seq_name
+        for i, j, motion in tp.draw_pairs(seq, count):
+            s = tp.pair_sample(seq, i, j)
+            c = check_pair(s.images[0], s.cameras[0], s.images[1], s.cameras[1])
+            res = []
+            for on in (False, True):
+                with tempfile.TemporaryDirectory() as tmp:
+                    opts = DepthOptions(image_height=480, pose_check=on)
+                    res.append(score_posed_sample(s, Workspace(Path(tmp) / "ws"), opts, 0.5, 10.0)["abs_rel"])
+            info = "-" if c is None else f"{c.inliers} inliers, {c.given_px:.2f} -> {c.fitted_px:.2f} px"
+            if c is not None and c.corrected is not None:
+                info += f", corrected ({c.rotation_change:.2f} / {c.direction_change:.1f} deg)"
+            row = f"{seq_name:20s} {i:3d} {j:3d} {motion:9.1f} {res[0]:6.3f} {res[1]:6.3f}"
+            print(f"{row}  {info}", flush=True)
+            rows.append(res)
+    r = np.array(rows)
+    off, on = r[:, 0].mean(), r[:, 1].mean()
+    print(f"mean abs_rel: --no-pose-check {off:.3f}, --pose-check {on:.3f} ({len(r)} pairs)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--train", action="store_true", help="the train pairs, with and without the check")
+    if ap.parse_args().train:
+        train()
+        return
+    if not DATA.is_dir():
+        sys.exit(f"skipped: {DATA} not found")
+    head = f"{'sample':22s} {'inliers':>7s} {'given px':>8s} {'fitted px':>9s} {'rot deg':>7s} {'dir deg':>7s}"
+    print(f"{head}  swept with")
+    for name in (DATA / "samples.txt").read_text().split():
+        s = load_demon_sample(DATA / name)
+        t0 = time.perf_counter()
+        c = check_pair(s.images[0], s.cameras[0], s.images[1], s.cameras[1])
+        sec = time.perf_counter() - t0
+        if c is None:
+            print(f"{name:22s} {'-':>7s} {'too few matches to tell':>35s}  given pose ({sec:.2f} s)")
+            continue
+        used = "re-estimated" if c.corrected is not None else "given"
+        print(
+            f"{name:22s} {c.inliers:7d} {c.given_px:8.2f} {c.fitted_px:9.2f} {c.rotation_change:7.2f} "
+            f"{c.direction_change:7.1f}  {used} pose ({sec:.2f} s)"
+        )
+
+
+if __name__ == "__main__":
+    main()
