@@ -71,7 +71,8 @@ def main() -> None:
         return
     if not DATA.is_dir():
         sys.exit(f"skipped: {DATA} not found")
-    head = f"{'sample':22s} {'inliers':>7s} {'given px':>8s} {'fitted px':>9s} {'rot deg':>7s} {'dir deg':>7s}"
+    head = f"{'sample':22s} {'inliers':>7s} {'given px':>8s} {'fitted px':>9s} {'rot deg':>7s}"
+    head += f" {'dir deg':>7s}"
     print(f"{head}  swept with")
     for name in (DATA / "samples.txt").read_text().split():
         s = load_demon_sample(DATA / name)
