@@ -259,3 +259,22 @@ def test_models_with_the_same_file_name_get_distinct_columns():
     labels = [r[0] for r in runs]
     assert labels == ["classical", "deepmvs:a/best", "deepmvs:b/best", "deepmvs:final"]
     assert len({r[0] for r in runs}) == len(runs)
+
+
+def test_a_posed_workspace_gets_the_sample_files_bytes(tmp_path):
+    """A DeMoN sample written as a workspace keeps its JPEG files as they are (re-encoding them
+    would change the pixels every method is scored on)."""
+    from deepmvs_cli.datasets import load_demon_sample, write_posed_workspace
+    from deepmvs_cli.workspace import Workspace
+
+    folder = tmp_path / "mvs_00001"
+    _write_demon(folder, seed=2, z=3.0)
+    for png in sorted(folder.glob("*.png")):  # as the DeMoN files are: JPEG
+        cv2.imwrite(str(png.with_suffix(".jpg")), cv2.imread(str(png)), [cv2.IMWRITE_JPEG_QUALITY, 80])
+        png.unlink()
+    sample = load_demon_sample(folder)
+    assert [p.suffix for p in sample.sources] == [".jpg", ".jpg"]
+    ws = Workspace(tmp_path / "ws")
+    write_posed_workspace(ws, sample)
+    for name, src in zip(sample.names, sample.sources, strict=True):
+        assert ws.image_path(name).read_bytes() == src.read_bytes()

@@ -29,6 +29,9 @@ class PosedSample:
     images: list[np.ndarray]  # (H, W, 3) uint8 RGB
     cameras: list[Camera]
     depths: list[np.ndarray | None]
+    # the files the images were read from (None: made in memory): a posed workspace gets their
+    # bytes, not a re-encoded JPEG of the pixels
+    sources: list[Path | None] | None = None
 
 
 # Ground-truth depth files: the one lookup rule, used by eval, report, training and the DeMoN reader.
@@ -97,7 +100,7 @@ def load_demon_sample(folder: Path) -> PosedSample:
         rgbs.append(rgb)
         cams.append(Camera(Kidx, pose, rgb.shape[1], rgb.shape[0]))
         depths.append(None if d is None else load_gt_depth(d))
-    return PosedSample(names, rgbs, cams, depths)
+    return PosedSample(names, rgbs, cams, depths, sources=images)
 
 
 def write_posed_workspace(ws: Workspace, sample: PosedSample, overwrite: bool = False) -> None:
@@ -106,11 +109,15 @@ def write_posed_workspace(ws: Workspace, sample: PosedSample, overwrite: bool = 
     beside its destination and renamed into place."""
     if ws.has_model() and not overwrite:
         return
+    sources = sample.sources or [None] * len(sample.names)
     with atomic_dir(ws.images_dir) as tmp_images:
-        for name, img in zip(sample.names, sample.images, strict=True):
+        for name, img, src in zip(sample.names, sample.images, sources, strict=True):
             out = tmp_images / name
             out.parent.mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            if src is not None and Path(src).suffix.lower() == out.suffix.lower():
+                shutil.copyfile(src, out)  # the file's own bytes (a JPEG re-encode would lose detail)
+            else:
+                cv2.imwrite(str(out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     with atomic_dir(ws.sparse_dir) as tmp_sparse:
         write_model(tmp_sparse, sample.names, sample.cameras)
 
@@ -163,7 +170,7 @@ def load_scannet_mvs2d(folder: Path) -> PosedSample:
         imgs.append(img)
         cams.append(Camera(K, pose, img.shape[1], img.shape[0]))
         depths.append(read_unchanged(d).astype(np.float32) / 1000.0 if d.exists() else None)
-    return PosedSample(names, imgs, cams, depths)
+    return PosedSample(names, imgs, cams, depths, sources=[folder / "rgb" / n for n in names])
 
 
 def load_tum_style_rgbd(folder: Path, K: np.ndarray, depth_scale: float, depth_ext: str) -> PosedSample:
@@ -183,4 +190,4 @@ def load_tum_style_rgbd(folder: Path, K: np.ndarray, depth_scale: float, depth_e
         imgs.append(img)
         cams.append(Camera(K, np.c_[R, t], img.shape[1], img.shape[0]))
         depths.append(None if d is None else d.astype(np.float32) / depth_scale)
-    return PosedSample(names, imgs, cams, depths)
+    return PosedSample(names, imgs, cams, depths, sources=[folder / "color" / n for n in names])
