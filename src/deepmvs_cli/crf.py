@@ -437,9 +437,10 @@ def guided_crf_refine(
     if subplane:
         lab = np.clip(labels, 1, D - 2)
         three = [np.take_along_axis(vol, (lab + k)[None], 0)[0] for k in (-1, 0, 1)]
-        if f0 is not None:  # back to the aggregated log-probabilities: minus each plane's message
-            F0 = cv2.resize(f0.numpy(), (W, H), interpolation=cv2.INTER_LINEAR)
-            F1 = cv2.resize(f1.numpy(), (W, H), interpolation=cv2.INTER_LINEAR)
+        if f0 is not None:  # back to the aggregated log-probabilities: minus each plane's message,
+            # upsampled the way the planes got it (CRF grid -> matching grid -> full resolution)
+            F0 = cv2.resize(F0m, (W, H), interpolation=cv2.INTER_LINEAR)
+            F1 = cv2.resize(F1m, (W, H), interpolation=cv2.INTER_LINEAR)
             three = [
                 t - (alpha[lab + k] * F0 + beta[lab + k] * F1) for t, k in zip(three, (-1, 0, 1), strict=True)
             ]
