@@ -69,14 +69,22 @@ def test_blank_images_cannot_be_checked(pair):
     assert check_pair(blank, ref.camera, blank, nbr.camera) is None
 
 
-def test_features_are_cached_per_key(pair, monkeypatch):
-    ref, _ = pair
+def test_features_are_cached_by_image_content(pair, monkeypatch):
+    ref, nbr = pair
     posecheck._features.clear()
-    a = posecheck.features(ref.image, ("ws", "a"))
+    a = posecheck.features(ref.image)
 
     def grey(*_):  # noqa: ANN002, ANN202
         raise AssertionError("features recomputed")
 
-    monkeypatch.setattr(posecheck, "_grey", grey)
-    b = posecheck.features(ref.image, ("ws", "a"))
+    with monkeypatch.context() as m:
+        m.setattr(posecheck, "_grey", grey)
+        b = posecheck.features(ref.image.copy())  # the same pixels: from the cache
     assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    c = posecheck.features(nbr.image)  # other pixels: computed
+    assert not np.array_equal(a[0], c[0]) and len(posecheck._features) == 2
+
+
+def test_no_baseline_is_not_checked(pair):
+    ref, _ = pair
+    assert check_pair(ref.image, ref.camera, ref.image, ref.camera) is None

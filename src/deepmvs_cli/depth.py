@@ -168,7 +168,6 @@ def poses_from_mapping(ws: Workspace) -> bool:
 
 
 def _checked_cameras(
-    ws: Workspace,
     ref,  # noqa: ANN001 - a sparse.View
     ref_rgb: np.ndarray,
     nviews: list,
@@ -183,7 +182,7 @@ def _checked_cameras(
 
     cams = []
     for v, rgb in zip(nviews, nbr_rgbs, strict=True):
-        chk = check_pair(ref_rgb, ref.camera, rgb, v.camera, (str(ws.root), ref.name), (str(ws.root), v.name))
+        chk = check_pair(ref_rgb, ref.camera, rgb, v.camera)
         if chk is not None and chk.corrected is not None:
             console.warn(
                 f"depth: {ref.name}: the given pose of neighbour {v.name} misses the images by "
@@ -229,7 +228,7 @@ def prepare_sweep(
     nbr_rgbs = [_image_for(ws, v.name, v.camera) for v in nviews]
     cams = [v.camera for v in nviews]
     if options.pose_check and not poses_from_mapping(ws):
-        cams = _checked_cameras(ws, ref, ref_rgb, nviews, nbr_rgbs, {} if pose_check is None else pose_check)
+        cams = _checked_cameras(ref, ref_rgb, nviews, nbr_rgbs, {} if pose_check is None else pose_check)
     return build_sweep(
         ref_rgb,
         ref.camera,

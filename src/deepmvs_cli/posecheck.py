@@ -24,6 +24,7 @@ Conventions: ``Camera.K`` and OpenCV keypoints both put pixel centres at integer
 
 from __future__ import annotations
 
+import hashlib
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -81,10 +82,12 @@ def _grey(rgb: np.ndarray) -> tuple[np.ndarray, float]:
     return g, scale
 
 
-def features(rgb: np.ndarray, key: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(n, 2) SIFT keypoints in ``rgb``'s pixel coordinates and their (n, 128) descriptors; cached
-    per ``key`` (an image is the neighbour of several references in one ``depth --all``)."""
-    if key is not None and key in _features:
+def features(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 2) SIFT keypoints in ``rgb``'s pixel coordinates and their (n, 128) descriptors; cached by
+    the image's content (an image is the neighbour of several references in one ``depth --all``)."""
+    rgb = np.ascontiguousarray(rgb)
+    key = (rgb.shape, str(rgb.dtype), hashlib.blake2b(rgb.data, digest_size=16).digest())
+    if key in _features:
         _features.move_to_end(key)
         pts, desc, _ = _features[key]
         return pts, desc
@@ -93,10 +96,9 @@ def features(rgb: np.ndarray, key: tuple | None = None) -> tuple[np.ndarray, np.
     # keypoints of a resized image: back to full-resolution pixel centres
     pts = (np.array([k.pt for k in kps], np.float64).reshape(-1, 2) + 0.5) / scale - 0.5
     desc = np.zeros((0, 128), np.float32) if desc is None else desc
-    if key is not None:
-        _features[key] = (pts, desc, scale)
-        while len(_features) > _CACHE_SIZE:
-            _features.popitem(last=False)
+    _features[key] = (pts, desc, scale)
+    while len(_features) > _CACHE_SIZE:
+        _features.popitem(last=False)
     return pts, desc
 
 
@@ -166,17 +168,18 @@ def _angle(R: np.ndarray) -> float:
 
 
 def check_pair(
-    ref_rgb: np.ndarray,
-    ref_cam: Camera,
-    nbr_rgb: np.ndarray,
-    nbr_cam: Camera,
-    ref_key: tuple | None = None,
-    nbr_key: tuple | None = None,
+    ref_rgb: np.ndarray, ref_cam: Camera, nbr_rgb: np.ndarray, nbr_cam: Camera
 ) -> PoseCheck | None:
     """Check ``nbr_cam``'s pose relative to ``ref_cam`` against the two images (each at its camera's
-    size). None where there are too few matches to tell."""
-    pa, da = features(ref_rgb, ref_key)
-    pb, db = features(nbr_rgb, nbr_key)
+    size). None where there are too few matches to tell, or no baseline (a pure rotation has no
+    epipolar geometry to check against)."""
+    R_given = nbr_cam.R @ ref_cam.R.T
+    t_given = nbr_cam.t - R_given @ ref_cam.t
+    length = float(np.linalg.norm(t_given))
+    if length <= 1e-12:
+        return None
+    pa, da = features(ref_rgb)
+    pb, db = features(nbr_rgb)
     if len(pa) < MIN_INLIERS or len(pb) < MIN_INLIERS:
         return None
     pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=2)
@@ -201,14 +204,11 @@ def check_pair(
     inl = mask.ravel() > 0
     if inl.sum() < MIN_INLIERS:
         return None
-    R_given = nbr_cam.R @ ref_cam.R.T
-    t_given = nbr_cam.t - R_given @ ref_cam.t
     # RANSAC's pose only tells the inliers apart; the correction starts from the given pose
     R_est, t_est = refine_relative_pose(K1, K2, R_given, t_given, a[inl], b[inl])
     given = float(np.median(sampson_px(_fundamental(K1, K2, R_given, t_given), a[inl], b[inl])))
     fitted = float(np.median(sampson_px(_fundamental(K1, K2, R_est, t_est), a[inl], b[inl])))
     rot = _angle(R_est @ R_given.T)
-    length = float(np.linalg.norm(t_given))
     cosd = float(t_est @ t_given) / max(length, 1e-12)
     direction = float(np.degrees(np.arccos(np.clip(cosd, -1.0, 1.0))))
     corrected = None
@@ -217,7 +217,6 @@ def check_pair(
         and fitted <= FIT_RATIO * given
         and rot <= MAX_ROTATION_CHANGE
         and direction <= MAX_DIRECTION_CHANGE
-        and length > 0
     ):
         R_new = R_est @ ref_cam.R
         t_new = R_est @ ref_cam.t + length * t_est
