@@ -148,8 +148,11 @@ def test_views_go_to_ray_in_groups_and_each_comes_back_once(tmp_path, monkeypatc
         sizes.append((n, sec, slots))
         return 3
 
+    marker, driver = tmp_path / "ray-is-up", os.getpid()
+
     def connect(address):  # noqa: ANN001, ANN202 - the brief's local test cluster
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        marker.write_text("up")
         return ray
 
     def touch(entry):  # noqa: ANN001, ANN202 - a stand-in for the per-view function
@@ -157,6 +160,10 @@ def test_views_go_to_ray_in_groups_and_each_comes_back_once(tmp_path, monkeypatc
 
         time.sleep(0.2)
         Path(entry["dir"], entry["name"]).write_text(str(os.getpid()))
+        t0 = time.monotonic()
+        later = entry["name"] != "00"  # the driver's first view is timed; the next waits for Ray
+        while later and os.getpid() == driver and not marker.exists() and time.monotonic() - t0 < 120:
+            time.sleep(0.01)  # (so views are left for Ray however slowly it starts)
         return entry["name"], {"t": 0.2}, None, False
 
     monkeypatch.setattr(distributed, "group_size", size)
