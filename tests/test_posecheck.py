@@ -88,3 +88,34 @@ def test_features_are_cached_by_image_content(pair, monkeypatch):
 def test_no_baseline_is_not_checked(pair):
     ref, _ = pair
     assert check_pair(ref.image, ref.camera, ref.image, ref.camera) is None
+
+
+def test_depth_sweeps_a_pose_that_misses_with_the_corrected_one_and_records_it(pair, tmp_path, capsys):
+    import dataclasses
+    import json
+
+    from deepmvs_cli.datasets import PosedSample, write_posed_workspace
+    from deepmvs_cli.depth import DepthOptions, run_depth
+    from deepmvs_cli.select_views import SelectOptions, run_select
+    from deepmvs_cli.workspace import Workspace
+
+    ref, nbr = pair
+    D = _rot(0, 1.2)
+    off = Camera(nbr.camera.K, np.c_[D @ nbr.camera.R, D @ nbr.camera.t], nbr.camera.width, nbr.camera.height)
+    sample = PosedSample([ref.name, nbr.name], [ref.image, nbr.image], [ref.camera, off], [None, None])
+    opts = DepthOptions(max_disparity=1.0, num_disparities=32, image_height=0, num_neighbors=1)
+    metas = {}
+    for on in (True, False):
+        ws = Workspace(tmp_path / f"ws-{on}")
+        write_posed_workspace(ws, sample)
+        run_select(ws, SelectOptions())
+        run_depth(ws, [ref.name], False, dataclasses.replace(opts, pose_check=on))
+        with np.load(ws.depth_path(ref.name)) as z:
+            metas[on] = json.loads(str(z["meta"]))
+    fixed = metas[True]["pose_check"][nbr.name]
+    assert fixed["given_px"] > 0.5 > fixed["fitted_px"] and fixed["inliers"] >= posecheck.MIN_INLIERS
+    R_new = np.asarray(fixed["cam_from_world"])[:, :3] @ ref.camera.R.T
+    R_true = nbr.camera.R @ ref.camera.R.T
+    assert _angle(R_new @ R_true.T) < 0.3  # swept with (nearly) the true relative rotation
+    assert "pose_check" not in metas[False]
+    assert "misses the images" in capsys.readouterr().err

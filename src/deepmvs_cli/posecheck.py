@@ -205,7 +205,12 @@ def check_pair(
     if inl.sum() < MIN_INLIERS:
         return None
     # RANSAC's pose only tells the inliers apart; the correction starts from the given pose
-    R_est, t_est = refine_relative_pose(K1, K2, R_given, t_given, a[inl], b[inl])
+    try:
+        R_est, t_est = refine_relative_pose(K1, K2, R_given, t_given, a[inl], b[inl])
+    except (ValueError, np.linalg.LinAlgError):  # non-finite residuals of a degenerate set: no verdict
+        return None
+    if not (np.all(np.isfinite(R_est)) and np.all(np.isfinite(t_est))):
+        return None
     given = float(np.median(sampson_px(_fundamental(K1, K2, R_given, t_given), a[inl], b[inl])))
     fitted = float(np.median(sampson_px(_fundamental(K1, K2, R_est, t_est), a[inl], b[inl])))
     rot = _angle(R_est @ R_given.T)
