@@ -127,6 +127,20 @@ def test_ray_tasks_equal_the_serial_run_and_survive_a_dying_worker(three, tmp_pa
         ray.shutdown()
 
 
+def test_a_task_logs_at_the_drivers_verbosity_with_its_thread_budget():
+    import torch
+
+    from deepmvs_cli import console, distributed
+
+    before, threads = console.verbosity(), torch.get_num_threads()
+    try:
+        seen = distributed._task(lambda _: (console.verbosity(), torch.get_num_threads()), None, 1, 0)
+    finally:
+        console.set_verbosity(before)
+        torch.set_num_threads(threads)
+    assert seen == (0, 1)
+
+
 def test_group_size_aims_at_task_seconds_but_keeps_every_worker_busy():
     from deepmvs_cli.distributed import TASK_SECONDS, TASKS_PER_SLOT, group_size
 

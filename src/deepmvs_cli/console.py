@@ -17,6 +17,11 @@ def set_verbosity(level: int) -> None:
     _verbosity = level
 
 
+def verbosity() -> int:
+    """The current level (a Ray task gets the driver's, see ``distributed``)."""
+    return _verbosity
+
+
 def info(msg: str) -> None:
     if _verbosity >= 1:
         console.print(msg)

@@ -47,7 +47,9 @@ def _ray() -> Any:
 def _connect(address: str) -> Any:
     ray = _ray()
     if not ray.is_initialized():
-        kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+        # the tasks' warnings (a corrected pose, a fallback range) reach the user's stderr, prefixed
+        # with the worker; they log at the driver's verbosity (_task)
+        kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
         if address == "auto" and not os.environ.get("RAY_ADDRESS"):
             # no cluster named: join one running on this machine, else start a local one
             try:
@@ -65,13 +67,15 @@ def _connect(address: str) -> Any:
 TaskResult = tuple[str, dict[str, float], str | None, bool]  # name, timings, error, is an input error
 
 
-def _task(fn: Callable[[Any], Any], item: Any, threads: int) -> Any:
-    """One task in a Ray worker: ``fn(item)`` with this worker's thread budget."""
+def _task(fn: Callable[[Any], Any], item: Any, threads: int, verbosity: int = 1) -> Any:
+    """One task in a Ray worker: ``fn(item)`` with this worker's thread budget, logging at the
+    driver's verbosity (``-q`` quiets the workers too)."""
     import cv2
     import torch
 
     torch.set_num_threads(threads)  # workers sharing a node must not fight over its cores
     cv2.setNumThreads(threads)
+    console.set_verbosity(verbosity)
     return fn(item)
 
 
@@ -81,7 +85,8 @@ def _submit(
     remote = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=TASK_RETRIES)(_task)
     fn_ref = ray.put(fn)  # shipped once (with the model and the matcher), not once per task
     threads = max(1, int(cpus))
-    pending = [remote.remote(fn_ref, e, threads) for e in items]
+    level = console.verbosity()
+    pending = [remote.remote(fn_ref, e, threads, level) for e in items]
     console.info(f"ray: {len(pending)} {what} task(s), {cpus:g} CPU / {gpus:g} GPU each")
     return pending
 
