@@ -46,6 +46,8 @@ def _ray() -> Any:
 
 def _connect(address: str) -> Any:
     ray = _ray()
+    if not console.console.is_terminal:  # a log file or a pipe: the workers' prefixes without colour
+        os.environ.setdefault("RAY_COLOR_PREFIX", "0")
     if not ray.is_initialized():
         # the tasks' warnings (a corrected pose, a fallback range) reach the user's stderr, prefixed
         # with the worker; they log at the driver's verbosity (_task)
