@@ -110,14 +110,20 @@ FUSED_SMALL = 100_000
 PLANE_CHUNKS = 8  # the plane loops' fixed split (sums over planes add up in the same order on any threads)
 
 
+def contiguous_chunks(n: int, parts: int) -> list[range]:
+    """range(n) cut into ``parts`` contiguous chunks of near-equal size; the cuts depend on n and
+    ``parts`` only (not on how many threads or workers run them)."""
+    cuts = np.linspace(0, n, parts + 1).round().astype(int)
+    return [range(cuts[i], cuts[i + 1]) for i in range(parts)]
+
+
 def _over_planes(fn: Callable[[range], Any], num_planes: int, threads: int = 0) -> list[Any]:
     """``fn`` on :data:`PLANE_CHUNKS` contiguous chunks of range(num_planes), in order, spread over
     torch's threads (a Ray task with --ray-cpus 1 sets 1). The chunks do not depend on the thread
     count, so neither do the results (a Ray run equals the serial run bit for bit). OpenCV and numpy
     release the GIL, so the chunks overlap. ``threads``: at most this many (0: torch's count)."""
     n = max(1, min(PLANE_CHUNKS, num_planes))
-    cuts = np.linspace(0, num_planes, n + 1).round().astype(int)
-    chunks = [range(cuts[i], cuts[i + 1]) for i in range(n)]
+    chunks = contiguous_chunks(num_planes, n)
     threads = max(1, min(threads or torch.get_num_threads(), n))
     if threads == 1:
         return [fn(c) for c in chunks]

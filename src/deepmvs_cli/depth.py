@@ -25,7 +25,7 @@ import torch
 
 from . import console
 from .camera import Camera
-from .crf import aggregate_and_refine
+from .crf import aggregate_and_refine, contiguous_chunks
 from .depthmap import (  # disparity_preview, restore_preview, write_depth: re-exported (old home)
     CONFIDENCE,
     CONFIDENCE_PHOTOMETRIC,
@@ -322,8 +322,7 @@ def update_consistency(
     from .distributed import map_on_ray
 
     n = min(len(plan), max(2, math.ceil(len(plan) / CONSISTENCY_CHUNK)))
-    cuts = np.linspace(0, len(plan), n + 1).round().astype(int)
-    chunks = [plan[cuts[i] : cuts[i + 1]] for i in range(n)]
+    chunks = [plan[r.start : r.stop] for r in contiguous_chunks(len(plan), n)]
     fn = functools.partial(apply_consistency, ws)
     done: list[str] = []
     for part in map_on_ray(fn, chunks, options.ray, options.ray_cpus, 0.0, "consistency"):
@@ -549,10 +548,16 @@ def run_sweep(
     return _run_per_ref(ws, "sweep", refs, all_views, options, ws.sweep_path, work)
 
 
-def load_stored_sweep(ws: Workspace, name: str, device: torch.device) -> PlaneSweep:
+def load_stored_sweep(
+    ws: Workspace, name: str, device: torch.device, pose_check: dict[str, Any] | None = None
+) -> PlaneSweep:
+    """The volumes ``deepmvs sweep`` stored; their pose check (neighbours swept with a corrected
+    pose, see :func:`prepare_sweep`) goes into ``pose_check``."""
     with np.load(ws.sweep_path(name)) as z:
         vols, ref_rgb = z["volumes"], z["reference"]
         disp, K, pose = z["disparities"], z["K"], z["cam_from_world"]
+        if pose_check is not None and "pose_check" in z.files:
+            pose_check.update(json.loads(str(z["pose_check"])))
     h, w = ref_rgb.shape[:2]
     stored = [tuple(t.to(device) for t in decode_volume(v)) for v in vols]
     return PlaneSweep(
@@ -582,9 +587,7 @@ def run_infer(
         t0 = time.perf_counter()
         checked: dict[str, Any] = {}
         if ws.sweep_path(entry.name).exists():
-            sweep = load_stored_sweep(ws, entry.name, device)
-            with np.load(ws.sweep_path(entry.name)) as z:
-                checked = json.loads(str(z["pose_check"])) if "pose_check" in z.files else {}
+            sweep = load_stored_sweep(ws, entry.name, device, checked)
         else:
             sweep = prepare_sweep(ws, model, entry, options, checked)
         lp = matcher(sweep)

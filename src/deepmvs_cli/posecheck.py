@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import torch
 
 from .camera import Camera
 
@@ -71,7 +72,7 @@ class PoseCheck:
     corrected: Camera | None
 
 
-_features: OrderedDict[tuple, tuple[np.ndarray, np.ndarray, float]] = OrderedDict()
+_features: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
 
 
 def _grey(rgb: np.ndarray) -> tuple[np.ndarray, float]:
@@ -90,14 +91,13 @@ def features(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     key = (rgb.shape, str(rgb.dtype), hashlib.blake2b(rgb.data, digest_size=16).digest())
     if key in _features:
         _features.move_to_end(key)
-        pts, desc, _ = _features[key]
-        return pts, desc
+        return _features[key]
     g, scale = _grey(rgb)
     kps, desc = cv2.SIFT_create(NUM_FEATURES).detectAndCompute(g, None)
     # keypoints of a resized image: back to full-resolution pixel centres
     pts = (np.array([k.pt for k in kps], np.float64).reshape(-1, 2) + 0.5) / scale - 0.5
     desc = np.zeros((0, 128), np.float32) if desc is None else desc
-    _features[key] = (pts, desc, scale)
+    _features[key] = (pts, desc)
     while len(_features) > _CACHE_SIZE:
         _features.popitem(last=False)
     return pts, desc
@@ -110,13 +110,7 @@ def _skew(t: np.ndarray) -> np.ndarray:
 def sampson_px(F: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """First-order geometric (Sampson) distance, in pixels, of the correspondences a <-> b (n, 2) to
     the fundamental matrix F (b^T F a = 0)."""
-    x1 = np.c_[a, np.ones(len(a))]
-    x2 = np.c_[b, np.ones(len(b))]
-    Fx1 = F @ x1.T
-    Ftx2 = F.T @ x2.T
-    num = np.sum(x2.T * Fx1, 0) ** 2
-    den = Fx1[0] ** 2 + Fx1[1] ** 2 + Ftx2[0] ** 2 + Ftx2[1] ** 2
-    return np.sqrt(num / np.maximum(den, 1e-300))
+    return np.abs(_signed_sampson(F, np.c_[a, np.ones(len(a))].T, np.c_[b, np.ones(len(b))].T))
 
 
 def _fundamental(K1: np.ndarray, K2: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -185,8 +179,6 @@ def check_pair(
         return None
     # nearest two descriptors and Lowe's ratio test; torch.cdist is OpenCV's brute-force L2 matcher
     # in one matrix product (22 against 54 ms for 1,200 x 1,200 SIFT descriptors)
-    import torch
-
     dist = torch.cdist(*(torch.from_numpy(np.ascontiguousarray(d, np.float32)) for d in (da, db)))
     two, idx = dist.topk(2, dim=1, largest=False)
     good = (two[:, 0] < 0.8 * two[:, 1]).numpy()
@@ -197,7 +189,7 @@ def check_pair(
     K1, K2 = ref_cam.K, nbr_cam.K
     na = cv2.undistortPoints(a.reshape(-1, 1, 2), K1, None).reshape(-1, 2)
     nb = cv2.undistortPoints(b.reshape(-1, 1, 2), K2, None).reshape(-1, 2)
-    f = 0.5 * (K1[0, 0] + K1[1, 1] + K2[0, 0] + K2[1, 1]) / 2.0
+    f = (K1[0, 0] + K1[1, 1] + K2[0, 0] + K2[1, 1]) / 4.0  # RANSAC's 1 px in normalised units
     # OpenCV's USAC (its RANSAC framework, five-point minimal solver, seeded per call: the same
     # images give the same answer). Plain cv2.RANSAC aborts the whole estimation on one degenerate
     # minimal sample (an assertion in its polynomial solver) on 2 of the 12 DeMoN dev pairs.

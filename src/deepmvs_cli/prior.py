@@ -258,12 +258,15 @@ def calibrated_weight(
     max_disparity: float,
     options: PriorOptions = DEFAULT_PRIOR,
     evidence: np.ndarray | None = None,
+    error_map: np.ndarray | None = None,
 ) -> float:
     """The prior weight of this view: of ``weight`` x :data:`CALIBRATION_STEPS`, the one under which
     the locally averaged evidence plus the prior of the *other* points (leave-one-out, the same
     Gaussian votes as :func:`plane_prior`) gives each point's plane the highest likelihood (within
     ``sigma_planes``). Where the matcher already agrees with the points the weight stays small;
-    where it contradicts them (tiny baselines, textureless walls) the prior takes over."""
+    where it contradicts them (tiny baselines, textureless walls) the prior takes over.
+    ``evidence`` / ``error_map``: :func:`evidence_at` / :func:`evidence_error`'s map, if computed
+    already."""
     D = log_probs.shape[0]
     K = len(disp)
     idx = np.arange(K)
@@ -290,7 +293,11 @@ def calibrated_weight(
     strength = mass / (mass + options.half_mass) if options.half_mass > 0 else np.ones_like(mass)
     if options.error_gate > 0:
         H, W = image_hw
-        _, err = evidence_error(evidence, uv, disp, image_hw, max_disparity)
+        err = (
+            error_map
+            if error_map is not None
+            else evidence_error(evidence, uv, disp, image_hw, max_disparity)[1]
+        )
         u = np.clip(np.rint(p[:, 0]).astype(np.int64), 0, W - 1)
         v = np.clip(np.rint(p[:, 1]).astype(np.int64), 0, H - 1)
         strength = strength * np.minimum(1.0, err[v, u] / options.error_gate)
@@ -322,13 +329,13 @@ def apply_prior_arrays(
     lp = log_probs.detach().float().cpu()
     weight = options.weight
     ev = evidence_at(lp, uv, image_hw) if options.calibrate or options.error_gate > 0 else None
+    err = evidence_error(ev, uv, disp, image_hw, max_disparity)[1] if options.error_gate > 0 else None
     if options.calibrate:
-        weight = calibrated_weight(lp, uv, disp, image_hw, max_disparity, options, ev)
+        weight = calibrated_weight(lp, uv, disp, image_hw, max_disparity, options, ev, err)
     if weight <= 0:
         return torch.log_softmax(lp, dim=0)
     prior, strength = plane_prior(uv, disp, image_hw, (h, w), max_disparity, D, options, image)
-    if options.error_gate > 0:  # the prior where nearby points show the evidence wrong
-        _, err = evidence_error(ev, uv, disp, image_hw, max_disparity)
+    if err is not None:  # the prior where nearby points show the evidence wrong
         err = cv2.resize(err, (w, h), interpolation=cv2.INTER_AREA)
         strength = strength * np.minimum(1.0, err / options.error_gate)
     scale = torch.from_numpy(strength) * float(weight)
