@@ -85,6 +85,39 @@ def test_features_are_cached_by_image_content(pair, monkeypatch):
     assert not np.array_equal(a[0], c[0]) and len(posecheck._features) == 2
 
 
+def test_features_are_kept_on_disk_for_other_processes(pair, tmp_path, monkeypatch):
+    ref, _ = pair
+    posecheck._features.clear()
+    a = posecheck.features(ref.image, tmp_path)
+    (path,) = tmp_path.glob("sift-*.npz")
+    posecheck._features.clear()  # another process: nothing in memory
+
+    def grey(*_):  # noqa: ANN002, ANN202
+        raise AssertionError("features recomputed")
+
+    with monkeypatch.context() as m:
+        m.setattr(posecheck, "_grey", grey)
+        b = posecheck.features(ref.image, tmp_path)
+    # bit for bit what SIFT gave (descriptors stored as bytes, keypoints as OpenCV's float32)
+    assert all(np.array_equal(x, y) and x.dtype == y.dtype for x, y in zip(a, b, strict=True))
+    path.write_bytes(b"PK\x03\x04 cut short")  # a file left unreadable by a crash: computed again
+    posecheck._features.clear()
+    c = posecheck.features(ref.image, tmp_path)
+    assert all(np.array_equal(x, y) for x, y in zip(a, c, strict=True))
+    assert posecheck._load_cached(path) is not None  # and rewritten whole
+    assert not [p for p in tmp_path.iterdir() if p != path]  # no temporary file left beside it
+
+
+def test_a_workspace_that_cannot_take_the_features_still_gets_them(pair, tmp_path):
+    ref, _ = pair
+    posecheck._features.clear()
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")
+    a = posecheck.features(ref.image, blocked / "pose_check")  # its folder cannot be made
+    posecheck._features.clear()
+    assert all(np.array_equal(x, y) for x, y in zip(a, posecheck.features(ref.image), strict=True))
+
+
 def test_no_baseline_is_not_checked(pair):
     ref, _ = pair
     assert check_pair(ref.image, ref.camera, ref.image, ref.camera) is None
@@ -107,11 +140,14 @@ def test_depth_sweeps_a_pose_that_misses_with_the_corrected_one_and_records_it(p
     metas = {}
     for on in (True, False):
         ws = Workspace(tmp_path / f"ws-{on}")
+        posecheck._features.clear()  # as in a new process
         write_posed_workspace(ws, sample)
         run_select(ws, SelectOptions())
         run_depth(ws, [ref.name], False, dataclasses.replace(opts, pose_check=on))
         with np.load(ws.depth_path(ref.name)) as z:
             metas[on] = json.loads(str(z["meta"]))
+        # the two images' features are kept in the workspace for the next process (none unchecked)
+        assert len(list(ws.pose_check_features_dir.glob("sift-*.npz"))) == (2 if on else 0)
     fixed = metas[True]["pose_check"][nbr.name]
     assert fixed["given_px"] > 0.5 > fixed["fitted_px"] and fixed["inliers"] >= posecheck.MIN_INLIERS
     R_new = np.asarray(fixed["cam_from_world"])[:, :3] @ ref.camera.R.T

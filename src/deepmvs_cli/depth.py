@@ -18,6 +18,7 @@ import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -173,6 +174,7 @@ def _checked_cameras(
     nviews: list,
     nbr_rgbs: list,
     corrected: dict[str, Any],
+    cache_dir: Path | None = None,
 ) -> list[Camera]:
     """The neighbours' cameras for the sweep: the given ones, or where :mod:`posecheck` finds a
     given relative pose that misses the images, the corrected one (logged, and recorded in
@@ -182,7 +184,7 @@ def _checked_cameras(
 
     cams = []
     for v, rgb in zip(nviews, nbr_rgbs, strict=True):
-        chk = check_pair(ref_rgb, ref.camera, rgb, v.camera)
+        chk = check_pair(ref_rgb, ref.camera, rgb, v.camera, cache_dir)
         if chk is not None and chk.corrected is not None:
             console.warn(
                 f"depth: {ref.name}: the given pose of neighbour {v.name} misses the images by "
@@ -228,7 +230,8 @@ def prepare_sweep(
     nbr_rgbs = [_image_for(ws, v.name, v.camera) for v in nviews]
     cams = [v.camera for v in nviews]
     if options.pose_check and not poses_from_mapping(ws):
-        cams = _checked_cameras(ref, ref_rgb, nviews, nbr_rgbs, {} if pose_check is None else pose_check)
+        fixed = {} if pose_check is None else pose_check
+        cams = _checked_cameras(ref, ref_rgb, nviews, nbr_rgbs, fixed, ws.pose_check_features_dir)
     return build_sweep(
         ref_rgb,
         ref.camera,

@@ -24,15 +24,19 @@ Conventions: ``Camera.K`` and OpenCV keypoints both put pixel centres at integer
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
 from .camera import Camera
+from .workspace import atomic_path
 
 #: The given pose "misses" the matches above this median Sampson distance (px) ...
 GIVEN_MISS_PX = 0.5
@@ -84,23 +88,56 @@ def _grey(rgb: np.ndarray) -> tuple[np.ndarray, float]:
     return g, scale
 
 
-def features(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _cache_file(cache_dir: Path, key: tuple) -> Path:
+    digest = hashlib.blake2b(repr(key).encode(), digest_size=16).hexdigest()
+    return cache_dir / f"sift-{MAX_SIDE}-{NUM_FEATURES}-{digest}.npz"
+
+
+def _load_cached(path: Path) -> tuple[np.ndarray, np.ndarray, float] | None:
+    try:
+        with np.load(path) as z:
+            raw, desc, scale = z["keypoints"], z["descriptors"], float(z["scale"])
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None  # absent, or left unreadable by a crash: computed again
+    if raw.ndim != 2 or raw.shape[1] != 2 or desc.shape != (len(raw), 128) or desc.dtype != np.uint8:
+        return None
+    return raw, desc, scale
+
+
+def _store(path: Path, raw: np.ndarray, desc: np.ndarray, scale: float) -> None:
+    # a cache: a workspace that cannot take it (read-only, full) only loses the saving
+    with contextlib.suppress(OSError), atomic_path(path) as tmp:
+        np.savez(tmp, keypoints=raw, descriptors=desc, scale=np.float64(scale))
+
+
+def features(rgb: np.ndarray, cache_dir: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(n, 2) SIFT keypoints in ``rgb``'s pixel coordinates and their (n, 128) descriptors; cached by
-    the image's content (an image is the neighbour of several references in one ``depth --all``)."""
+    the image's content, in memory (an image is the neighbour of several references in one
+    ``depth --all``) and, with ``cache_dir``, on disk: the processes of a Ray or ``--shard`` run and
+    later ``depth`` runs of the workspace compute each image's features once. OpenCV's SIFT
+    descriptors are whole numbers in 0-255, so they are stored as bytes without loss."""
     rgb = np.ascontiguousarray(rgb)
     key = (rgb.shape, str(rgb.dtype), hashlib.blake2b(rgb.data, digest_size=16).digest())
     if key in _features:
         _features.move_to_end(key)
         return _features[key]
-    g, scale = _grey(rgb)
-    kps, desc = cv2.SIFT_create(NUM_FEATURES).detectAndCompute(g, None)
+    path = None if cache_dir is None else _cache_file(cache_dir, key)
+    hit = None if path is None else _load_cached(path)
+    if hit is None:
+        g, scale = _grey(rgb)
+        kps, desc = cv2.SIFT_create(NUM_FEATURES).detectAndCompute(g, None)
+        raw = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+        desc8 = np.zeros((0, 128), np.uint8) if desc is None else desc.astype(np.uint8)
+        if path is not None:
+            _store(path, raw, desc8, scale)
+    else:
+        raw, desc8, scale = hit
     # keypoints of a resized image: back to full-resolution pixel centres
-    pts = (np.array([k.pt for k in kps], np.float64).reshape(-1, 2) + 0.5) / scale - 0.5
-    desc = np.zeros((0, 128), np.float32) if desc is None else desc
-    _features[key] = (pts, desc)
+    pts = (raw.astype(np.float64) + 0.5) / scale - 0.5
+    _features[key] = (pts, desc8.astype(np.float32))
     while len(_features) > _CACHE_SIZE:
         _features.popitem(last=False)
-    return pts, desc
+    return _features[key]
 
 
 def _skew(t: np.ndarray) -> np.ndarray:
@@ -163,18 +200,23 @@ def _angle(R: np.ndarray) -> float:
 
 
 def check_pair(
-    ref_rgb: np.ndarray, ref_cam: Camera, nbr_rgb: np.ndarray, nbr_cam: Camera
+    ref_rgb: np.ndarray,
+    ref_cam: Camera,
+    nbr_rgb: np.ndarray,
+    nbr_cam: Camera,
+    cache_dir: Path | None = None,
 ) -> PoseCheck | None:
     """Check ``nbr_cam``'s pose relative to ``ref_cam`` against the two images (each at its camera's
     size). None where there are too few matches to tell, or no baseline (a pure rotation has no
-    epipolar geometry to check against)."""
+    epipolar geometry to check against). ``cache_dir``: where the images' features are kept
+    (:func:`features`)."""
     R_given = nbr_cam.R @ ref_cam.R.T
     t_given = nbr_cam.t - R_given @ ref_cam.t
     length = float(np.linalg.norm(t_given))
     if length <= 1e-12:
         return None
-    pa, da = features(ref_rgb)
-    pb, db = features(nbr_rgb)
+    pa, da = features(ref_rgb, cache_dir)
+    pb, db = features(nbr_rgb, cache_dir)
     if len(pa) < MIN_INLIERS or len(pb) < MIN_INLIERS:  # (also: at least two to match against)
         return None
     # nearest two descriptors and Lowe's ratio test; torch.cdist is OpenCV's brute-force L2 matcher

@@ -460,6 +460,12 @@ class Workspace:
         return self.root / "mesh.ply"
 
     @property
+    def pose_check_features_dir(self) -> Path:
+        """SIFT features of the images ``depth --pose-check`` compared (``sift-*.npz``, named by the
+        pixels' hash): computed once for all the processes of a run and for later runs."""
+        return self.scratch_dir / "pose_check"
+
+    @property
     def imported_poses_dir(self) -> Path:
         """COLMAP model converted from MVSNet cams / transforms.json for ``--known-poses``."""
         return self.scratch_dir / "known_poses"
