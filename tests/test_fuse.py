@@ -439,3 +439,32 @@ def test_view_normals_agree_with_the_clouds_and_stream_in_view_order(tmp_path, m
     assert np.array_equal(np.asarray(got.colors), np.asarray(ref.colors))
     dots = np.sum(np.asarray(got.normals) * np.asarray(ref.normals), axis=1)
     assert np.median(dots) > 0.99999 and np.percentile(dots, 1) > 0.98  # measured: 0.9999994, 0.991
+
+
+def _floater_maps():
+    """Five cameras on the wall z = 4; the first two also answer a small square at z = 2 in front of
+    it (a mismatch they agree on), which the other three see straight through."""
+    cams = [Camera(pinhole(), np.c_[np.eye(3), [tx, 0, 0]], 160, 120) for tx in (0.0, -0.3, 0.3, -0.6, 0.6)]
+    maps = []
+    for i, c in enumerate(cams):
+        v, u = np.mgrid[0:120, 0:160].astype(np.float64)
+        rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(c.K).T  # z = 1 (R = I)
+        z = np.full((120, 160), 4.0)
+        if i < 2:
+            X = c.center + 2.0 * rays  # where each ray meets z = 2
+            z[(np.abs(X[..., 0]) < 0.25) & (np.abs(X[..., 1]) < 0.25)] = 2.0
+        maps.append(
+            DepthMap(i + 1, f"v{i}.png", (1.0 / z).astype(np.float32), np.ones((120, 160), np.float32), c)
+        )
+    return maps
+
+
+def test_points_the_other_views_see_through_are_dropped(tmp_path):
+    maps = _floater_maps()
+    P, _, _, rep = fuse_maps(Workspace(tmp_path), maps, FuseOptions(min_views=1, free_space=True))
+    kept, _, _, off = fuse_maps(Workspace(tmp_path), maps, FuseOptions(min_views=1))  # the default: off
+    assert off.removed_free_space == 0 and np.count_nonzero(kept[:, 2] < 3) > 100  # agreed by two views
+    assert np.count_nonzero(P[:, 2] < 3) == 0 and rep.removed_free_space > 100  # seen through by three
+    wall = P[:, 2] > 3
+    assert np.count_nonzero(wall) >= np.count_nonzero(kept[:, 2] > 3)  # the wall loses nothing
+    assert np.abs(P[wall, 2] - 4.0).max() < 1e-3

@@ -81,6 +81,7 @@ class FuseReport:
     removed_low_confidence: int = 0
     removed_consumed: int = 0
     removed_inconsistent: int = 0
+    removed_free_space: int = 0  # agreed, but more maps saw through the point than confirmed it
     num_points: int = 0
     maps_loaded: int = 0  # depth maps read from disk (run_fuse; each once when the cache holds them)
     cache_peak_maps: int = 0  # most maps the cache held at once
@@ -93,7 +94,8 @@ class FuseReport:
         return (
             f"no point survived fusion of {self.num_views} depth map(s): of {self.candidates} pixels, "
             f"{self.removed_no_depth} had no finite depth, {self.removed_low_confidence} were below "
-            f"--min-confidence, {self.removed_inconsistent} had fewer than --min-views agreeing views; "
+            f"--min-confidence, {self.removed_inconsistent} had fewer than --min-views agreeing views, "
+            f"{self.removed_free_space} were seen through by more views than confirmed them; "
             "try a lower --min-views, a larger --max-depth-error / --max-reproj-error, or more views"
         )
 
@@ -214,19 +216,25 @@ class _Neighbour:
 
 def _agreeing(
     pts: np.ndarray, ed: np.ndarray, nb: _Neighbour, opts: FuseOptions
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """The points ``pts`` ((4, M) float32 u, v, d, 1 of the view) that ``nb`` confirms: in front of it at
     a valid pixel (the nearest), relative depth error <= max_depth_error (``ed`` = max_depth_error * d),
     and its point there reprojects into the view within max_reproj_error pixels. Returns (their indices
-    (ascending), those pixels of ``nb`` (column, row: float32), its disparities there)."""
+    (ascending), those pixels of ``nb`` (column, row: float32), its disparities there, and with
+    ``opts.free_space`` the points ``nb`` sees through (M,) bool: nearer to it, by more than the
+    tolerance, than the surface its valid map answers there; else None)."""
     h = nb.to_j @ pts
     with np.errstate(divide="ignore", invalid="ignore"):  # in the camera plane: not finite, not seen
         x, y = h[0] / h[2], h[1] / h[2]
     dj = _nearest(nb.disparity, x, y)
     t = dj * h[2]
-    t -= pts[2]
+    t -= pts[2]  # d (z_nb / z_seen - 1): negative where the point is nearer than what nb sees
+    valid_j = _nearest(nb.valid, x, y).view(bool)
+    through = None
+    if opts.free_space:
+        through = (t < -ed) & valid_j & (h[2] > 0) & (dj > 0)
     ok = np.abs(t, out=t) <= ed
-    ok &= _nearest(nb.valid, x, y).view(bool)
+    ok &= valid_j
     if opts.max_depth_error >= 1:  # below 1 the test implies both
         ok &= (h[2] > 0) & (dj > 0)
     cand = np.flatnonzero(ok)
@@ -245,7 +253,7 @@ def _agreeing(
     ex += ey
     ok = ex <= np.float32(opts.max_reproj_error) ** 2
     ok &= q[2] > 0
-    return cand[ok], back[0][ok], back[1][ok], back[2][ok]
+    return cand[ok], back[0][ok], back[1][ok], back[2][ok], through
 
 
 def depth_disagreement(dm: DepthMap, others: list[DepthMap]) -> np.ndarray:
@@ -538,6 +546,7 @@ def _check_span(
     part: list[tuple[int, _Neighbour, bool]],
     acc: np.ndarray,
     count: np.ndarray,
+    seen_through: np.ndarray,
     opts: FuseOptions,
     init: bool,
 ) -> list[tuple[int, np.ndarray, np.ndarray]]:
@@ -551,7 +560,9 @@ def _check_span(
         a[:] = _world(_rays(cam, Kinv), cam.center, p[0], p[1], p[2])
     out = []
     for j, nb, wanted in part:
-        idx, uj, vj, dj = _agreeing(p, e, nb, opts)
+        idx, uj, vj, dj, through = _agreeing(p, e, nb, opts)
+        if through is not None:
+            seen_through[lo:hi] += through
         X = _world(nb.rays, nb.center, uj, vj, dj)
         for k in range(3):  # each index once: adds X exactly, faster than a[k][idx] += X[k]
             a[k] += np.bincount(idx, X[k], hi - lo)
@@ -580,6 +591,7 @@ def _check_view(
     ed = np.float32(options.max_depth_error) * pts[2]
     acc = np.empty((3, len(fresh)))
     count = np.zeros(len(fresh), np.int32)
+    seen_through = np.zeros(len(fresh), np.int32)
     spans = _spans(len(fresh))
     hits = []
     Kinv = np.linalg.inv(dm.camera.K)
@@ -590,11 +602,11 @@ def _check_view(
         def check(
             span: tuple[int, int], part: list[tuple[int, _Neighbour, bool]] = part, init: bool = b == 0
         ) -> list:
-            return _check_span(dm.camera, Kinv, pts, ed, span, part, acc, count, options, init)
+            return _check_span(dm.camera, Kinv, pts, ed, span, part, acc, count, seen_through, options, init)
 
         found = pool.map(check, spans) if pool is not None and len(spans) > 1 else map(check, spans)
         hits += [(j, sizes[j], idx, flat) for span_hits in found for j, idx, flat in span_hits]
-    return count, acc, hits
+    return count, acc, hits, seen_through
 
 
 def _fuse_views(
@@ -646,11 +658,16 @@ def _fuse_views(
                 rep.removed_low_confidence += int(np.count_nonzero(finite & ~valid))
                 rep.removed_consumed += int(np.count_nonzero(valid & used))
                 fresh = np.flatnonzero(valid & ~used)
-                count, acc, hits = _check_view(
+                count, acc, hits, seen_through = _check_view(
                     dm, fresh, nbrs[i], get, max(1, batch(entry)), pool, options, done
                 )
                 keep = count >= options.min_views
                 rep.removed_inconsistent += int(len(keep) - np.count_nonzero(keep))
+                if options.free_space:
+                    # more maps see through the point than confirm it (itself included): a floater
+                    floating = keep & (seen_through > count + 1)
+                    rep.removed_free_space += int(np.count_nonzero(floating))
+                    keep &= ~floating
                 pix = fresh[keep]
                 P = (acc[:, keep] / (count[keep] + 1)).T.copy()
                 del acc, count

@@ -326,6 +326,12 @@ class FuseOptions:
     max_reproj_error: float = cli_field(2.0, "--max-reproj-error", min=0, help="Pixels.")
     max_depth_error: float = cli_field(0.01, "--max-depth-error", min=0, help="Relative depth error.")
     min_confidence: float = cli_field(0.0, "--min-confidence", min=0, max=1, help="Pixels below are skipped.")
+    free_space: bool = cli_field(
+        False,
+        "--free-space/--no-free-space",
+        help="Drop agreed points that more checked views see through (nearer than the surface they "
+        "answer there) than confirm them (floaters two views agree on).",
+    )
     voxel_size: float | None = cli_field(
         None, "--voxel-size", type="float", min=0, min_open=True, help="Voxel down-sampling of the cloud."
     )
