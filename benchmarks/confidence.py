@@ -1,16 +1,20 @@
 """How honest is the confidence? Sparsification on ../shared/data/demon_test_dev (given poses).
 
 Usage: .venv/bin/python benchmarks/confidence.py [--aggregate guided|sgm|none]
-       [--prior [--prior-options JSON]]
+       [--prior [--prior-options JSON]] [--train]
 Every view of each sample gets a depth map (so each has its neighbour's map for the multi-view
 consistency check); view 0 is scored. Prints, per sample and on average, abs_rel of the most confident
 50 % of pixels and of all pixels, for the stored confidence (photometric x consistency) and for the
 photometric confidence alone (the CRF marginal). Height 480, max disparity 2, GT in [0.5, 10] m.
+
+``--train``: the tuning set instead (no evaluation data): the 19 posed RGB-D pairs that
+``benchmarks/tune_prior.py`` draws from ``../shared/data/train`` by its fixed rule, scored the same way.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import tempfile
@@ -39,9 +43,24 @@ def main() -> None:
     ap.add_argument("--aggregate", default="guided", choices=["none", "sgm", "guided"])
     ap.add_argument("--prior", action="store_true", help="sfm --known-poses points, then depth --prior")
     ap.add_argument("--prior-options", default="{}", help="PriorOptions fields as JSON")
+    ap.add_argument("--train", action="store_true", help="the train pairs of tune_prior.py instead")
     args = ap.parse_args()
-    if not DATA.is_dir():
+    if args.train:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        import tune_prior as tp
+
+        if not tp.TRAIN.is_dir():
+            sys.exit(f"skipped: {tp.TRAIN} not found")
+        samples = [
+            (f"{seq}_{i}_{j}", functools.partial(tp.pair_sample, tp.TRAIN / seq, i, j))
+            for seq, count in tp.PAIRS_PER_SEQUENCE.items()
+            for i, j, _ in tp.draw_pairs(tp.TRAIN / seq, count)
+        ]
+    elif not DATA.is_dir():
         sys.exit(f"skipped: {DATA} not found")
+    else:
+        names = (DATA / "samples.txt").read_text().split()
+        samples = [(n, functools.partial(load_demon_sample, DATA / n)) for n in names]
     opts = DepthOptions(
         image_height=480,
         max_disparity=2.0,
@@ -51,10 +70,10 @@ def main() -> None:
         prior_options=PriorOptions(**json.loads(args.prior_options)),
     )
     rows = []
-    print(f"{'sample':24s} {'all':>7s} {'conf50':>7s} {'photo50':>8s}")
+    print(f"{'sample':32s} {'all':>7s} {'conf50':>7s} {'photo50':>8s}")
     with tempfile.TemporaryDirectory() as tmp:
-        for name in (DATA / "samples.txt").read_text().split():
-            s = load_demon_sample(DATA / name)
+        for name, load in samples:
+            s = load()
             ws = Workspace(Path(tmp) / name)
             if args.prior:
                 triangulate_posed_workspace(ws, s)
@@ -71,7 +90,7 @@ def main() -> None:
             sc = sparsification(pred, gt, _up(conf, gt.shape), 0.5, 10.0)
             sp = sparsification(pred, gt, _up(photo, gt.shape), 0.5, 10.0)
             rows.append((sc[-1], sc[4], sp[4]))
-            print(f"{name:24s} {sc[-1]:7.3f} {sc[4]:7.3f} {sp[4]:8.3f}", flush=True)
+            print(f"{name:32s} {sc[-1]:7.3f} {sc[4]:7.3f} {sp[4]:8.3f}", flush=True)
     a = np.array(rows)
     m = a.mean(0)
     print(
