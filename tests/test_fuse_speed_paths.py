@@ -4,6 +4,8 @@ Tolerances, not bytes, where the arithmetic changed (float32 neighbour checks: a
 another decision only within about 1e-4 px of a pixel border or as close to a threshold); bytes where
 it must not change (threads, spans)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -66,7 +68,7 @@ def test_float32_checks_decide_as_the_float64_ones(max_depth_error):
         ok = (other.disparity > 0) & (other.confidence >= 0.2)
         agree, Xo, rows, cols = _reference_check(Xw, uv, dm.camera, other, ok, opts)
         nb = fuse._Neighbour.of(dm.camera, other, ok)
-        idx, uj, vj, dj = fuse._agreeing(pts, ed, nb, opts)
+        idx, uj, vj, dj, _ = fuse._agreeing(pts, ed, nb, opts)
         mine = np.zeros(len(Xw), bool)
         mine[idx] = True
         total += int(agree.sum())
@@ -78,12 +80,12 @@ def test_float32_checks_decide_as_the_float64_ones(max_depth_error):
     assert total > 40_000 and differ <= 1e-4 * total  # measured: none of 47,192 / 50,749 / 55,699 differ
 
 
-def test_threads_and_spans_do_not_change_the_bytes(tmp_path, monkeypatch):
+@pytest.mark.parametrize("free_space", [False, True])
+def test_threads_and_spans_do_not_change_the_bytes(tmp_path, monkeypatch, free_space):
     ws, maps = _row_workspace(tmp_path, views_json=True)
     monkeypatch.setattr(fuse, "SPAN", 1000)  # many spans a view: they run out of order on the threads
-    runs = [
-        fuse_maps(ws, maps, FuseOptions(min_views=1, min_confidence=0.2, threads=t))[:3] for t in (1, 3, 2)
-    ]
+    opts = FuseOptions(min_views=1, min_confidence=0.2, free_space=free_space)
+    runs = [fuse_maps(ws, maps, dataclasses.replace(opts, threads=t))[:3] for t in (1, 3, 2)]
     for P, C, O in runs[1:]:
         assert (
             np.array_equal(P, runs[0][0]) and np.array_equal(C, runs[0][1]) and np.array_equal(O, runs[0][2])
