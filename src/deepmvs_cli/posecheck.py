@@ -127,14 +127,16 @@ def features(rgb: np.ndarray, cache_dir: Path | None = None) -> tuple[np.ndarray
         g, scale = _grey(rgb)
         kps, desc = cv2.SIFT_create(NUM_FEATURES).detectAndCompute(g, None)
         raw = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
-        desc8 = np.zeros((0, 128), np.uint8) if desc is None else desc.astype(np.uint8)
-        if path is not None:
+        desc = np.zeros((0, 128), np.float32) if desc is None else desc
+        desc8 = desc.astype(np.uint8)
+        if path is not None and np.array_equal(desc8, desc):  # bytes hold them exactly: kept on disk
             _store(path, raw, desc8, scale)
     else:
         raw, desc8, scale = hit
+        desc = desc8.astype(np.float32)
     # keypoints of a resized image: back to full-resolution pixel centres
     pts = (raw.astype(np.float64) + 0.5) / scale - 0.5
-    _features[key] = (pts, desc8.astype(np.float32))
+    _features[key] = (pts, desc)
     while len(_features) > _CACHE_SIZE:
         _features.popitem(last=False)
     return _features[key]
