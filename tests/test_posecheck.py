@@ -155,3 +155,21 @@ def test_depth_sweeps_a_pose_that_misses_with_the_corrected_one_and_records_it(p
     assert _angle(R_new @ R_true.T) < 0.3  # swept with (nearly) the true relative rotation
     assert "pose_check" not in metas[False]
     assert "misses the images" in capsys.readouterr().err
+
+
+def test_depth_says_when_a_pose_cannot_be_checked(pair, tmp_path, capsys):
+    from deepmvs_cli.datasets import PosedSample, write_posed_workspace
+    from deepmvs_cli.depth import DepthOptions, run_depth
+    from deepmvs_cli.select_views import SelectOptions, run_select
+    from deepmvs_cli.workspace import Workspace
+
+    ref, nbr = pair
+    blank = np.full_like(ref.image, 128)  # nothing to match: the given pose is used unchecked
+    sample = PosedSample([ref.name, nbr.name], [blank, blank], [ref.camera, nbr.camera], [None, None])
+    ws = Workspace(tmp_path / "ws")
+    write_posed_workspace(ws, sample)
+    run_select(ws, SelectOptions())
+    opts = DepthOptions(max_disparity=1.0, num_disparities=8, image_height=0, num_neighbors=1)
+    run_depth(ws, [ref.name], False, opts)
+    err = capsys.readouterr().err
+    assert f"neighbour {nbr.name} could not be checked" in " ".join(err.split())
