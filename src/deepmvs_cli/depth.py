@@ -180,7 +180,7 @@ def _checked_cameras(
     given relative pose that misses the images, the corrected one (logged, and recorded in
     ``corrected``: neighbour name -> its check and the ``cam_from_world`` swept with, which the map's
     meta keeps so the consistency pass compares the views the way they were swept)."""
-    from .posecheck import MIN_INLIERS, check_pair
+    from .posecheck import MIN_INLIERS, check_pair, has_baseline
 
     cams = []
     for v, rgb in zip(nviews, nbr_rgbs, strict=True):
@@ -203,7 +203,7 @@ def _checked_cameras(
                 "direction_change_deg": round(chk.direction_change, 2),
             }
         else:
-            if chk is None and _baseline(ref.camera, v.camera) > 1e-12:  # as check_pair: else no baseline
+            if chk is None and has_baseline(ref.camera, v.camera):  # apart, yet not checkable
                 console.warn(
                     f"depth: {ref.name}: the given pose of neighbour {v.name} could not be checked against "
                     f"the images (fewer than {MIN_INLIERS} SIFT matches fit one relative pose); an error "
@@ -211,10 +211,6 @@ def _checked_cameras(
                 )
             cams.append(v.camera)
     return cams
-
-
-def _baseline(a: Camera, b: Camera) -> float:
-    return float(np.linalg.norm(a.center - b.center))
 
 
 def prepare_sweep(

@@ -201,6 +201,11 @@ def _angle(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
+def has_baseline(ref_cam: Camera, nbr_cam: Camera) -> bool:
+    """Whether the two cameras are apart: a pure rotation has no epipolar geometry to check."""
+    return float(np.linalg.norm(nbr_cam.relative_to(ref_cam)[1])) > 1e-12
+
+
 def check_pair(
     ref_rgb: np.ndarray,
     ref_cam: Camera,
@@ -212,11 +217,10 @@ def check_pair(
     size). None where there are too few matches to tell, or no baseline (a pure rotation has no
     epipolar geometry to check against). ``cache_dir``: where the images' features are kept
     (:func:`features`)."""
-    R_given = nbr_cam.R @ ref_cam.R.T
-    t_given = nbr_cam.t - R_given @ ref_cam.t
-    length = float(np.linalg.norm(t_given))
-    if length <= 1e-12:
+    if not has_baseline(ref_cam, nbr_cam):
         return None
+    R_given, t_given = nbr_cam.relative_to(ref_cam)
+    length = float(np.linalg.norm(t_given))
     pa, da = features(ref_rgb, cache_dir)
     pb, db = features(nbr_rgb, cache_dir)
     if len(pa) < MIN_INLIERS or len(pb) < MIN_INLIERS:  # (also: at least two to match against)
@@ -258,15 +262,10 @@ def check_pair(
         return None
     fitted = float(np.median(sampson_px(_fundamental(K1, K2, R_est, t_est), a[inl], b[inl])))
     rot = _angle(R_est @ R_given.T)
-    cosd = float(t_est @ t_given) / max(length, 1e-12)
+    cosd = float(t_est @ t_given) / length
     direction = float(np.degrees(np.arccos(np.clip(cosd, -1.0, 1.0))))
     corrected = None
-    if (
-        given > GIVEN_MISS_PX
-        and fitted <= FIT_RATIO * given
-        and rot <= MAX_ROTATION_CHANGE
-        and direction <= MAX_DIRECTION_CHANGE
-    ):
+    if fitted <= FIT_RATIO * given and rot <= MAX_ROTATION_CHANGE and direction <= MAX_DIRECTION_CHANGE:
         R_new = R_est @ ref_cam.R
         t_new = R_est @ ref_cam.t + length * t_est
         corrected = Camera(nbr_cam.K, np.c_[R_new, t_new], nbr_cam.width, nbr_cam.height)
