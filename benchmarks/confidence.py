@@ -53,8 +53,7 @@ def main() -> None:
             sys.exit(f"skipped: {tp.TRAIN} not found")
         samples = [
             (f"{seq}_{i}_{j}", functools.partial(tp.pair_sample, tp.TRAIN / seq, i, j))
-            for seq, count in tp.PAIRS_PER_SEQUENCE.items()
-            for i, j, _ in tp.draw_pairs(tp.TRAIN / seq, count)
+            for seq, i, j, _ in tp.train_pairs()
         ]
     elif not DATA.is_dir():
         sys.exit(f"skipped: {DATA} not found")

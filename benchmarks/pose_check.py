@@ -42,22 +42,21 @@ def train() -> None:
         sys.exit(f"skipped: {tp.TRAIN} not found")
     rows = []
     print(f"{'sequence':20s} {'i':>3s} {'j':>3s} {'motion px':>9s} {'off':>6s} {'on':>6s}  check")
-    for seq_name, count in tp.PAIRS_PER_SEQUENCE.items():
+    for seq_name, i, j, motion in tp.train_pairs():
         seq = tp.TRAIN / seq_name
-        for i, j, motion in tp.draw_pairs(seq, count):
-            s = tp.pair_sample(seq, i, j)
-            c = check_pair(s.images[0], s.cameras[0], s.images[1], s.cameras[1])
-            res = []
-            for on in (False, True):
-                with tempfile.TemporaryDirectory() as tmp:
-                    opts = DepthOptions(image_height=480, pose_check=on)
-                    res.append(score_posed_sample(s, Workspace(Path(tmp) / "ws"), opts, 0.5, 10.0)["abs_rel"])
-            info = "-" if c is None else f"{c.inliers} inliers, {c.given_px:.2f} -> {c.fitted_px:.2f} px"
-            if c is not None and c.corrected is not None:
-                info += f", corrected ({c.rotation_change:.2f} / {c.direction_change:.1f} deg)"
-            row = f"{seq_name:20s} {i:3d} {j:3d} {motion:9.1f} {res[0]:6.3f} {res[1]:6.3f}"
-            print(f"{row}  {info}", flush=True)
-            rows.append(res)
+        s = tp.pair_sample(seq, i, j)
+        c = check_pair(s.images[0], s.cameras[0], s.images[1], s.cameras[1])
+        res = []
+        for on in (False, True):
+            with tempfile.TemporaryDirectory() as tmp:
+                opts = DepthOptions(image_height=480, pose_check=on)
+                res.append(score_posed_sample(s, Workspace(Path(tmp) / "ws"), opts, 0.5, 10.0)["abs_rel"])
+        info = "-" if c is None else f"{c.inliers} inliers, {c.given_px:.2f} -> {c.fitted_px:.2f} px"
+        if c is not None and c.corrected is not None:
+            info += f", corrected ({c.rotation_change:.2f} / {c.direction_change:.1f} deg)"
+        row = f"{seq_name:20s} {i:3d} {j:3d} {motion:9.1f} {res[0]:6.3f} {res[1]:6.3f}"
+        print(f"{row}  {info}", flush=True)
+        rows.append(res)
     r = np.array(rows)
     off, on = r[:, 0].mean(), r[:, 1].mean()
     print(f"mean abs_rel: --no-pose-check {off:.3f}, --pose-check {on:.3f} ({len(r)} pairs)")

@@ -115,6 +115,17 @@ def draw_pairs(seq: Path, count: int) -> list[tuple[int, int, float]]:
     return out
 
 
+def train_pairs() -> list[tuple[str, int, int, float]]:
+    """(sequence name, i, j, motion px) of every pair the rule draws, in order (the tuning set of
+    this script, ``pose_check.py --train`` and ``confidence.py --train``); absent sequences skipped."""
+    return [
+        (name, i, j, motion)
+        for name, count in PAIRS_PER_SEQUENCE.items()
+        if (TRAIN / name).is_dir()
+        for i, j, motion in draw_pairs(TRAIN / name, count)
+    ]
+
+
 def pair_sample(seq: Path, i: int, j: int) -> PosedSample:
     rgb, depth, K, poses = load_sequence(seq)
     images = [read_rgb(rgb[k]) for k in (i, j)]
@@ -128,40 +139,37 @@ def build_cache(cache: Path, options: DepthOptions) -> list[Path]:
     cache.mkdir(parents=True, exist_ok=True)
     matcher = get_matcher(options.method, **options.matcher_kwargs())
     out = []
-    for name, count in PAIRS_PER_SEQUENCE.items():
+    for name, i, j, motion in train_pairs():
         seq = TRAIN / name
-        if not seq.is_dir():
+        path = cache / f"{name}_{i:04d}_{j:04d}.npz"
+        out.append(path)
+        if path.exists():
             continue
-        for i, j, motion in draw_pairs(seq, count):
-            path = cache / f"{name}_{i:04d}_{j:04d}.npz"
-            out.append(path)
-            if path.exists():
-                continue
-            t0 = time.perf_counter()
-            with tempfile.TemporaryDirectory() as tmp:
-                ws = Workspace(Path(tmp) / "ws")
-                n_pts = triangulate_posed_workspace(ws, pair_sample(seq, i, j))
-                model = read_model(ws.sparse_dir)
-                entry = next(e for e in load_views(ws) if e.name == "0000.png")
-                sweep = prepare_sweep(ws, model, entry, options)
-                lp = _infer(matcher, sweep)
-                uv, disp = view_points(model, entry, sweep.ref_camera)
-            gt = _depth_m(load_sequence(seq)[1][i])
-            np.savez_compressed(
-                path,
-                log_probs=lp.numpy().astype(np.float16),
-                ref_rgb=sweep.ref_rgb,
-                max_disparity=sweep.max_disparity,
-                uv=uv,
-                disp=disp,
-                gt=gt,
-                motion=motion,
-            )
-            print(
-                f"cached {path.name}: motion {motion:.0f} px, {n_pts} points, {len(disp)} seen "
-                f"({time.perf_counter() - t0:.1f} s)",
-                flush=True,
-            )
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory() as tmp:
+            ws = Workspace(Path(tmp) / "ws")
+            n_pts = triangulate_posed_workspace(ws, pair_sample(seq, i, j))
+            model = read_model(ws.sparse_dir)
+            entry = next(e for e in load_views(ws) if e.name == "0000.png")
+            sweep = prepare_sweep(ws, model, entry, options)
+            lp = _infer(matcher, sweep)
+            uv, disp = view_points(model, entry, sweep.ref_camera)
+        gt = _depth_m(load_sequence(seq)[1][i])
+        np.savez_compressed(
+            path,
+            log_probs=lp.numpy().astype(np.float16),
+            ref_rgb=sweep.ref_rgb,
+            max_disparity=sweep.max_disparity,
+            uv=uv,
+            disp=disp,
+            gt=gt,
+            motion=motion,
+        )
+        print(
+            f"cached {path.name}: motion {motion:.0f} px, {n_pts} points, {len(disp)} seen "
+            f"({time.perf_counter() - t0:.1f} s)",
+            flush=True,
+        )
     return out
 
 
