@@ -26,7 +26,7 @@ import numpy as np
 from deepmvs_cli.datasets import load_demon_sample, triangulate_posed_workspace, write_posed_workspace
 from deepmvs_cli.depth import DepthOptions, run_depth
 from deepmvs_cli.depthmap import read_arrays
-from deepmvs_cli.metrics import sparsification
+from deepmvs_cli.metrics import scored_pixels, sparsification, sparsification_of_errors
 from deepmvs_cli.select_views import SelectOptions, run_select
 from deepmvs_cli.settings import PriorOptions
 from deepmvs_cli.workspace import Workspace
@@ -44,6 +44,7 @@ def main() -> None:
     ap.add_argument("--prior", action="store_true", help="sfm --known-poses points, then depth --prior")
     ap.add_argument("--prior-options", default="{}", help="PriorOptions fields as JSON")
     ap.add_argument("--train", action="store_true", help="the train pairs of tune_prior.py instead")
+    ap.add_argument("--keep", type=Path, help="keep the workspaces under this folder")
     args = ap.parse_args()
     if args.train:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -69,11 +70,13 @@ def main() -> None:
         prior_options=PriorOptions(**json.loads(args.prior_options)),
     )
     rows = []
+    pooled: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     print(f"{'sample':32s} {'all':>7s} {'conf50':>7s} {'photo50':>8s}")
     with tempfile.TemporaryDirectory() as tmp:
+        root = args.keep or Path(tmp)
         for name, load in samples:
             s = load()
-            ws = Workspace(Path(tmp) / name)
+            ws = Workspace(root / name)
             if args.prior:
                 triangulate_posed_workspace(ws, s)
             else:
@@ -89,12 +92,22 @@ def main() -> None:
             sc = sparsification(pred, gt, _up(conf, gt.shape), 0.5, 10.0)
             sp = sparsification(pred, gt, _up(photo, gt.shape), 0.5, 10.0)
             rows.append((sc[-1], sc[4], sp[4]))
+            mask, p, g = scored_pixels(pred, gt, 0.5, 10.0)
+            pooled.append((np.abs(p - g) / g, _up(conf, gt.shape)[mask], _up(photo, gt.shape)[mask]))
             print(f"{name:32s} {sc[-1]:7.3f} {sc[4]:7.3f} {sp[4]:8.3f}", flush=True)
     a = np.array(rows)
     m = a.mean(0)
     print(
         f"\nmean: all {m[0]:.3f}; most confident 50 %: {m[1]:.3f} (ratio {m[1] / m[0]:.2f}) with "
         f"consistency, {m[2]:.3f} (ratio {m[2] / m[0]:.2f}) photometric only"
+    )
+    # All the samples' pixels ranked together, as one confidence threshold in `fuse` ranks them.
+    err, conf, photo = (np.concatenate(c) for c in zip(*pooled, strict=True))
+    pc = sparsification_of_errors(err, conf)
+    pp = sparsification_of_errors(err, photo)
+    print(
+        f"pooled: all {pc[-1]:.3f}; most confident 50 %: {pc[4]:.3f} (ratio {pc[4] / pc[-1]:.2f}) with "
+        f"consistency, {pp[4]:.3f} (ratio {pp[4] / pp[-1]:.2f}) photometric only"
     )
 
 

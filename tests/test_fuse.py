@@ -148,6 +148,8 @@ def _reference_check(Xw, uv_i, cam_i, other, valid_other, opts):
     good = valid_other[vj_i, uj_i]
     idx, uj_i, vj_i = idx[good], uj_i[good], vj_i[good]
     z_map = 1.0 / other.disparity[vj_i, uj_i].astype(np.float64)
+    through = np.zeros(len(Xw), dtype=bool)  # in front of the surface ``other`` sees there
+    through[idx[z[idx] < (1.0 - opts.free_space_margin) * z_map]] = opts.free_space
     depth_ok = np.abs(z[idx] - z_map) <= opts.max_depth_error * z_map
     idx, uj_i, vj_i, z_map = idx[depth_ok], uj_i[depth_ok], vj_i[depth_ok], z_map[depth_ok]
     Xo = other.camera.unproject(np.stack([uj_i, vj_i], -1), z_map)
@@ -162,7 +164,7 @@ def _reference_check(Xw, uv_i, cam_i, other, valid_other, opts):
     cols = np.full(len(Xw), -1, np.int64)
     rows[idx[reproj_ok]] = vj_i[reproj_ok]
     cols[idx[reproj_ok]] = uj_i[reproj_ok]
-    return agree, pts, rows, cols
+    return agree, pts, rows, cols, through
 
 
 def _reference_fuse(ws, maps, options):
@@ -188,14 +190,18 @@ def _reference_fuse(ws, maps, options):
         mask = base_valid[i] & ~consumed[i]
         Xw, uv = backproject(dm, mask)
         count = np.zeros(len(Xw), np.int64)
+        seen_through = np.zeros(len(Xw), np.int64)
         acc = Xw.copy()
         hits = []
         for j in nbrs[i]:
-            agree, pts, rows, cols = _reference_check(Xw, uv, dm.camera, by_id[j], base_valid[j], options)
+            agree, pts, rows, cols, through = _reference_check(
+                Xw, uv, dm.camera, by_id[j], base_valid[j], options
+            )
             count += agree
+            seen_through += through
             acc[agree] += pts[agree]
             hits.append((j, agree, rows, cols))
-        keep = count >= options.min_views
+        keep = (count >= options.min_views) & ~(seen_through > count)
         for j, agree, rows, cols in hits:
             sel = agree & keep
             consumed[j][rows[sel], cols[sel]] = True
@@ -462,9 +468,44 @@ def _floater_maps():
 def test_points_the_other_views_see_through_are_dropped(tmp_path):
     maps = _floater_maps()
     P, _, _, rep = fuse_maps(Workspace(tmp_path), maps, FuseOptions(min_views=1, free_space=True))
-    kept, _, _, off = fuse_maps(Workspace(tmp_path), maps, FuseOptions(min_views=1))  # the default: off
+    kept, _, _, off = fuse_maps(Workspace(tmp_path), maps, FuseOptions(min_views=1, free_space=False))
     assert off.removed_free_space == 0 and np.count_nonzero(kept[:, 2] < 3) > 100  # agreed by two views
     assert np.count_nonzero(P[:, 2] < 3) == 0 and rep.removed_free_space > 100  # seen through by three
     wall = P[:, 2] > 3
     assert np.count_nonzero(wall) >= np.count_nonzero(kept[:, 2] > 3)  # the wall loses nothing
     assert np.abs(P[wall, 2] - 4.0).max() < 1e-3
+
+
+def test_points_inside_the_margin_are_not_seen_through(tmp_path):
+    """A square 5 % in front of the wall is within --free-space-margin (10 %): map noise, not free
+    space, so it is kept; with a 2 % margin the three other views see through it."""
+    maps = _floater_maps()
+    for m in maps[:2]:
+        m.disparity[m.disparity > 0.3] = np.float32(1 / 3.8)
+    P, _, _, rep = fuse_maps(Workspace(tmp_path), maps, FuseOptions(min_views=1))
+    assert rep.removed_free_space == 0 and np.count_nonzero(np.abs(P[:, 2] - 3.8) < 1e-3) > 100
+    P, _, _, rep = fuse_maps(Workspace(tmp_path), maps, FuseOptions(min_views=1, free_space_margin=0.02))
+    assert np.count_nonzero(np.abs(P[:, 2] - 3.8) < 1e-3) == 0 and rep.removed_free_space > 100
+
+
+def test_fusion_checks_a_neighbour_at_the_pose_the_view_was_swept_with(tmp_path):
+    """A map swept against a neighbour whose given pose the pose check corrected is checked against
+    that neighbour at the corrected pose (stored in the map's meta), as its disparities assume."""
+    import json
+
+    maps = _plane_maps()[0][:2]
+    ws = Workspace(tmp_path / "ws")
+    true_pose = maps[1].camera.cam_from_world.copy()
+    wrong = true_pose.copy()
+    wrong[:, 3] += [0.2, 0.0, 0.0]  # the neighbour's given pose, off by 20 cm
+    maps[1] = dataclasses.replace(maps[1], camera=Camera(maps[1].camera.K, wrong, 160, 120))
+    _store(ws, maps)
+    opts = FuseOptions(min_views=1)
+    with pytest.raises(PipelineError, match="fewer than --min-views"):
+        run_fuse(ws, tmp_path / "a.ply", opts)  # at the given pose nothing agrees
+    arrays = dict(np.load(ws.depth_path(maps[0].name)))
+    fixed = {maps[1].name: {"cam_from_world": true_pose.tolist()}}
+    arrays["meta"] = np.str_(json.dumps({"pose_check": fixed}))
+    write_npz(ws.depth_path(maps[0].name), **arrays)
+    swept = run_fuse(ws, tmp_path / "b.ply", opts)
+    assert swept.num_points > 0.5 * 160 * 120

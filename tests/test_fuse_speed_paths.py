@@ -66,18 +66,19 @@ def test_float32_checks_decide_as_the_float64_ones(max_depth_error):
     ed = np.float32(max_depth_error) * pts[2]
     for other in maps[:2] + maps[3:]:
         ok = (other.disparity > 0) & (other.confidence >= 0.2)
-        agree, Xo, rows, cols = _reference_check(Xw, uv, dm.camera, other, ok, opts)
+        agree, Xo, rows, cols, through = _reference_check(Xw, uv, dm.camera, other, ok, opts)
         nb = fuse._Neighbour.of(dm.camera, other, ok)
-        idx, uj, vj, dj, _ = fuse._agreeing(pts, ed, nb, opts)
+        idx, uj, vj, dj, mine_through = fuse._agreeing(pts, ed, nb, opts)
         mine = np.zeros(len(Xw), bool)
         mine[idx] = True
-        total += int(agree.sum())
-        differ += int(np.count_nonzero(mine != agree))
+        total += int(agree.sum()) + int(through.sum())
+        differ += int(np.count_nonzero(mine != agree)) + int(np.count_nonzero(mine_through != through))
         both = agree[idx]
         assert np.array_equal(rows[idx[both]], vj[both]) and np.array_equal(cols[idx[both]], uj[both])
         X = fuse._world(nb.rays, nb.center, uj[both], vj[both], dj[both]).T
         assert np.allclose(X, Xo[idx[both]], rtol=1e-12, atol=1e-12)
-    assert total > 40_000 and differ <= 1e-4 * total  # measured: none of 47,192 / 50,749 / 55,699 differ
+    # measured: none of 51,351 / 54,908 / 59,858 decisions (agreeing and seen through) differ
+    assert total > 40_000 and differ <= 1e-4 * total
 
 
 @pytest.mark.parametrize("free_space", [False, True])

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import dataclasses
 import functools
 import math
 import os
@@ -51,7 +52,7 @@ import numpy as np
 
 from . import console
 from .camera import Camera
-from .depthmap import CAM_FROM_WORLD, IMAGE_ID, DepthMap, read_arrays
+from .depthmap import CAM_FROM_WORLD, IMAGE_ID, DepthMap, read_arrays, read_meta
 from .depthmap import load_depth_maps as load_depth_maps  # re-exported (its old home)
 from .errors import InputError, PipelineError, WorkspaceError
 from .images import try_read_rgb
@@ -221,8 +222,8 @@ def _agreeing(
     a valid pixel (the nearest), relative depth error <= max_depth_error (``ed`` = max_depth_error * d),
     and its point there reprojects into the view within max_reproj_error pixels. Returns (their indices
     (ascending), those pixels of ``nb`` (column, row: float32), its disparities there, and with
-    ``opts.free_space`` the points ``nb`` sees through (M,) bool: nearer to it, by more than the
-    tolerance, than the surface its valid map answers there; else None)."""
+    ``opts.free_space`` the points ``nb`` sees through (M,) bool: nearer to it, by more than
+    ``free_space_margin`` of relative depth, than the surface its valid map answers there; else None)."""
     h = nb.to_j @ pts
     with np.errstate(divide="ignore", invalid="ignore"):  # in the camera plane: not finite, not seen
         x, y = h[0] / h[2], h[1] / h[2]
@@ -232,7 +233,10 @@ def _agreeing(
     valid_j = _nearest(nb.valid, x, y).view(bool)
     through = None
     if opts.free_space:
-        through = (t < -ed) & valid_j & (h[2] > 0) & (dj > 0)
+        # seen through: nearer than nb's surface by more than free_space_margin (relative depth,
+        # wider than the agreement tolerance: the maps' own noise is not a free-space violation)
+        margin = np.float32(opts.free_space_margin / max(opts.max_depth_error, 1e-12))
+        through = (t < -ed * margin) & valid_j & (h[2] > 0) & (dj > 0)
     ok = np.abs(t, out=t) <= ed
     ok &= valid_j
     if opts.max_depth_error >= 1:  # below 1 the test implies both
@@ -336,6 +340,16 @@ class MapCache:
 
     def __len__(self) -> int:
         return len(self._held)
+
+    def swept(self, image_id: int) -> dict[str, np.ndarray]:
+        """The neighbours the view's map was swept against with a corrected pose (``depth
+        --pose-check``): name -> that ``cam_from_world`` (3, 4). Read from the map's meta each time
+        (a few hundred bytes; once per view in the fusion loop)."""
+        meta = read_meta(self._ws.depth_path(self._names[image_id]))
+        return {
+            n: np.asarray(v["cam_from_world"], np.float64).reshape(3, 4)
+            for n, v in meta.get("pose_check", {}).items()
+        }
 
     def get(self, image_id: int) -> tuple[DepthMap, np.ndarray]:
         hit = self._held.get(image_id)
@@ -573,6 +587,18 @@ def _check_span(
     return out
 
 
+def _as_swept(
+    entry: tuple[DepthMap, np.ndarray], swept: dict[str, np.ndarray] | None
+) -> tuple[DepthMap, np.ndarray]:
+    """A neighbour's map at the pose the view was swept against it with (``depth --pose-check`` may
+    have corrected it: ``swept`` maps its name to that ``cam_from_world``), else as it is."""
+    dm, valid = entry
+    if not swept or dm.name not in swept:
+        return entry
+    c = dm.camera
+    return dataclasses.replace(dm, camera=Camera(c.K, swept[dm.name], c.width, c.height)), valid
+
+
 def _check_view(
     dm: DepthMap,
     fresh: np.ndarray,
@@ -582,6 +608,7 @@ def _check_view(
     pool: ThreadPoolExecutor | None,
     options: FuseOptions,
     done: set[int],
+    swept: dict[str, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, np.ndarray, np.ndarray]]]:
     """Check the pixels ``fresh`` (raveled indices) of ``dm`` against the maps ``ids`` (``step`` held at a
     time), in spans on ``pool``. Returns (per point: how many maps agree, the sum of its point and theirs
@@ -596,7 +623,10 @@ def _check_view(
     hits = []
     Kinv = np.linalg.inv(dm.camera.K)
     for b in range(0, max(len(ids), 1), step):
-        part = [(j, _Neighbour.of(dm.camera, *get(j), Kinv), j not in done) for j in ids[b : b + step]]
+        part = [
+            (j, _Neighbour.of(dm.camera, *_as_swept(get(j), swept), Kinv), j not in done)
+            for j in ids[b : b + step]
+        ]
         sizes = {j: nb.valid.size for j, nb, _ in part}
 
         def check(
@@ -618,6 +648,7 @@ def _fuse_views(
     emit: Callable[[DepthMap, np.ndarray, np.ndarray, np.ndarray | None], None],
     batch: Callable[[tuple[DepthMap, np.ndarray]], int],
     knn: int | None = None,
+    swept: Callable[[int], dict[str, np.ndarray]] | None = None,
 ) -> FuseReport:
     """The fusion loop: the views ``order``, their maps from ``get`` (map, valid mask), each view's fused
     points to ``emit(map, points (K, 3), colours (K, 3), view normals (K, 3) with a window of ``knn``
@@ -659,13 +690,21 @@ def _fuse_views(
                 rep.removed_consumed += int(np.count_nonzero(valid & used))
                 fresh = np.flatnonzero(valid & ~used)
                 count, acc, hits, seen_through = _check_view(
-                    dm, fresh, nbrs[i], get, max(1, batch(entry)), pool, options, done
+                    dm,
+                    fresh,
+                    nbrs[i],
+                    get,
+                    max(1, batch(entry)),
+                    pool,
+                    options,
+                    done,
+                    swept(i) if swept is not None else None,
                 )
                 keep = count >= options.min_views
                 rep.removed_inconsistent += int(len(keep) - np.count_nonzero(keep))
                 if options.free_space:
-                    # more maps see through the point than confirm it (itself included): a floater
-                    floating = keep & (seen_through > count + 1)
+                    # more of the checked maps see through the point than confirm it: a floater
+                    floating = keep & (seen_through > count)
                     rep.removed_free_space += int(np.count_nonzero(floating))
                     keep &= ~floating
                 pix = fresh[keep]
@@ -998,6 +1037,7 @@ def run_fuse(
             spill.add,
             lambda entry: int(held // MapCache.entry_bytes(entry)) - 1,
             spill.knn,
+            cache.swept,
         )
         rep.maps_loaded, rep.cache_peak_maps = cache.loads, cache.peak_entries
         del cache

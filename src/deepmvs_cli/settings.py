@@ -327,10 +327,17 @@ class FuseOptions:
     max_depth_error: float = cli_field(0.01, "--max-depth-error", min=0, help="Relative depth error.")
     min_confidence: float = cli_field(0.0, "--min-confidence", min=0, max=1, help="Pixels below are skipped.")
     free_space: bool = cli_field(
-        False,
+        True,
         "--free-space/--no-free-space",
         help="Drop agreed points that more checked views see through (nearer than the surface they "
         "answer there) than confirm them (floaters two views agree on).",
+    )
+    free_space_margin: float = cli_field(
+        0.1,
+        "--free-space-margin",
+        min=0,
+        help="Relative depth by which a point must lie in front of a view's surface for that view to see "
+        "through it (--free-space).",
     )
     voxel_size: float | None = cli_field(
         None, "--voxel-size", type="float", min=0, min_open=True, help="Voxel down-sampling of the cloud."
