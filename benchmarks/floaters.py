@@ -1,14 +1,14 @@
 """Floating points of fused clouds, measured against ground truth (posed RGB-D frames).
 
 Usage: .venv/bin/python benchmarks/floaters.py [--train] [--fuse-options JSON ...] [--keep DIR]
-       [--only CLIP,...]
+       [--only CLIP,...] [--depth-options JSON]
 
-The statistic of ``benchmarks/clouds.py`` (open3d's statistical outlier test) is relative to the
-cloud's own spacing and cannot tell a floating point from a sparsely sampled far surface. Here the
-sensor depth says where space is empty. Each clip (a few posed frames) becomes a workspace as
-``sfm --known-poses`` makes it (points triangulated at the given poses), gets ``depth --all``
-(defaults, height 480), and is fused once per ``--fuse-options`` (``FuseOptions`` fields as JSON;
-``{}`` = the defaults). Of the fused points that some frame's GT depth covers (the point projects
+The statistic of ``benchmarks/clouds.py`` (open3d's statistical outlier test) is relative to the cloud's
+own spacing and cannot tell a floating point from a sparsely sampled far surface. Here the sensor depth
+says where space is empty. Each clip (a few posed frames) becomes a workspace as ``sfm --known-poses``
+makes it (points triangulated at the given poses), gets ``depth --all`` (defaults, height 480;
+``--depth-options`` overrides), and is fused once per ``--fuse-options`` (``FuseOptions`` fields as
+JSON; ``{}`` = the defaults). Of the fused points that some frame's GT depth covers (the point projects
 inside that frame, in front of it, onto a valid GT pixel):
 
 - ``float``: the fraction lying in space a GT depth map sees through: nearer than the GT surface by
@@ -151,6 +151,7 @@ def main() -> None:
     ap.add_argument("--train", action="store_true")
     ap.add_argument("--fuse-options", nargs="*", default=["{}"])
     ap.add_argument("--keep", type=Path)
+    ap.add_argument("--depth-options", default="{}", help="DepthOptions fields as JSON")
     ap.add_argument("--only", help="comma-separated clip names")
     args = ap.parse_args()
     if args.train:
@@ -177,7 +178,8 @@ def main() -> None:
             ws = Workspace(root / name)
             if not ws.depth_names():
                 triangulate_posed_workspace(ws, s)
-                run_depth(ws, [], True, DepthOptions(image_height=480))
+                opts = DepthOptions(**{"image_height": 480, **json.loads(args.depth_options)})
+                run_depth(ws, [], True, opts)
             for i, v in enumerate(variants):
                 out = ws.root / f"fused-{i}.ply"
                 run_fuse(ws, out, FuseOptions(**v))

@@ -1,12 +1,18 @@
 """How far the given poses of the DeMoN dev pairs miss their own images (``depth --pose-check``).
 
-Usage: .venv/bin/python benchmarks/pose_check.py [--train]
+Usage: .venv/bin/python benchmarks/pose_check.py [--train | --gt-fit]
 
 For each sample (view 0 = reference, view 1 its neighbour, given poses, full resolution): the
 pose check of ``deepmvs_cli.posecheck.check_pair`` -- RANSAC inliers, the median Sampson distance (px)
 of the given and of the re-estimated relative pose, the change in rotation and translation direction,
 and whether ``depth`` would sweep with the re-estimated pose. With ``../shared/data`` absent it says
 so and stops.
+
+``--gt-fit``: a diagnosis of the data, not of deepmvs (it reads the GT depth): OpenCV SIFT matches
+(ratio 0.8; the RANSAC inliers of a fundamental matrix at 1 px) of view 0 lifted with view 0's GT depth
+and projected into view 1 with the given relative pose, its translation scaled by s: the median distance
+to the match at s = 1 and at the best s in [0.2, 5]. A pose that fits its own GT depth gives about a
+pixel at s = 1.
 
 ``--train``: the tuning set instead (no evaluation data): the 19 posed RGB-D pairs that
 ``benchmarks/tune_prior.py`` draws from ``../shared/data/train`` by its fixed rule, each scored as a
@@ -62,11 +68,51 @@ def train() -> None:
     print(f"mean abs_rel: --no-pose-check {off:.3f}, --pose-check {on:.3f} ({len(r)} pairs)")
 
 
+def gt_fit(s) -> tuple[int, float, float, float]:  # noqa: ANN001 (a PosedSample)
+    """(inlier matches with GT depth, median px at the given translation, best scale, median px there)."""
+    import cv2
+
+    sift = cv2.SIFT_create(4000)
+    gray = [cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in s.images]
+    (k0, d0), (k1, d1) = (sift.detectAndCompute(g, None) for g in gray)
+    good = [a for a, b in cv2.BFMatcher().knnMatch(d0, d1, k=2) if a.distance < 0.8 * b.distance]
+    p0 = np.array([k0[a.queryIdx].pt for a in good])
+    p1 = np.array([k1[a.trainIdx].pt for a in good])
+    z = s.depths[0][np.rint(p0[:, 1]).astype(int), np.rint(p0[:, 0]).astype(int)]
+    p0, p1, z = p0[z > 0], p1[z > 0], z[z > 0]
+    # only matches that fit one epipolar geometry (RANSAC, 1 px): the outliers would set the median
+    _, inl = cv2.findFundamentalMat(p0, p1, cv2.FM_RANSAC, 1.0, 0.999)
+    keep = inl.ravel().astype(bool)
+    p0, p1, z = p0[keep], p1[keep], z[keep]
+    c0, c1 = s.cameras
+    R, t = c1.relative_to(c0)  # view 1 from view 0
+    X = (np.linalg.inv(c0.K) @ np.c_[p0, np.ones(len(p0))].T) * z
+
+    def px(scale: float) -> float:
+        h = c1.K @ (R @ X + scale * t[:, None])
+        return float(np.median(np.hypot(h[0] / h[2] - p1[:, 0], h[1] / h[2] - p1[:, 1])))
+
+    scales = np.exp(np.linspace(np.log(0.2), np.log(5.0), 201))
+    errs = [px(sc) for sc in scales]
+    k = int(np.argmin(errs))
+    return len(p0), px(1.0), float(scales[k]), errs[k]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--train", action="store_true", help="the train pairs, with and without the check")
-    if ap.parse_args().train:
+    ap.add_argument("--gt-fit", action="store_true", help="how well the given poses fit the GT depth")
+    args = ap.parse_args()
+    if args.train:
         train()
+        return
+    if args.gt_fit:
+        if not DATA.is_dir():
+            sys.exit(f"skipped: {DATA} not found")
+        print(f"{'sample':22s} {'matches':>7s} {'px at s=1':>9s} {'best s':>6s} {'px there':>8s}")
+        for name in (DATA / "samples.txt").read_text().split():
+            n, e1, best, eb = gt_fit(load_demon_sample(DATA / name))
+            print(f"{name:22s} {n:7d} {e1:9.2f} {best:6.2f} {eb:8.2f}", flush=True)
         return
     if not DATA.is_dir():
         sys.exit(f"skipped: {DATA} not found")
