@@ -177,3 +177,28 @@ def test_the_fused_pass_does_not_depend_on_the_thread_count():
     for r in out[1:]:
         assert np.array_equal(r.disparity, out[0].disparity)
         assert np.array_equal(r.confidence, out[0].confidence)
+
+
+def test_the_unrefined_map_is_the_evidences_own_answer():
+    """With a CRF, both paths also give the map before it (what fusion gets): the fused pass the
+    guided evidence's answer on the matching grid, nearest-upsampled; the generic path the argmax of
+    the aggregated volume with its parabola, i.e. the --no-crf map."""
+    import deepmvs_cli.crf as crf
+    from deepmvs_cli.aggregate import aggregate_log_probs
+    from deepmvs_cli.settings import DepthOptions
+
+    lp, image = _grid_problem()
+    with_crf, _ = crf.aggregate_and_refine(lp, image, 2.0, DepthOptions(crf_stride=2))
+    without, _ = crf.aggregate_and_refine(lp, image, 2.0, DepthOptions(use_crf=False, crf_stride=2))
+    assert without.unrefined is None and with_crf.unrefined.shape == with_crf.disparity.shape
+    # the grid answer nearest-upsampled: each 2 x 2 block is one value, and it matches the --no-crf
+    # map (the full-resolution guided answer) nearly everywhere off the flat band (grid rows 10-13)
+    u = with_crf.unrefined
+    assert np.array_equal(u[::2, ::2], u[1::2, 1::2])
+    rows = np.r_[0:18, 30:60]
+    assert np.mean(np.abs(u[rows] - without.disparity[rows]) < 2.0 / 31) > 0.95
+
+    agg = aggregate_log_probs(lp, image, "guided")
+    generic = crf.refine(agg, image, 2.0, True, True, stride=2)
+    plain = crf.refine(agg, image, 2.0, False, True)
+    np.testing.assert_array_equal(generic.unrefined, plain.disparity)

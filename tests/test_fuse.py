@@ -509,3 +509,28 @@ def test_fusion_checks_a_neighbour_at_the_pose_the_view_was_swept_with(tmp_path)
     write_npz(ws.depth_path(maps[0].name), **arrays)
     swept = run_fuse(ws, tmp_path / "b.ply", opts)
     assert swept.num_points > 0.5 * 160 * 120
+
+
+def test_fusion_takes_the_unrefined_map_where_a_map_has_one(tmp_path):
+    """`fuse` fuses ``disparity_unrefined`` (the evidence before the CRF) by default and ``disparity``
+    with --disparity refined; a map without an unrefined one is fused as it is."""
+    maps, n, depth = _plane_maps()
+    ws = Workspace(tmp_path / "ws")
+    rng = np.random.default_rng(0)
+    _store(ws, maps)
+    for m in maps[:2]:  # the refined map is off by 5 %; the unrefined one exact
+        arrays = dict(np.load(ws.depth_path(m.name)))
+        arrays["disparity_unrefined"] = arrays["disparity"].copy()
+        arrays["disparity"] = (
+            arrays["disparity"] * np.float32(1.05) * rng.uniform(0.99, 1.01, (120, 160)).astype(np.float32)
+        )
+        write_npz(ws.depth_path(m.name), **arrays)
+    import open3d as o3d
+
+    opts = FuseOptions(min_views=1)
+    rep = run_fuse(ws, tmp_path / "a.ply", opts)
+    P = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "a.ply")).points)
+    assert np.abs(P @ n - depth).max() < 1e-3 and rep.num_points > 0.5 * 160 * 120  # on the plane
+    ref = run_fuse(ws, tmp_path / "b.ply", dataclasses.replace(opts, disparity="refined"))
+    R = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "b.ply")).points)
+    assert np.mean(np.abs(R @ n - depth) > 0.05) > 0.3 and ref.num_points != rep.num_points

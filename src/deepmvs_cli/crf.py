@@ -292,6 +292,10 @@ class Refined:
     disparity: np.ndarray
     disparity_label: np.ndarray
     confidence: np.ndarray
+    # (H, W) float32 sub-plane disparity the (aggregated) evidence alone picks, before the CRF fills
+    # and smooths: what fusion's multi-view test gets (docs/method.md, step 8); None without a CRF
+    # (it is then ``disparity``)
+    unrefined: np.ndarray | None = None
 
 
 # CRF_STRIDE (settings): grid of the mean-field iterations in :func:`refine` (the last message is
@@ -315,7 +319,12 @@ def refine(
     conf_t = 1.0 / (logits - best[None]).exp_().sum(0)  # the posterior of the chosen plane
     labels = labels_t.numpy()
     off = subplane_offset(lp_t.numpy(), labels) if subplane else None
-    return _refined(labels, off, conf_t.numpy(), max_disparity, D)
+    res = _refined(labels, off, conf_t.numpy(), max_disparity, D)
+    if use_crf:
+        raw = lp_t.argmax(0).numpy()
+        raw_off = subplane_offset(lp_t.numpy(), raw) if subplane else None
+        res.unrefined = _refined(raw, raw_off, conf_t.numpy(), max_disparity, D).disparity
+    return res
 
 
 def _refined(
@@ -382,6 +391,9 @@ def guided_crf_refine(
                 cv2.resize(gc, (wc, hc), dst=low[d], interpolation=cv2.INTER_AREA)
 
     guided_coefficients(lp, grey, guided or GuidedOptions(), (h, w), keep, out=(ma, mb), threads=threads)
+    unrefined = None
+    if crf:
+        unrefined = _unrefined_on_grid(ma, mb, g, subplane, max_disparity, (W, H))
     f0 = f1 = None
     alpha = beta = np.zeros(D, np.float32)
     F0m = F1m = np.zeros((h, w), np.float32)
@@ -451,7 +463,35 @@ def guided_crf_refine(
                 t - (alpha[lab + k] * F0 + beta[lab + k] * F1) for t, k in zip(three, (-1, 0, 1), strict=True)
             ]
         off = _parabola(*three, labels == lab)
-    return _refined(labels, off, conf, max_disparity, D)
+    res = _refined(labels, off, conf, max_disparity, D)
+    res.unrefined = unrefined
+    return res
+
+
+def _unrefined_on_grid(
+    ma: np.ndarray, mb: np.ndarray, g: np.ndarray, subplane: bool, max_disparity: float, size: tuple[int, int]
+) -> np.ndarray:
+    """The guided-aggregated evidence's own answer (argmax of the planes a_d g + b_d, the sub-plane
+    parabola through them) on the matching grid, where the cost was computed, then nearest-upsampled
+    to ``size`` (W, H): the map before the CRF. A pass over the (D, h, w) coefficients: a few ms."""
+    D = ma.shape[0]
+    top = cv2.add(cv2.multiply(ma[0], g), mb[0])
+    raw = np.zeros(g.shape, np.int64)
+    for d in range(1, D):
+        gd = cv2.add(cv2.multiply(ma[d], g), mb[d])
+        better = gd > top  # the first maximum, as the argmax of the full-resolution pass
+        raw[better] = d
+        np.maximum(top, gd, out=top)
+    off = None
+    if subplane:
+        lab = np.clip(raw, 1, D - 2)
+        three = [
+            np.take_along_axis(ma, (lab + k)[None], 0)[0] * g + np.take_along_axis(mb, (lab + k)[None], 0)[0]
+            for k in (-1, 0, 1)
+        ]
+        off = _parabola(*three, raw == lab)
+    disp = _refined(raw, off, np.zeros(g.shape, np.float32), max_disparity, D).disparity
+    return cv2.resize(disp, size, interpolation=cv2.INTER_NEAREST)
 
 
 def fused_applies(log_probs: torch.Tensor, image: np.ndarray, options: DepthOptions) -> bool:

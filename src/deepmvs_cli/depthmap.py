@@ -1,7 +1,8 @@
 """The one owner of the depth-map format ``WS/depth/<image name>.npz`` and its ``.png`` preview.
 
 Keys (see docs/formats.md): ``disparity`` (H x W float32 inverse depth, model units, 0 = infinity),
-``disparity_label`` (plane-only), ``confidence`` (H x W float32 in [0, 1]), ``K`` (3 x 3 at the map's
+``disparity_label`` (plane-only), ``disparity_unrefined`` (maps made with a CRF: the evidence before
+it, which ``fuse`` takes), ``confidence`` (H x W float32 in [0, 1]), ``K`` (3 x 3 at the map's
 resolution, array-index pixel convention), ``cam_from_world`` (3 x 4), ``image_id``, ``image_name``,
 ``meta`` (a JSON string); after the consistency pass also ``confidence_photometric`` and
 ``disagreement``. The preview beside it is a turbo colour map of the disparity (near = red).
@@ -30,6 +31,7 @@ from .workspace import Workspace, atomic_path, write_npz
 
 DISPARITY = "disparity"
 DISPARITY_LABEL = "disparity_label"
+DISPARITY_UNREFINED = "disparity_unrefined"  # the plane the evidence alone picks (before the CRF)
 CONFIDENCE = "confidence"
 CONFIDENCE_PHOTOMETRIC = "confidence_photometric"
 DISAGREEMENT = "disagreement"
@@ -134,9 +136,12 @@ def write_depth(ws: Workspace, entry: Any, camera: Camera, result: Any, meta: di
 
     entry = ViewEntry.of(entry)
     name = entry.name
+    raw = getattr(result, "unrefined", None)
+    extra = {} if raw is None else {DISPARITY_UNREFINED: np.asarray(raw, np.float32)}
     write_npz(
         ws.depth_path(name),
         compress=COMPRESS,
+        **extra,
         **{
             DISPARITY: result.disparity,
             DISPARITY_LABEL: result.disparity_label,

@@ -52,7 +52,7 @@ import numpy as np
 
 from . import console
 from .camera import Camera
-from .depthmap import CAM_FROM_WORLD, IMAGE_ID, DepthMap, read_arrays, read_meta
+from .depthmap import CAM_FROM_WORLD, DISPARITY_UNREFINED, IMAGE_ID, DepthMap, read_arrays, read_meta
 from .depthmap import load_depth_maps as load_depth_maps  # re-exported (its old home)
 from .errors import InputError, PipelineError, WorkspaceError
 from .images import try_read_rgb
@@ -97,7 +97,9 @@ class FuseReport:
             f"{self.removed_no_depth} had no finite depth, {self.removed_low_confidence} were below "
             f"--min-confidence, {self.removed_inconsistent} had fewer than --min-views agreeing views, "
             f"{self.removed_free_space} were seen through by more views than confirmed them; "
-            "try a lower --min-views, a larger --max-depth-error / --max-reproj-error, or more views"
+            "try a lower --min-views, a larger --max-depth-error / --max-reproj-error, "
+            + ("--no-free-space, " if self.removed_free_space else "")
+            + "or more views"
         )
 
 
@@ -326,8 +328,16 @@ class MapCache:
     ``capacity`` bytes (the last one read is always kept). An entry is (the map without its confidence,
     its valid mask: finite depth and confidence >= ``min_confidence``)."""
 
-    def __init__(self, ws: Workspace, names: dict[int, str], min_confidence: float, capacity: float) -> None:
+    def __init__(
+        self,
+        ws: Workspace,
+        names: dict[int, str],
+        min_confidence: float,
+        capacity: float,
+        disparity: str = "refined",
+    ) -> None:
         self._ws, self._names, self._min_confidence = ws, names, min_confidence
+        self._unrefined = disparity == "unrefined"
         self.capacity = capacity
         self._held: OrderedDict[int, tuple[DepthMap, np.ndarray]] = OrderedDict()
         self.bytes = 0
@@ -356,7 +366,12 @@ class MapCache:
         if hit is not None:
             self._held.move_to_end(image_id)
             return hit
-        dm = DepthMap.load(self._ws.depth_path(self._names[image_id]))
+        path = self._ws.depth_path(self._names[image_id])
+        dm = DepthMap.load(path)
+        if self._unrefined:  # the evidence's own answer where the map has it (maps made with a CRF)
+            raw = read_arrays(path, (DISPARITY_UNREFINED,)).get(DISPARITY_UNREFINED)
+            if raw is not None and raw.shape == dm.disparity.shape:
+                dm = dataclasses.replace(dm, disparity=np.ascontiguousarray(raw, np.float32))
         valid = (dm.disparity > 0) & (dm.confidence >= self._min_confidence)
         entry = (DepthMap(dm.image_id, dm.name, dm.disparity, _NO_CONFIDENCE, dm.camera), valid)
         self.loads += 1
@@ -1018,7 +1033,9 @@ def run_fuse(
                 f"(`deepmvs depth --all -w {ws.root}` computes the missing ones)"
             )
     budget = options.max_memory * 2**20
-    cache = MapCache(ws, {e.image_id: e.name for e in entries}, options.min_confidence, budget / 4)
+    cache = MapCache(
+        ws, {e.image_id: e.name for e in entries}, options.min_confidence, budget / 4, options.disparity
+    )
     nbrs = _neighbor_ids(ws, entries, options.fallback_neighbors)
     t1 = time.perf_counter()
     out.parent.mkdir(parents=True, exist_ok=True)

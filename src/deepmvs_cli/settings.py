@@ -332,6 +332,15 @@ class FuseOptions:
         help="Drop agreed points that more checked views see through (nearer than the surface they "
         "answer there) than confirm them (floaters two views agree on).",
     )
+    disparity: str = cli_field(
+        "unrefined",
+        "--disparity",
+        choices=("unrefined", "refined"),
+        help="Which stored map to fuse: unrefined = the matcher's evidence before the CRF smooths and "
+        "fills it (its errors rarely agree across views, so the multi-view test removes them); refined "
+        "= the dense CRF map (its fill-ins agree across views: more floaters). Maps without an "
+        "unrefined one are fused as they are.",
+    )
     free_space_margin: float = cli_field(
         0.1,
         "--free-space-margin",
