@@ -476,12 +476,18 @@ def _unrefined_on_grid(
     to ``size`` (W, H): the map before the CRF. A pass over the (D, h, w) coefficients: a few ms."""
     D = ma.shape[0]
     top = cv2.add(cv2.multiply(ma[0], g), mb[0])
-    raw = np.zeros(g.shape, np.int64)
+    small = D <= 256  # uint8 labels: byte-wide OpenCV ops, as in the full-resolution pass
+    raw = np.zeros(g.shape, np.uint8 if small else np.int64)
+    gd = np.empty_like(top)
     for d in range(1, D):
-        gd = cv2.add(cv2.multiply(ma[d], g), mb[d])
-        better = gd > top  # the first maximum, as the argmax of the full-resolution pass
-        raw[better] = d
-        np.maximum(top, gd, out=top)
+        cv2.add(cv2.multiply(ma[d], g, dst=gd), mb[d], dst=gd)
+        better = cv2.compare(gd, top, cv2.CMP_GT)  # the first maximum wins ties, as np.argmax
+        if small:  # d exceeds every label so far
+            cv2.max(raw, cv2.bitwise_and(better, d), dst=raw)
+        else:
+            raw[better.view(bool)] = d
+        cv2.max(top, gd, dst=top)
+    raw = raw.astype(np.int64)
     off = None
     if subplane:
         lab = np.clip(raw, 1, D - 2)
