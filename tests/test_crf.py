@@ -65,3 +65,19 @@ def test_subplane_parabola_recovers_offset():
     logp = -((x - 0.2) ** 2)[:, None, None] * np.ones((1, 1, 1))
     assert subplane_offset(logp, np.zeros((1, 1), int))[0, 0] == 0
     assert subplane_offset(logp, np.full((1, 1), 5))[0, 0] == 0
+
+
+def test_confidence_is_discounted_where_the_crf_moved_the_answer():
+    from deepmvs_cli.crf import Refined, _discount_overrides
+
+    step = 2.0 / 99
+    disp = np.full((2, 3), 50 * step, np.float32)
+    raw = disp.copy()
+    raw[0, 1] += 4 * step  # the evidence alone answered 4 planes away: a fill-in
+    res = Refined(np.full((2, 3), 50), disp, disp, np.full((2, 3), 0.8, np.float32), raw)
+    out = _discount_overrides(res, 2.0, 100).confidence
+    expect = np.full((2, 3), 0.8, np.float32)
+    expect[0, 1] = 0.8 * np.exp(-1.0)
+    np.testing.assert_allclose(out, expect, rtol=1e-5)
+    plain = Refined(np.full((2, 3), 50), disp, disp, np.full((2, 3), 0.8, np.float32))  # no CRF
+    assert np.array_equal(_discount_overrides(plain, 2.0, 100).confidence, plain.confidence)

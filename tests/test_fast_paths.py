@@ -1,6 +1,8 @@
 """The CPU fast paths of the classical pipeline against their reference definitions (the torch path
 that also runs on CUDA, pydensecrf's own inference, the exact guided filter)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -147,6 +149,13 @@ def test_the_fused_guided_crf_pass_equals_aggregation_then_refine(use_crf):
     generic = crf.refine(
         aggregate_log_probs(lp, image, "guided"), image, 2.0, use_crf, True, opts.crf, stride=2
     )
+    # the step's confidence is the pass's, discounted where the CRF moved the answer (none without one)
+    fused_pass = crf.guided_crf_refine(lp, image, 2.0, use_crf, True, opts.crf, crf_stride=2)
+    assert np.array_equal(fused.disparity, fused_pass.disparity)
+    discounted = crf._discount_overrides(dataclasses.replace(fused_pass), 2.0, lp.shape[0]).confidence
+    assert np.array_equal(fused.confidence, discounted)
+    assert use_crf or np.array_equal(fused.confidence, fused_pass.confidence)
+    fused = fused_pass
     if not use_crf:  # the same volume up to the normaliser: the same answer to float rounding
         assert np.array_equal(fused.labels, generic.labels)
         np.testing.assert_allclose(fused.disparity, generic.disparity, atol=1e-4)

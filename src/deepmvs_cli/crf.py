@@ -523,6 +523,7 @@ def aggregate_and_refine(
     from .aggregate import aggregate_log_probs
 
     t0 = time.perf_counter()
+    D = log_probs.shape[0]
     if fused_applies(log_probs, image, options):
         res = guided_crf_refine(
             log_probs,
@@ -533,10 +534,29 @@ def aggregate_and_refine(
             options.crf,
             crf_stride=options.crf_stride,
         )
-        return res, {"guided+refine": time.perf_counter() - t0}
+        return _discount_overrides(res, max_disparity, D), {"guided+refine": time.perf_counter() - t0}
     lp = aggregate_log_probs(log_probs, image, options.aggregate)
     t1 = time.perf_counter()
     res = refine(
         lp, image, max_disparity, options.use_crf, options.subplane, options.crf, stride=options.crf_stride
     )
-    return res, {"aggregate": t1 - t0, "refine": time.perf_counter() - t1}
+    return _discount_overrides(res, max_disparity, D), {
+        "aggregate": t1 - t0,
+        "refine": time.perf_counter() - t1,
+    }
+
+
+OVERRIDE_PLANES = 4.0  # planes between the CRF's answer and the evidence's at which confidence falls to 1/e
+
+
+def _discount_overrides(res: Refined, max_disparity: float, num_planes: int) -> Refined:
+    """Confidence x exp(-|refined - unrefined| / 4 planes): where the CRF moved the answer away from
+    what the evidence alone picks (a fill-in), its posterior overstates the evidence. Chosen on the
+    training pairs only (``benchmarks/confidence.py --train``: the most confident half's abs_rel over
+    all pixels 0.542 -> 0.523; 1 / 2 / 8 planes: 0.525 / 0.522 / 0.526)."""
+    if res.unrefined is None:
+        return res
+    step = max_disparity / max(1, num_planes - 1)
+    moved = np.abs(res.disparity - res.unrefined) / np.float32(max(step, 1e-12))
+    res.confidence = (res.confidence * np.exp(-moved / np.float32(OVERRIDE_PLANES))).astype(np.float32)
+    return res
