@@ -85,10 +85,15 @@ class DepthMap:
     camera: Camera
 
     @classmethod
-    def load(cls, path: Path) -> DepthMap:
-        """A complete map (disparity, confidence, K, cam_from_world, image id and name), checked."""
+    def load(cls, path: Path, unrefined: bool = False) -> DepthMap:
+        """A complete map (disparity, confidence, K, cam_from_world, image id and name), checked. With
+        ``unrefined`` its disparity is ``disparity_unrefined`` where the map has one (of the same
+        size), read in the same pass."""
         need = (DISPARITY, CONFIDENCE, K, CAM_FROM_WORLD, IMAGE_ID, IMAGE_NAME)
-        arrays = read_arrays(path, need)
+        arrays = read_arrays(path, need + ((DISPARITY_UNREFINED,) if unrefined else ()))
+        raw = arrays.pop(DISPARITY_UNREFINED, None)
+        if raw is not None and raw.shape == arrays.get(DISPARITY, raw).shape:
+            arrays[DISPARITY] = raw
         missing = [k for k in need if k not in arrays]
         if missing:
             raise WorkspaceError(f"{path} is not a deepmvs depth map (no {', '.join(missing)}); {FIX}")

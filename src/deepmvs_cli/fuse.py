@@ -52,7 +52,7 @@ import numpy as np
 
 from . import console
 from .camera import Camera
-from .depthmap import CAM_FROM_WORLD, DISPARITY_UNREFINED, IMAGE_ID, DepthMap, read_arrays, read_meta
+from .depthmap import CAM_FROM_WORLD, IMAGE_ID, DepthMap, read_arrays, read_meta
 from .depthmap import load_depth_maps as load_depth_maps  # re-exported (its old home)
 from .errors import InputError, PipelineError, WorkspaceError
 from .images import try_read_rgb
@@ -366,12 +366,8 @@ class MapCache:
         if hit is not None:
             self._held.move_to_end(image_id)
             return hit
-        path = self._ws.depth_path(self._names[image_id])
-        dm = DepthMap.load(path)
-        if self._unrefined:  # the evidence's own answer where the map has it (maps made with a CRF)
-            raw = read_arrays(path, (DISPARITY_UNREFINED,)).get(DISPARITY_UNREFINED)
-            if raw is not None and raw.shape == dm.disparity.shape:
-                dm = dataclasses.replace(dm, disparity=np.ascontiguousarray(raw, np.float32))
+        # the evidence's own answer where the map has it (maps made with a CRF), with --disparity unrefined
+        dm = DepthMap.load(self._ws.depth_path(self._names[image_id]), self._unrefined)
         valid = (dm.disparity > 0) & (dm.confidence >= self._min_confidence)
         entry = (DepthMap(dm.image_id, dm.name, dm.disparity, _NO_CONFIDENCE, dm.camera), valid)
         self.loads += 1
