@@ -326,7 +326,8 @@ def scan_depth_maps(ws: Workspace) -> list[MapEntry]:
 class MapCache:
     """Depth maps by image id, read on demand and kept least-recently-used while they fit in
     ``capacity`` bytes (the last one read is always kept). An entry is (the map without its confidence,
-    its valid mask: finite depth and confidence >= ``min_confidence``)."""
+    its valid mask: finite depth and confidence >= ``min_confidence``); with ``disparity="unrefined"``
+    the map's disparity is its ``disparity_unrefined`` where it has one (``fuse --disparity``)."""
 
     def __init__(
         self,
