@@ -435,7 +435,9 @@ def test_view_normals_agree_with_the_clouds_and_stream_in_view_order(tmp_path, m
     import open3d as o3d
 
     ws, maps = _row_workspace(tmp_path, views_json=True)
-    opts = FuseOptions(min_views=2, min_confidence=0.2, max_memory=8.0)
+    # the thresholds below were measured at a 1 % depth tolerance (the row maps' 15 % of wrong pixels
+    # pass more often at 2 %, and their normals disagree more)
+    opts = FuseOptions(min_views=2, min_confidence=0.2, max_memory=8.0, max_depth_error=0.01)
     out = tmp_path / "cloud.ply"
     rep = run_fuse(ws, out, opts)
     assert rep.normals == "view" and rep.normal_slabs == 0
@@ -497,7 +499,7 @@ def test_fusion_checks_a_neighbour_at_the_pose_the_view_was_swept_with(tmp_path)
     ws = Workspace(tmp_path / "ws")
     true_pose = maps[1].camera.cam_from_world.copy()
     wrong = true_pose.copy()
-    wrong[:, 3] += [0.2, 0.0, 0.0]  # the neighbour's given pose, off by 20 cm
+    wrong[:, 3] += [0.5, 0.0, 0.0]  # the neighbour's given pose, off by 50 cm
     maps[1] = dataclasses.replace(maps[1], camera=Camera(maps[1].camera.K, wrong, 160, 120))
     _store(ws, maps)
     opts = FuseOptions(min_views=1)

@@ -233,7 +233,9 @@ def _input_cloud(ws: Workspace, maps: list[DepthMap], options: MeshOptions):  # 
         return pcd, str(path)
     if options.cloud is not None:
         raise InputError(f"point cloud {path} does not exist")
-    fo = FuseOptions(min_views=options.min_views, min_confidence=options.min_confidence)
+    # these are the dense (refined) full-resolution maps: COLMAP's 1 % depth tolerance, not fuse's
+    # 2 % for the unrefined maps of the matching grid
+    fo = FuseOptions(min_views=options.min_views, min_confidence=options.min_confidence, max_depth_error=0.01)
     P, C, O, rep = fuse_maps(ws, maps, fo)
     if rep.num_points == 0:
         raise PipelineError(rep.why_empty())

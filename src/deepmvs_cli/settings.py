@@ -324,7 +324,12 @@ class FuseOptions:
 
     min_views: int = cli_field(2, "--min-views", min=0, help="Other views that must agree with a point.")
     max_reproj_error: float = cli_field(2.0, "--max-reproj-error", min=0, help="Pixels.")
-    max_depth_error: float = cli_field(0.01, "--max-depth-error", min=0, help="Relative depth error.")
+    max_depth_error: float = cli_field(
+        0.02,
+        "--max-depth-error",
+        min=0,
+        help="Relative depth error (COLMAP's fusion uses 0.01; deepmvs fuses maps on the matching grid).",
+    )
     min_confidence: float = cli_field(0.0, "--min-confidence", min=0, max=1, help="Pixels below are skipped.")
     free_space: bool = cli_field(
         True,
