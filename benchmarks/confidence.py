@@ -26,7 +26,7 @@ import numpy as np
 from deepmvs_cli.datasets import load_demon_sample, triangulate_posed_workspace, write_posed_workspace
 from deepmvs_cli.depth import DepthOptions, run_depth
 from deepmvs_cli.depthmap import read_arrays
-from deepmvs_cli.metrics import scored_pixels, sparsification, sparsification_of_errors
+from deepmvs_cli.metrics import scored_pixels, sparsification_of_errors
 from deepmvs_cli.select_views import SelectOptions, run_select
 from deepmvs_cli.settings import PriorOptions
 from deepmvs_cli.workspace import Workspace
@@ -89,11 +89,11 @@ def main() -> None:
 
             d = _up(disp, gt.shape)
             pred = np.where(d > 0, 1.0 / np.maximum(d, 1e-12), 0.0)
-            sc = sparsification(pred, gt, _up(conf, gt.shape), 0.5, 10.0)
-            sp = sparsification(pred, gt, _up(photo, gt.shape), 0.5, 10.0)
+            mask, p, g = scored_pixels(pred, gt, 0.5, 10.0)  # as metrics.sparsification scores them
+            err, c, ph = np.abs(p - g) / g, _up(conf, gt.shape)[mask], _up(photo, gt.shape)[mask]
+            sc, sp = sparsification_of_errors(err, c), sparsification_of_errors(err, ph)
             rows.append((sc[-1], sc[4], sp[4]))
-            mask, p, g = scored_pixels(pred, gt, 0.5, 10.0)
-            pooled.append((np.abs(p - g) / g, _up(conf, gt.shape)[mask], _up(photo, gt.shape)[mask]))
+            pooled.append((err, c, ph))
             print(f"{name:32s} {sc[-1]:7.3f} {sc[4]:7.3f} {sp[4]:8.3f}", flush=True)
     a = np.array(rows)
     m = a.mean(0)

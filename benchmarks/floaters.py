@@ -85,12 +85,10 @@ def eval_sets() -> list[tuple[str, PosedSample]]:
 
 
 def _project(cam: Camera, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    X = pts @ cam.cam_from_world[:, :3].T + cam.cam_from_world[:, 3]
-    z = X[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        h = X @ cam.K.T
-        u = np.rint(h[:, 0] / h[:, 2]).astype(np.int64, copy=False)
-        v = np.rint(h[:, 1] / h[:, 2]).astype(np.int64, copy=False)
+    """The nearest pixel (column, row) and depth of world points in ``cam`` (Camera.project)."""
+    uv, z = cam.project(pts)
+    with np.errstate(invalid="ignore"):
+        u, v = (np.rint(uv[:, k]).astype(np.int64, copy=False) for k in (0, 1))
     return u, v, z
 
 
@@ -118,9 +116,7 @@ def measure(sample: PosedSample, cloud: np.ndarray) -> dict[str, float]:
         bad_acc |= visible & (np.abs(rel) > ACC_TOL)
         good_acc |= visible & (np.abs(rel) <= ACC_TOL)
         # completeness: GT pixels (stride 4) with a fused point within ACC_TOL of depth on them
-        best = np.full((H, W), np.inf)
         sel = cov & (np.abs(rel) <= ACC_TOL)
-        best[v[sel], u[sel]] = 0.0
         gs = gt[::4, ::4] > 0
         gt_total += int(gs.sum())
         # a point lands within the 4 x 4 cell of the sampled pixel

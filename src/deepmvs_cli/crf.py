@@ -323,8 +323,17 @@ def refine(
     if use_crf:
         raw = lp_t.argmax(0).numpy()
         raw_off = subplane_offset(lp_t.numpy(), raw) if subplane else None
-        res.unrefined = _refined(raw, raw_off, conf_t.numpy(), max_disparity, D).disparity
+        res.unrefined = _subplane_disparity(raw, raw_off, max_disparity, D)
     return res
+
+
+def _subplane_disparity(
+    labels: np.ndarray, off: np.ndarray | None, max_disparity: float, num_planes: int
+) -> np.ndarray:
+    """(labels + sub-plane offset) x the plane step, clipped to [0, max_disparity], float32."""
+    step = max_disparity / (num_planes - 1)
+    x = labels if off is None else labels + off
+    return np.clip(x * step, 0.0, max_disparity).astype(np.float32)
 
 
 def _refined(
@@ -332,8 +341,7 @@ def _refined(
 ) -> Refined:
     step = max_disparity / (num_planes - 1)
     disp_label = (labels * step).astype(np.float32)
-    off = np.zeros_like(disp_label) if off is None else off
-    disp = np.clip((labels + off) * step, 0.0, max_disparity).astype(np.float32)
+    disp = _subplane_disparity(labels, off, max_disparity, num_planes)
     return Refined(labels, disp, disp_label, np.clip(conf, 0.0, 1.0).astype(np.float32))
 
 
@@ -427,12 +435,7 @@ def guided_crf_refine(
             if best is None:
                 best, lab = x.copy(), np.full((H, W), d, np.uint8 if small else np.int64)
             else:
-                gt = cv2.compare(x, best, cv2.CMP_GT)  # 255 where plane d is the new best
-                if small:  # d exceeds every label so far: label = max(label, d where better)
-                    cv2.max(lab, cv2.bitwise_and(gt, d), dst=lab)
-                else:
-                    lab[gt.view(bool)] = d
-                cv2.max(best, x, dst=best)
+                _keep_max(x, d, best, lab)
         return best, lab
 
     parts = _over_planes(planes, D, threads)
@@ -476,17 +479,10 @@ def _unrefined_on_grid(
     to ``size`` (W, H): the map before the CRF. A pass over the (D, h, w) coefficients: a few ms."""
     D = ma.shape[0]
     top = cv2.add(cv2.multiply(ma[0], g), mb[0])
-    small = D <= 256  # uint8 labels: byte-wide OpenCV ops, as in the full-resolution pass
-    raw = np.zeros(g.shape, np.uint8 if small else np.int64)
+    raw = np.zeros(g.shape, np.uint8 if D <= 256 else np.int64)
     gd = np.empty_like(top)
     for d in range(1, D):
-        cv2.add(cv2.multiply(ma[d], g, dst=gd), mb[d], dst=gd)
-        better = cv2.compare(gd, top, cv2.CMP_GT)  # the first maximum wins ties, as np.argmax
-        if small:  # d exceeds every label so far
-            cv2.max(raw, cv2.bitwise_and(better, d), dst=raw)
-        else:
-            raw[better.view(bool)] = d
-        cv2.max(top, gd, dst=top)
+        _keep_max(cv2.add(cv2.multiply(ma[d], g, dst=gd), mb[d], dst=gd), d, top, raw)
     raw = raw.astype(np.int64)
     off = None
     if subplane:
@@ -496,8 +492,20 @@ def _unrefined_on_grid(
             for k in (-1, 0, 1)
         ]
         off = _parabola(*three, raw == lab)
-    disp = _refined(raw, off, np.zeros(g.shape, np.float32), max_disparity, D).disparity
+    disp = _subplane_disparity(raw, off, max_disparity, D)
     return cv2.resize(disp, size, interpolation=cv2.INTER_NEAREST)
+
+
+def _keep_max(x: np.ndarray, d: int, best: np.ndarray, lab: np.ndarray) -> None:
+    """One step of a streaming argmax over planes in ascending order: where plane ``d``'s values ``x``
+    beat ``best`` (strictly: the first maximum wins, as np.argmax), ``lab`` = d and ``best`` = x, in
+    place. uint8 labels take two byte-wide OpenCV ops instead of a masked store."""
+    gt = cv2.compare(x, best, cv2.CMP_GT)  # 255 where plane d is the new best
+    if lab.dtype == np.uint8:  # d exceeds every label so far: label = max(label, d where better)
+        cv2.max(lab, cv2.bitwise_and(gt, d), dst=lab)
+    else:
+        lab[gt.view(bool)] = d
+    cv2.max(best, x, dst=best)
 
 
 def fused_applies(log_probs: torch.Tensor, image: np.ndarray, options: DepthOptions) -> bool:

@@ -237,8 +237,7 @@ def _agreeing(
     if opts.free_space:
         # seen through: nearer than nb's surface by more than free_space_margin (relative depth,
         # wider than the agreement tolerance: the maps' own noise is not a free-space violation)
-        margin = np.float32(opts.free_space_margin / max(opts.max_depth_error, 1e-12))
-        through = (t < -ed * margin) & valid_j & (h[2] > 0) & (dj > 0)
+        through = (t < np.float32(-opts.free_space_margin) * pts[2]) & valid_j & (h[2] > 0) & (dj > 0)
     ok = np.abs(t, out=t) <= ed
     ok &= valid_j
     if opts.max_depth_error >= 1:  # below 1 the test implies both
