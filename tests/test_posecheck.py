@@ -173,3 +173,47 @@ def test_depth_says_when_a_pose_cannot_be_checked(pair, tmp_path, capsys):
     run_depth(ws, [ref.name], False, opts)
     err = capsys.readouterr().err
     assert f"neighbour {nbr.name} could not be checked" in " ".join(err.split())
+
+
+def test_a_pose_that_misses_beyond_any_small_correction_is_kept_flagged_and_trusted_less(pair, tmp_path, capsys):
+    import dataclasses
+    import json
+
+    from deepmvs_cli.datasets import PosedSample, write_posed_workspace
+    from deepmvs_cli.depth import DepthOptions, run_depth
+    from deepmvs_cli.fuse import MapCache
+    from deepmvs_cli.select_views import SelectOptions, run_select
+    from deepmvs_cli.workspace import Workspace
+
+    ref, nbr = pair
+    D = _rot(0, 8.0)  # pitched by 8 degrees: more than the check may move a given pose
+    off = Camera(nbr.camera.K, np.c_[D @ nbr.camera.R, D @ nbr.camera.t], nbr.camera.width, nbr.camera.height)
+    chk = check_pair(ref.image, ref.camera, nbr.image, off)
+    assert chk is not None and chk.given_px > posecheck.GIVEN_MISS_PX and chk.corrected is None
+    sample = PosedSample([ref.name, nbr.name], [ref.image, nbr.image], [ref.camera, off], [None, None])
+    opts = DepthOptions(max_disparity=1.0, num_disparities=16, image_height=0, num_neighbors=1)
+    out = {}
+    for on in (True, False):
+        ws = Workspace(tmp_path / f"ws-{on}")
+        write_posed_workspace(ws, sample)
+        run_select(ws, SelectOptions())
+        run_depth(ws, [ref.name], False, dataclasses.replace(opts, pose_check=on))
+        with np.load(ws.depth_path(ref.name)) as z:
+            out[on] = (json.loads(str(z["meta"])), z["disparity"], z["confidence"])
+    meta, disp, conf = out[True]
+    rec = meta["pose_check"][nbr.name]
+    assert rec["corrected"] is False and "cam_from_world" not in rec and rec["given_px"] > 0.5
+    assert "no small correction fits" in " ".join(capsys.readouterr().err.split())
+    np.testing.assert_array_equal(disp, out[False][1])  # swept with the given pose either way
+    np.testing.assert_allclose(conf, posecheck.MISS_CONFIDENCE * out[False][2], rtol=1e-6)
+    assert MapCache(Workspace(tmp_path / "ws-True"), {0: ref.name}, 0.0, 1e9).swept(0) == {}  # given pose
+
+
+def test_confidence_factor_averages_over_the_neighbours():
+    chk = {"a": {"corrected": False}, "b": {"corrected": True, "cam_from_world": np.eye(3, 4).tolist()}}
+    assert posecheck.confidence_factor(chk, ["a", "b"]) == pytest.approx((posecheck.MISS_CONFIDENCE + 1) / 2)
+    assert posecheck.confidence_factor(chk, ["b", "c"]) == 1.0
+    assert posecheck.confidence_factor({}, []) == 1.0
+    assert list(posecheck.swept_poses(chk)) == ["b"]
+    old = {"b": {"cam_from_world": np.eye(3, 4).tolist()}}  # a map written before "corrected" existed
+    assert list(posecheck.swept_poses(old)) == ["b"]

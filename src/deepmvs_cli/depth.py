@@ -168,6 +168,16 @@ def poses_from_mapping(ws: Workspace) -> bool:
     return isinstance(log, dict) and not (log.get("options") or {}).get("known_poses")
 
 
+def _check_record(chk) -> dict[str, Any]:  # noqa: ANN001 - a posecheck.PoseCheck
+    return {
+        "given_px": round(chk.given_px, 3),
+        "fitted_px": round(chk.fitted_px, 3),
+        "inliers": chk.inliers,
+        "rotation_change_deg": round(chk.rotation_change, 3),
+        "direction_change_deg": round(chk.direction_change, 2),
+    }
+
+
 def _checked_cameras(
     ref,  # noqa: ANN001 - a sparse.View
     ref_rgb: np.ndarray,
@@ -179,8 +189,10 @@ def _checked_cameras(
     """The neighbours' cameras for the sweep: the given ones, or where :mod:`posecheck` finds a
     given relative pose that misses the images, the corrected one (logged, and recorded in
     ``corrected``: neighbour name -> its check and the ``cam_from_world`` swept with, which the map's
-    meta keeps so the consistency pass compares the views the way they were swept)."""
-    from .posecheck import MIN_INLIERS, check_pair, has_baseline
+    meta keeps so the consistency pass compares the views the way they were swept). A given pose that
+    misses while no bounded correction fits is kept, warned about and recorded with ``"corrected":
+    false`` (no pose): :func:`posecheck.confidence_factor` lowers that map's confidence."""
+    from .posecheck import GIVEN_MISS_PX, MIN_INLIERS, MISS_CONFIDENCE, check_pair, has_baseline
 
     cams = []
     for v, rgb in zip(nviews, nbr_rgbs, strict=True):
@@ -194,14 +206,18 @@ def _checked_cameras(
                 "--no-pose-check keeps it)"
             )
             cams.append(chk.corrected)
-            corrected[v.name] = {
-                "cam_from_world": chk.corrected.cam_from_world.tolist(),
-                "given_px": round(chk.given_px, 3),
-                "fitted_px": round(chk.fitted_px, 3),
-                "inliers": chk.inliers,
-                "rotation_change_deg": round(chk.rotation_change, 3),
-                "direction_change_deg": round(chk.direction_change, 2),
-            }
+            corrected[v.name] = {"corrected": True, "cam_from_world": chk.corrected.cam_from_world.tolist()}
+            corrected[v.name].update(_check_record(chk))
+        elif chk is not None and chk.given_px > GIVEN_MISS_PX:
+            console.warn(
+                f"depth: {ref.name}: the given pose of neighbour {v.name} misses the images by "
+                f"{chk.given_px:.2f} px (median Sampson distance, {chk.inliers} SIFT inliers) and no small "
+                f"correction fits them (the best moves rotation {chk.rotation_change:.2f} deg, direction "
+                f"{chk.direction_change:.1f} deg, to {chk.fitted_px:.2f} px); sweeping with the given pose, "
+                f"the map's confidence scaled by {MISS_CONFIDENCE:g}: its depths may be off as a whole"
+            )
+            corrected[v.name] = {"corrected": False, **_check_record(chk)}
+            cams.append(v.camera)
         else:
             if chk is None and has_baseline(ref.camera, v.camera):  # apart, yet not checkable
                 console.warn(
@@ -275,6 +291,7 @@ def apply_consistency(ws: Workspace, plan: list[tuple[str, list[str]]]) -> list[
     disparities (which it never changes), so parts of a plan may run in parallel (the Ray path).
     Returns the names updated."""
     from .fuse import depth_disagreement
+    from .posecheck import swept_poses
 
     maps: dict[str, DepthMap] = {}
 
@@ -283,21 +300,20 @@ def apply_consistency(ws: Workspace, plan: list[tuple[str, list[str]]]) -> list[
             maps[n] = DepthMap.load(ws.depth_path(n))
         return maps[n]
 
-    def swept(n: str, fixed: dict[str, Any]) -> DepthMap:
+    def swept(n: str, fixed: dict[str, np.ndarray]) -> DepthMap:
         # a neighbour the view was swept against with a corrected pose (depth --pose-check) is
         # compared at that pose: its map's own camera is the given one
         dm = load(n)
         if n not in fixed:
             return dm
         c = dm.camera
-        pose = np.asarray(fixed[n]["cam_from_world"], np.float64)
-        return dataclasses.replace(dm, camera=Camera(c.K, pose, c.width, c.height))
+        return dataclasses.replace(dm, camera=Camera(c.K, fixed[n], c.width, c.height))
 
     done = []
     for name, others in plan:
         path = ws.depth_path(name)
         arrays = read_arrays(path)
-        fixed = meta_of(arrays).get("pose_check", {})
+        fixed = swept_poses(meta_of(arrays).get("pose_check", {}))
         rel = depth_disagreement(load(name), [swept(n, fixed) for n in others])
         photo = arrays.get(CONFIDENCE_PHOTOMETRIC, arrays[CONFIDENCE]).astype(np.float32)
         arrays[CONFIDENCE_PHOTOMETRIC] = photo

@@ -355,11 +355,9 @@ class MapCache:
         """The neighbours the view's map was swept against with a corrected pose (``depth
         --pose-check``): name -> that ``cam_from_world`` (3, 4). Read from the map's meta each time
         (a few hundred bytes; once per view in the fusion loop)."""
-        meta = read_meta(self._ws.depth_path(self._names[image_id]))
-        return {
-            n: np.asarray(v["cam_from_world"], np.float64).reshape(3, 4)
-            for n, v in meta.get("pose_check", {}).items()
-        }
+        from .posecheck import swept_poses
+
+        return swept_poses(read_meta(self._ws.depth_path(self._names[image_id])).get("pose_check", {}))
 
     def get(self, image_id: int) -> tuple[DepthMap, np.ndarray]:
         hit = self._held.get(image_id)

@@ -30,6 +30,7 @@ import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -42,8 +43,11 @@ from .workspace import atomic_path
 GIVEN_MISS_PX = 0.5
 #: ... and is replaced only if the estimated pose's median is at most this fraction of it,
 FIT_RATIO = 0.5
-#: with at least this many RANSAC inliers,
-MIN_INLIERS = 30
+#: with at least this many RANSAC inliers (the prior below keeps a correction from few inliers small:
+#: on 21 posed RGB-D pairs of ../shared/data/train with 10-29 inliers, abs_rel 0.399 when they keep
+#: the given pose (the minimum was 30), 0.375 with 15, 12 of them better and 2 worse; 0.375 with 10,
+#: 3 worse; 0.381 with 20),
+MIN_INLIERS = 15
 #: and a change of at most this many degrees of rotation / translation direction.
 MAX_ROTATION_CHANGE = 5.0
 MAX_DIRECTION_CHANGE = 45.0
@@ -57,6 +61,14 @@ PRIOR_ROTATION = np.radians(0.5)
 PRIOR_DIRECTION = np.radians(5.0)
 #: Features per image; images are matched at most this many pixels on their long side.
 NUM_FEATURES = 4000
+#: A neighbour whose given pose misses the images (more than GIVEN_MISS_PX) while no bounded correction
+#: fits them leaves the map's depths off as a whole: its map's confidence is scaled by this factor
+#: (averaged over the map's neighbours). On 24 such posed RGB-D pairs of ../shared/data/train the maps
+#: have abs_rel 0.36 against 0.23 on 52 checked or corrected ones; ranking all 76 maps' pixels together
+#: (as one `fuse --min-confidence` threshold does), the most confident half has 0.454 x the abs_rel of
+#: all pixels with no factor, 0.434 with 0.1, 0.424 with 0.03 (those pairs are over-represented there:
+#: about 6 % of the sequences' pairs miss so; the softer factor keeps such a map's own ranking usable).
+MISS_CONFIDENCE = 0.1
 MAX_SIDE = 1024
 _CACHE_SIZE = 32
 
@@ -74,6 +86,25 @@ class PoseCheck:
     rotation_change: float
     direction_change: float
     corrected: Camera | None
+
+
+def swept_poses(pose_check: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Neighbour name -> the corrected ``cam_from_world`` (3, 4) it was swept with, from a map's
+    ``pose_check`` meta (entries of neighbours kept at their given pose have no pose)."""
+    return {
+        n: np.asarray(v["cam_from_world"], np.float64).reshape(3, 4)
+        for n, v in pose_check.items()
+        if "cam_from_world" in v
+    }
+
+
+def confidence_factor(pose_check: dict[str, Any], neighbors: list[str]) -> float:
+    """The map's confidence factor from its ``pose_check`` meta: the mean over ``neighbors`` of
+    :data:`MISS_CONFIDENCE` for a neighbour whose given pose misses the images uncorrected, else 1."""
+    if not neighbors:
+        return 1.0
+    missed = sum(1 for n in neighbors if pose_check.get(n, {}).get("corrected") is False)
+    return 1.0 - (1.0 - MISS_CONFIDENCE) * missed / len(neighbors)
 
 
 _features: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
