@@ -8,7 +8,7 @@ own spacing and cannot tell a floating point from a sparsely sampled far surface
 says where space is empty. Each clip (a few posed frames) becomes a workspace as ``sfm --known-poses``
 makes it (points triangulated at the given poses), gets ``depth --all`` (defaults, height 480;
 ``--depth-options`` overrides), and is fused once per ``--fuse-options`` (``FuseOptions`` fields as
-JSON; ``{}`` = the defaults). Of the fused points that some frame's GT depth covers (the point projects
+JSON, plus ``"backend": "colmap"`` for ``fuse --backend colmap``; ``{}`` = the defaults). Of the fused points that some frame's GT depth covers (the point projects
 inside that frame, in front of it, onto a valid GT pixel):
 
 - ``float``: the fraction lying in space a GT depth map sees through: nearer than the GT surface by
@@ -178,7 +178,9 @@ def main() -> None:
                 run_depth(ws, [], True, opts)
             for i, v in enumerate(variants):
                 out = ws.root / f"fused-{i}.ply"
-                run_fuse(ws, out, FuseOptions(**v))
+                fields = dict(v)
+                backend = fields.pop("backend", "own")  # {"backend": "colmap"}: pycolmap.stereo_fusion
+                run_fuse(ws, out, FuseOptions(**fields), backend=backend)
                 r = measure(s, _points(out))
                 sums[i].append(r)
                 print(

@@ -80,3 +80,19 @@ def test_shared_point_counts_from_the_index_equal_pairwise_intersections():
         want = [w for w in want if w[1] > 0]
         assert [(v.image_id, n) for v, n in sp.ranked(ref)] == want
         assert [(v.image_id, n) for v, n in sp.ranked(ref, 3)] == want[:3]
+
+
+def test_a_view_with_few_points_of_its_own_takes_its_range_from_the_points_inside_its_view():
+    rng = np.random.default_rng(1)
+    inside = rng.uniform([-0.5, -0.5, 2], [0.5, 0.5, 8], (50, 3))  # in front of both cameras
+    behind = np.array([[0, 0, -1.0]] * 5)  # behind view 1: no evidence of its range
+    aside = np.array([[40.0, 0, 1.0]] * 5)  # outside its image
+    pts = np.r_[inside, behind, aside]
+    ids = np.arange(len(pts))
+    a = _view(1, np.eye(3), np.zeros(3), [0, 1])  # two of its own (< min_points)
+    b = _view(2, np.eye(3), [-0.2, 0, 0], range(len(pts)))
+    doc = select_views(SparseModel([a, b], ids, pts), SelectOptions())
+    e = doc["views"][0]
+    assert e["range_rule"] == "frustum_points" and e["num_points"] == 50
+    assert e["max_disparity"] == pytest.approx(np.quantile(1 / inside[:, 2], 0.99) * 1.333333)
+    assert doc["views"][1]["range_rule"] == "own_points"

@@ -119,12 +119,13 @@ class DepthMap:
         return cls(image_id, name, disp, conf, Camera(Km, pose, W, H))
 
 
-def load_depth_maps(ws: Workspace) -> list[DepthMap]:
-    """Every finished depth map of the workspace, sorted by image name."""
+def load_depth_maps(ws: Workspace, unrefined: bool = False) -> list[DepthMap]:
+    """Every finished depth map of the workspace, sorted by image name (``unrefined``: see
+    :meth:`DepthMap.load`)."""
     names = ws.depth_names()
     if not names:
         raise WorkspaceError(f"no depth maps in {ws.depth_dir}: run `deepmvs depth --all -w {ws.root}` first")
-    return [DepthMap.load(ws.depth_path(n)) for n in names]
+    return [DepthMap.load(ws.depth_path(n), unrefined) for n in names]
 
 
 def disparity_preview(disparity: np.ndarray, max_disparity: float) -> np.ndarray:

@@ -1188,7 +1188,8 @@ def fuse_colmap(
         options: the built-in fusion's options, mapped to COLMAP's: ``min_num_pixels = min_views + 1``
             (COLMAP counts the reference pixel; its default 5 silently yields nothing on few views),
             ``max_reproj_error``, ``max_depth_error`` (both relative depth), ``min_confidence`` (applied
-            when exporting the maps). ``voxel_size`` down-samples the result like the built-in fusion.
+            when exporting the maps), ``disparity`` (which of each map's disparities is exported, as
+            for the built-in fusion). ``voxel_size`` down-samples the result like the built-in fusion.
         neighbors: ``views``: candidate views from ``views.json`` (every other view without it), passed
             to COLMAP through a scratch workspace whose sparse model encodes that graph; ``sparse``:
             COLMAP's own rule (images sharing sparse points) on the workspace itself.
@@ -1216,7 +1217,7 @@ def fuse_colmap(
     eo = ExportOptions(**{**asdict(eo), "min_confidence": options.min_confidence})
     t0 = time.perf_counter()
     if export:
-        names = export_colmap(ws, load_depth_maps(ws), eo)
+        names = export_colmap(ws, load_depth_maps(ws, options.disparity == "unrefined"), eo)
     else:
         if not ws.colmap_fusion_cfg_path.is_file():
             raise WorkspaceError(

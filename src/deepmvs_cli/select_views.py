@@ -220,8 +220,15 @@ def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -
     for ref in model.views:
         pts = model.points_of(ref)
         max_disp, used = max_disparity_from_points(ref, pts, options.quantile, options.stretch)
+        range_rule: str | None = "own_points"
         if used < options.min_points:
-            max_disp = None
+            # too few points of its own (its features matched badly): the points the other views
+            # triangulated inside its view, else (None) depth's baseline rule
+            max_disp, range_rule = None, None
+            seen = model.points[ref.camera.sees(model.points)] if len(model.points) else model.points
+            frustum_disp, n_seen = max_disparity_from_points(ref, seen, options.quantile, options.stretch)
+            if n_seen >= options.min_points:
+                max_disp, used, range_rule = frustum_disp, n_seen, "frustum_points"
         counts = shared_points.counts(ref)
         ranked = shared_points.ranked(ref, options.max_neighbors, counts)
         if ranked and ranked[0][1] >= options.min_shared:
@@ -251,6 +258,7 @@ def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -
                 "max_disparity": max_disp,
                 "min_disparity": 0.0,
                 "num_points": used,
+                "range_rule": range_rule,
             }
         )
     return {"format": VIEWS_FORMAT, "options": asdict(options), "views": entries}

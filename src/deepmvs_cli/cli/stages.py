@@ -64,8 +64,10 @@ def select(workspace: Path, as_json: bool, **kw: Any) -> None:
     doc = run_select(ws, to_settings(SelectOptions, kw))
     n_fb = sum(v["neighbor_rule"] != "shared_points" for v in doc["views"])
     n_nr = sum(v["max_disparity"] is None for v in doc["views"])
+    n_fr = sum(v.get("range_rule") == "frustum_points" for v in doc["views"])
     console.info(
-        f"select: {len(doc['views'])} views; pose-rule fallback for {n_fb}; no disparity range for {n_nr}"
+        f"select: {len(doc['views'])} views; pose-rule fallback for {n_fb}; range from other views' "
+        f"points for {n_fr}; no disparity range for {n_nr}"
     )
     emit(as_json, doc, [str(ws.views_path)])
 
