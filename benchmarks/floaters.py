@@ -8,8 +8,9 @@ own spacing and cannot tell a floating point from a sparsely sampled far surface
 says where space is empty. Each clip (a few posed frames) becomes a workspace as ``sfm --known-poses``
 makes it (points triangulated at the given poses), gets ``depth --all`` (defaults, height 480;
 ``--depth-options`` overrides), and is fused once per ``--fuse-options`` (``FuseOptions`` fields as
-JSON, plus ``"backend": "colmap"`` for ``fuse --backend colmap``; ``{}`` = the defaults). Of the fused points that some frame's GT depth covers (the point projects
-inside that frame, in front of it, onto a valid GT pixel):
+JSON, plus ``"backend": "colmap"`` for ``fuse --backend colmap``; ``{}`` = the defaults). Of the fused
+points that some frame's GT depth covers (the point projects inside that frame, in front of it, onto
+a valid GT pixel):
 
 - ``float``: the fraction lying in space a GT depth map sees through: nearer than the GT surface by
   more than 5 % of its depth in some frame (points floating in front of the surfaces);

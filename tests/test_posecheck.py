@@ -175,7 +175,7 @@ def test_depth_says_when_a_pose_cannot_be_checked(pair, tmp_path, capsys):
     assert f"neighbour {nbr.name} could not be checked" in " ".join(err.split())
 
 
-def test_a_pose_that_misses_beyond_any_small_correction_is_kept_flagged_and_trusted_less(pair, tmp_path, capsys):
+def test_a_pose_missing_beyond_any_small_correction_is_kept_flagged_and_trusted_less(pair, tmp_path, capsys):
     import dataclasses
     import json
 
