@@ -75,5 +75,9 @@ def test_fused_cloud_matches_the_ground_truth_surface(e2e, synth_scene):
     # Tolerance: 1 % of the scene's extent (GT bounding-box diagonal) after a Sim3 alignment of the
     # SfM cameras to the true ones. Measured with the classical matcher: see docs/benchmarks.md.
     assert ev["registered"] == 6
-    assert ev["accuracy"] > 0.75, ev  # measured 0.82
-    assert ev["completeness"] > 0.7, ev  # measured 0.82
+    # measured 2026-12-17 (fresh set-up): accuracy 0.744, completeness 0.765 with the defaults (the
+    # unrefined maps, 2 % depth tolerance); 0.78 / 0.78 with --disparity refined (0.82 / 0.82 when
+    # the refined maps at 1 % were the default): on exact texture the CRF's maps are the more
+    # accurate, on real photos the unrefined ones (docs/benchmarks.md, floating points)
+    assert ev["accuracy"] > 0.7, ev
+    assert ev["completeness"] > 0.7, ev
