@@ -61,6 +61,7 @@ PRIOR_ROTATION = np.radians(0.5)
 PRIOR_DIRECTION = np.radians(5.0)
 #: Features per image; images are matched at most this many pixels on their long side.
 NUM_FEATURES = 4000
+MAX_SIDE = 1024
 #: A neighbour whose given pose misses the images (more than GIVEN_MISS_PX) while no bounded correction
 #: fits them leaves the map's depths off as a whole: its map's confidence is scaled by this factor
 #: (averaged over the map's neighbours). On 24 such posed RGB-D pairs of ../shared/data/train the maps
@@ -69,7 +70,6 @@ NUM_FEATURES = 4000
 #: all pixels with no factor, 0.434 with 0.1, 0.424 with 0.03 (those pairs are over-represented there:
 #: about 6 % of the sequences' pairs miss so; the softer factor keeps such a map's own ranking usable).
 MISS_CONFIDENCE = 0.1
-MAX_SIDE = 1024
 _CACHE_SIZE = 32
 
 
