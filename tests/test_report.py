@@ -141,3 +141,18 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
     assert non_bg > 0.08, f"the page looks blank ({100 * non_bg:.1f} % of pixels differ from the background)"
     # the dark header bar and the rendered images are there
     assert img[:40].mean() < 80
+
+
+def test_report_says_which_given_poses_the_pose_check_corrected_or_found_off():
+    from deepmvs_cli.report import _pose_check_rows
+
+    rows = dict(
+        _pose_check_rows(
+            {
+                "b.png": {"corrected": True, "given_px": 4.03, "fitted_px": 0.22, "inliers": 59},
+                "c.png": {"corrected": False, "given_px": 3.6, "fitted_px": 0.4, "inliers": 29},
+            }
+        )
+    )
+    assert "4.03 px, 59 inliers → 0.22 px" in rows["pose of b.png"]
+    assert "misses by 3.6 px" in rows["pose of c.png"] and "kept (confidence × 0.1)" in rows["pose of c.png"]

@@ -585,6 +585,7 @@ def _view_row(
         ]
         if dv.meta.get("method"):
             meta_rows.append(("method", _e(dv.meta["method"]) + (" + CRF" if dv.meta.get("crf") else "")))
+        meta_rows += _pose_check_rows(dv.meta.get("pose_check") or {})
         if comp is not None and name in comp["per_view_at"]:
             at = comp["per_view_at"][name]
             meta_rows.append(
@@ -617,12 +618,32 @@ def _view_row(
         )
         if entry.get("max_disparity") is None:
             meta_rows.append(("disparity range", '<span class="warn">unknown (too few sparse points)</span>'))
+        elif entry.get("range_rule") == "frustum_points":
+            meta_rows.append(("disparity range", "from the other views' points inside this view"))
     id_html = f' <span class="muted">id {image_id}</span>' if image_id is not None else ""
     meta = "".join(f'<tr><td class="muted">{_e(k)}</td><td>{v}</td></tr>' for k, v in meta_rows)
     return (
         f'<div class="view">{"".join(cells)}<div><h3>{_e(name)}{id_html}</h3>'
         f'<table class="meta">{meta}</table>{nb_html}</div></div>'
     )
+
+
+def _pose_check_rows(pose_check: dict[str, Any]) -> list[tuple[str, str]]:
+    """One row per neighbour ``depth --pose-check`` corrected, or found off with no small correction."""
+    from .posecheck import MISS_CONFIDENCE
+
+    rows = []
+    for nbr, rec in sorted(pose_check.items()):
+        if not isinstance(rec, dict):
+            continue
+        px = f"{_fmt(rec.get('given_px'))} px, {_fmt(rec.get('inliers'))} inliers"
+        if rec.get("corrected") is False:
+            kept = f"kept (confidence × {MISS_CONFIDENCE:g})"
+            text = f'<span class="warn">given pose misses by {px}; {kept}</span>'
+        else:
+            text = f"corrected: {px} → {_fmt(rec.get('fitted_px'))} px"
+        rows.append((f"pose of {nbr}", text))
+    return rows
 
 
 def _completeness_section(comp: dict, href: str, options: ReportOptions) -> str:
