@@ -175,7 +175,7 @@ def test_depth_says_when_a_pose_cannot_be_checked(pair, tmp_path, capsys):
     assert f"neighbour {nbr.name} could not be checked" in " ".join(err.split())
 
 
-def test_a_pose_missing_beyond_any_small_correction_is_kept_flagged_and_trusted_less(pair, tmp_path, capsys):
+def test_a_pose_missing_beyond_any_small_correction_is_kept_and_flagged(pair, tmp_path, capsys):
     import dataclasses
     import json
 
@@ -205,15 +205,12 @@ def test_a_pose_missing_beyond_any_small_correction_is_kept_flagged_and_trusted_
     assert rec["corrected"] is False and "cam_from_world" not in rec and rec["given_px"] > 0.5
     assert "no small correction fits" in " ".join(capsys.readouterr().err.split())
     np.testing.assert_array_equal(disp, out[False][1])  # swept with the given pose either way
-    np.testing.assert_allclose(conf, posecheck.MISS_CONFIDENCE * out[False][2], rtol=1e-6)
+    np.testing.assert_array_equal(conf, out[False][2])
     assert MapCache(Workspace(tmp_path / "ws-True"), {0: ref.name}, 0.0, 1e9).swept(0) == {}  # given pose
 
 
-def test_confidence_factor_averages_over_the_neighbours():
+def test_swept_poses_are_the_corrected_neighbours_only():
     chk = {"a": {"corrected": False}, "b": {"corrected": True, "cam_from_world": np.eye(3, 4).tolist()}}
-    assert posecheck.confidence_factor(chk, ["a", "b"]) == pytest.approx((posecheck.MISS_CONFIDENCE + 1) / 2)
-    assert posecheck.confidence_factor(chk, ["b", "c"]) == 1.0
-    assert posecheck.confidence_factor({}, []) == 1.0
     assert list(posecheck.swept_poses(chk)) == ["b"]
     old = {"b": {"cam_from_world": np.eye(3, 4).tolist()}}  # a map written before "corrected" existed
     assert list(posecheck.swept_poses(old)) == ["b"]

@@ -155,4 +155,4 @@ def test_report_says_which_given_poses_the_pose_check_corrected_or_found_off():
         )
     )
     assert "4.03 px, 59 inliers → 0.22 px" in rows["pose of b.png"]
-    assert "misses by 3.6 px" in rows["pose of c.png"] and "kept (confidence × 0.1)" in rows["pose of c.png"]
+    assert "misses by 3.6 px" in rows["pose of c.png"] and "kept" in rows["pose of c.png"]

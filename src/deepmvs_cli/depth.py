@@ -191,8 +191,8 @@ def _checked_cameras(
     ``corrected``: neighbour name -> its check and the ``cam_from_world`` swept with, which the map's
     meta keeps so the consistency pass compares the views the way they were swept). A given pose that
     misses while no bounded correction fits is kept, warned about and recorded with ``"corrected":
-    false`` (no pose): :func:`posecheck.confidence_factor` lowers that map's confidence."""
-    from .posecheck import GIVEN_MISS_PX, MIN_INLIERS, MISS_CONFIDENCE, check_pair, has_baseline
+    false`` (no pose)."""
+    from .posecheck import GIVEN_MISS_PX, MIN_INLIERS, check_pair, has_baseline
 
     cams = []
     for v, rgb in zip(nviews, nbr_rgbs, strict=True):
@@ -213,8 +213,8 @@ def _checked_cameras(
                 f"depth: {ref.name}: the given pose of neighbour {v.name} misses the images by "
                 f"{chk.given_px:.2f} px (median Sampson distance, {chk.inliers} SIFT inliers) and no small "
                 f"correction fits them (the best moves rotation {chk.rotation_change:.2f} deg, direction "
-                f"{chk.direction_change:.1f} deg, to {chk.fitted_px:.2f} px); sweeping with the given pose, "
-                f"the map's confidence scaled by {MISS_CONFIDENCE:g}: its depths may be off as a whole"
+                f"{chk.direction_change:.1f} deg, to {chk.fitted_px:.2f} px); sweeping with the given pose: "
+                "the map may be off as a whole (or the matches are wrong: repeated texture)"
             )
             corrected[v.name] = {"corrected": False, **_check_record(chk)}
             cams.append(v.camera)

@@ -137,16 +137,13 @@ def disparity_preview(disparity: np.ndarray, max_disparity: float) -> np.ndarray
 def write_depth(ws: Workspace, entry: Any, camera: Camera, result: Any, meta: dict[str, Any]) -> None:
     """Write ``depth/<name>.npz`` of the views.json ``entry`` (a :class:`select_views.ViewEntry`, or
     its raw dict) and its ``.png`` preview (each atomically). ``result`` has ``disparity``,
-    ``disparity_label`` and ``confidence`` (H x W). The confidence is stored scaled by
-    :func:`posecheck.confidence_factor` of ``meta`` (neighbours whose given pose misses the images)."""
-    from .posecheck import confidence_factor
+    ``disparity_label`` and ``confidence`` (H x W)."""
     from .select_views import ViewEntry
 
     entry = ViewEntry.of(entry)
     name = entry.name
     raw = getattr(result, "unrefined", None)
     extra = {} if raw is None else {DISPARITY_UNREFINED: np.asarray(raw, np.float32)}
-    factor = confidence_factor(meta.get("pose_check", {}), list(meta.get("neighbors", [])))
     write_npz(
         ws.depth_path(name),
         compress=COMPRESS,
@@ -154,7 +151,7 @@ def write_depth(ws: Workspace, entry: Any, camera: Camera, result: Any, meta: di
         **{
             DISPARITY: result.disparity,
             DISPARITY_LABEL: result.disparity_label,
-            CONFIDENCE: (result.confidence * factor).astype(np.float32) if factor < 1 else result.confidence,
+            CONFIDENCE: result.confidence,
             K: camera.K.astype(np.float64),
             CAM_FROM_WORLD: camera.cam_from_world.astype(np.float64),
             IMAGE_ID: np.int64(entry.id),

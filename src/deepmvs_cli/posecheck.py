@@ -43,11 +43,11 @@ from .workspace import atomic_path
 GIVEN_MISS_PX = 0.5
 #: ... and is replaced only if the estimated pose's median is at most this fraction of it,
 FIT_RATIO = 0.5
-#: with at least this many RANSAC inliers (the prior below keeps a correction from few inliers small:
-#: on 21 posed RGB-D pairs of ../shared/data/train with 10-29 inliers, abs_rel 0.399 when they keep
-#: the given pose (the minimum was 30), 0.375 with 15, 12 of them better and 2 worse; 0.375 with 10,
-#: 3 worse; 0.381 with 20),
-MIN_INLIERS = 15
+#: with at least this many RANSAC inliers. Fewer are not enough: on 21 posed RGB-D pairs of the real
+#: training sequences with 15-29 inliers a minimum of 15 takes abs_rel from 0.399 to 0.375, but on 12
+#: such pairs of the rendered TartanAir sequence (exact poses; its few inliers include wrong matches
+#: that "miss" the exact pose by 0.5-6 px) from 0.249 to 0.485 (docs/benchmarks.md, pose check),
+MIN_INLIERS = 30
 #: and a change of at most this many degrees of rotation / translation direction.
 MAX_ROTATION_CHANGE = 5.0
 MAX_DIRECTION_CHANGE = 45.0
@@ -62,14 +62,6 @@ PRIOR_DIRECTION = np.radians(5.0)
 #: Features per image; images are matched at most this many pixels on their long side.
 NUM_FEATURES = 4000
 MAX_SIDE = 1024
-#: A neighbour whose given pose misses the images (more than GIVEN_MISS_PX) while no bounded correction
-#: fits them leaves the map's depths off as a whole: its map's confidence is scaled by this factor
-#: (averaged over the map's neighbours). On 24 such posed RGB-D pairs of ../shared/data/train the maps
-#: have abs_rel 0.36 against 0.23 on 52 checked or corrected ones; ranking all 76 maps' pixels together
-#: (as one `fuse --min-confidence` threshold does), the most confident half has 0.454 x the abs_rel of
-#: all pixels with no factor, 0.434 with 0.1, 0.424 with 0.03 (those pairs are over-represented there:
-#: about 6 % of the sequences' pairs miss so; the softer factor keeps such a map's own ranking usable).
-MISS_CONFIDENCE = 0.1
 _CACHE_SIZE = 32
 
 
@@ -96,15 +88,6 @@ def swept_poses(pose_check: dict[str, Any]) -> dict[str, np.ndarray]:
         for n, v in pose_check.items()
         if "cam_from_world" in v
     }
-
-
-def confidence_factor(pose_check: dict[str, Any], neighbors: list[str]) -> float:
-    """The map's confidence factor from its ``pose_check`` meta: the mean over ``neighbors`` of
-    :data:`MISS_CONFIDENCE` for a neighbour whose given pose misses the images uncorrected, else 1."""
-    if not neighbors:
-        return 1.0
-    missed = sum(1 for n in neighbors if pose_check.get(n, {}).get("corrected") is False)
-    return 1.0 - (1.0 - MISS_CONFIDENCE) * missed / len(neighbors)
 
 
 _features: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()

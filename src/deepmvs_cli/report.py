@@ -630,16 +630,13 @@ def _view_row(
 
 def _pose_check_rows(pose_check: dict[str, Any]) -> list[tuple[str, str]]:
     """One row per neighbour ``depth --pose-check`` corrected, or found off with no small correction."""
-    from .posecheck import MISS_CONFIDENCE
-
     rows = []
     for nbr, rec in sorted(pose_check.items()):
         if not isinstance(rec, dict):
             continue
         px = f"{_fmt(rec.get('given_px'))} px, {_fmt(rec.get('inliers'))} inliers"
         if rec.get("corrected") is False:
-            kept = f"kept (confidence × {MISS_CONFIDENCE:g})"
-            text = f'<span class="warn">given pose misses by {px}; {kept}</span>'
+            text = f'<span class="warn">given pose misses by {px}; kept (no small correction fits)</span>'
         else:
             text = f"corrected: {px} → {_fmt(rec.get('fitted_px'))} px"
         rows.append((f"pose of {nbr}", text))
