@@ -51,10 +51,12 @@ def test_bad_ref_and_range_error(posed_ws):
     assert _run("select", "-w", str(posed_ws.root)).exit_code == 0
     _one_error_line(_run("depth", "--ref", "42", "-w", str(posed_ws.root)), 2, "--ref '42'")
     _one_error_line(_run("depth", "-w", str(posed_ws.root)), 2, "--ref")
-    # the posed workspace has no sparse points: the range comes from the baseline, with a warning
+    # the posed workspace has no sparse points: the range comes from the images' own matches, with a
+    # warning
     res = _run("depth", "--ref", "a.png", "-w", str(posed_ws.root), "--num-disparities", "16")
     assert res.exit_code == 0, res.output
-    assert "neighbours' baseline" in res.stderr and "--max-disparity" in res.stderr
+    err = " ".join(res.stderr.split())
+    assert "SIFT matches with the neighbours" in err and "--max-disparity" in err
     assert posed_ws.depth_path("a.png").exists()
 
 

@@ -11,6 +11,7 @@ import torch
 from deepmvs_cli.depth import DepthOptions, narrowed_range, run_depth
 from deepmvs_cli.errors import InputError
 from deepmvs_cli.select_views import SelectOptions, run_select
+from deepmvs_cli.workspace import Workspace
 
 
 def _log_probs(labels: np.ndarray, D: int) -> torch.Tensor:
@@ -59,19 +60,39 @@ def test_two_pass_range_resweeps_a_wide_range_at_the_finer_step(posed_ws):
     assert errs[True] < errs[False]
 
 
-def test_a_view_without_sparse_points_falls_back_to_the_baseline_range(posed_ws, capsys):
+def test_a_view_without_sparse_points_takes_its_range_from_its_own_triangulated_matches(posed_ws, capsys):
     ws = posed_ws
     run_select(ws, SelectOptions())
     entry = next(e for e in json.loads(ws.views_path.read_text())["views"] if e["name"] == "a.png")
     assert entry["max_disparity"] is None  # posed input, no points: no range from select
     opts = DepthOptions(method="classical", num_disparities=48, image_height=0, num_neighbors=2)
     run_depth(ws, ["a.png"], False, opts)
-    assert "baseline" in capsys.readouterr().err
+    assert "SIFT matches with the neighbours" in " ".join(capsys.readouterr().err.split())
     with np.load(ws.depth_path("a.png")) as z:
         meta = json.loads(str(z["meta"]))
         disp = z["disparity"]
+    # select's rule (99th percentile of 1 / z, x 4/3) on the plane at depth 3: about 0.44, where the
+    # baseline rule (1 / the median baseline, 0.3) would sweep to 3.3
+    assert 1 / 3.0 < meta["max_disparity"] < 0.6
+    assert np.median(np.abs(disp[20:-20, 20:-20] - 1 / 3.0)) < 0.02  # the plane at depth 3
+
+
+def test_without_points_or_matches_the_range_falls_back_to_the_baseline(posed_ws, capsys):
+    from deepmvs_cli.datasets import PosedSample, write_posed_workspace
+    from deepmvs_cli.sparse import read_model
+
+    model = read_model(posed_ws.sparse_dir)
+    blank = np.full((120, 160, 3), 128, np.uint8)  # nothing to match
+    cams = [v.camera for v in model.views]
+    ws = Workspace(posed_ws.root.parent / "blank")
+    write_posed_workspace(ws, PosedSample([v.name for v in model.views], [blank] * 3, cams, [None] * 3))
+    run_select(ws, SelectOptions())
+    opts = DepthOptions(method="classical", num_disparities=8, image_height=0, num_neighbors=2)
+    run_depth(ws, ["a.png"], False, opts)
+    assert "baseline" in capsys.readouterr().err
+    with np.load(ws.depth_path("a.png")) as z:
+        meta = json.loads(str(z["meta"]))
     assert abs(meta["max_disparity"] - 1 / 0.3) < 1e-6  # 1 / the median baseline to b and c (0.3)
-    assert np.median(np.abs(disp[20:-20, 20:-20] - 1 / 3.0)) < 0.05  # the plane at depth 3
 
 
 @pytest.mark.parametrize("aggregate", ["sgm", "guided"])

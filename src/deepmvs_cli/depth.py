@@ -17,6 +17,7 @@ import functools
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,11 +50,12 @@ from .select_views import (  # resolve_refs: also re-exported (old home)
     ViewEntry,
     load_views,
     max_disparity_from_baseline,
+    max_disparity_from_depths,
     parse_shard,
     resolve_refs,
     shard_entries,
 )
-from .settings import AGGREGATIONS, DepthOptions
+from .settings import AGGREGATIONS, DepthOptions, SelectOptions
 from .sparse import SparseModel, read_model
 from .status import consistency_pending
 from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, normalize_image
@@ -66,17 +68,39 @@ def _image_for(ws: Workspace, name: str, camera: Camera) -> np.ndarray:
     return workspace_rgb(ws, name, camera)
 
 
+#: A view without a sparse-point range takes one from at least this many triangulated SIFT matches
+#: (select's minimum of sparse points), as select's rule takes it from points.
+MIN_MATCHED_POINTS = SelectOptions().min_points
+
+
 def _max_disparity(
-    entry: ViewEntry | dict[str, Any], options: DepthOptions, ref: Camera, nbrs: list[Camera]
+    entry: ViewEntry | dict[str, Any],
+    options: DepthOptions,
+    ref: Camera,
+    nbrs: list[Camera],
+    matched: Callable[[], np.ndarray] | None = None,
 ) -> float:
     """The sweep's maximum disparity: ``--max-disparity``, else views.json's (the sparse-point rule),
-    else (no points) the baseline rule of :func:`select_views.max_disparity_from_baseline`, with a
-    warning."""
+    else (no points) the same rule on the depths of the images' own SIFT matches triangulated with
+    the neighbours (``matched``: a function giving them), else the baseline rule of
+    :func:`select_views.max_disparity_from_baseline`; the last two with a warning."""
     entry = ViewEntry.of(entry)
     if options.max_disparity is not None:
         if not (math.isfinite(options.max_disparity) and options.max_disparity > 0):
             raise InputError(f"--max-disparity must be a finite positive number, got {options.max_disparity}")
         return float(options.max_disparity)
+    if entry.max_disparity is None and matched is not None:
+        z = matched()
+        sel = SelectOptions()
+        enough = len(z) >= MIN_MATCHED_POINTS
+        top = max_disparity_from_depths(z, sel.quantile, sel.stretch) if enough else None
+        if top is not None and math.isfinite(top) and top > 0:
+            console.warn(
+                f"image {entry.name} (id {entry.id}) sees too few sparse points for its disparity range; "
+                f"using {top:.4g} from {len(z)} of its SIFT matches with the neighbours, triangulated at "
+                f"their poses (nothing nearer than {1 / top:.4g} model units); pass --max-disparity to set it"
+            )
+            return top
     if entry.max_disparity is None:
         fallback = max_disparity_from_baseline(ref, nbrs)
         if fallback is None:
@@ -254,12 +278,21 @@ def prepare_sweep(
     if options.pose_check and not poses_from_mapping(ws):
         fixed = {} if pose_check is None else pose_check
         cams = _checked_cameras(ref, ref_rgb, nviews, nbr_rgbs, fixed, ws.pose_check_features_dir)
+
+    def matched() -> np.ndarray:
+        from .posecheck import matched_depths
+
+        cache = ws.pose_check_features_dir
+        pairs = zip(nbr_rgbs, cams, strict=True)
+        z = [matched_depths(ref_rgb, ref.camera, rgb, cam, cache) for rgb, cam in pairs]
+        return np.concatenate(z) if z else np.zeros(0)
+
     return build_sweep(
         ref_rgb,
         ref.camera,
         nbr_rgbs,
         cams,
-        _max_disparity(entry, options, ref.camera, cams),
+        _max_disparity(entry, options, ref.camera, cams, matched),
         options.num_disparities,
         options.image_height,
         resolve_device(options.device),

@@ -220,6 +220,56 @@ def has_baseline(ref_cam: Camera, nbr_cam: Camera) -> bool:
     return float(np.linalg.norm(nbr_cam.relative_to(ref_cam)[1])) > 1e-12
 
 
+def _ratio_matches(
+    pa: np.ndarray, da: np.ndarray, pb: np.ndarray, db: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The keypoints of a and b whose descriptors pass Lowe's ratio test (0.8) as (n, 2) arrays."""
+    if len(pa) < 1 or len(pb) < 2:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    # nearest two descriptors and Lowe's ratio test; torch.cdist is OpenCV's brute-force L2 matcher
+    # in one matrix product (22 against 54 ms for 1,200 x 1,200 SIFT descriptors)
+    dist = torch.cdist(*(torch.from_numpy(np.ascontiguousarray(d, np.float32)) for d in (da, db)))
+    two, idx = dist.topk(2, dim=1, largest=False)
+    good = (two[:, 0] < 0.8 * two[:, 1]).numpy()
+    return pa[good], pb[idx[:, 0].numpy()[good]]
+
+
+def matched_depths(
+    ref_rgb: np.ndarray,
+    ref_cam: Camera,
+    nbr_rgb: np.ndarray,
+    nbr_cam: Camera,
+    cache_dir: Path | None = None,
+    max_px: float = 1.0,
+) -> np.ndarray:
+    """Depths in ``ref_cam`` of the SIFT matches of the two images that ``nbr_cam``'s pose explains
+    (Sampson distance under ``max_px``), triangulated with the two cameras (OpenCV's linear
+    triangulation); only points in front of both that reproject within ``2 max_px`` in both. For a
+    view without sparse points: ``depth``'s disparity range from what the images themselves match."""
+    if not has_baseline(ref_cam, nbr_cam):
+        return np.zeros(0)
+    a, b = _ratio_matches(*features(ref_rgb, cache_dir), *features(nbr_rgb, cache_dir))
+    if len(a) == 0:
+        return np.zeros(0)
+    R, t = nbr_cam.relative_to(ref_cam)
+    keep = sampson_px(_fundamental(ref_cam.K, nbr_cam.K, R, t), a, b) < max_px
+    a, b = a[keep], b[keep]
+    if len(a) == 0:
+        return np.zeros(0)
+    P1 = ref_cam.K @ ref_cam.cam_from_world
+    P2 = nbr_cam.K @ nbr_cam.cam_from_world
+    X = cv2.triangulatePoints(P1, P2, a.T.astype(np.float64), b.T.astype(np.float64))
+    ok = np.abs(X[3]) > 1e-12
+    X = (X[:3, ok] / X[3, ok]).T
+    a, b = a[ok], b[ok]
+    ua, za = ref_cam.project(X)
+    ub, zb = nbr_cam.project(X)
+    good = (za > 0) & (zb > 0)
+    good &= np.linalg.norm(ua - a, axis=1) < 2 * max_px
+    good &= np.linalg.norm(ub - b, axis=1) < 2 * max_px
+    return za[good]
+
+
 def check_pair(
     ref_rgb: np.ndarray,
     ref_cam: Camera,
@@ -239,15 +289,9 @@ def check_pair(
     pb, db = features(nbr_rgb, cache_dir)
     if len(pa) < MIN_INLIERS or len(pb) < MIN_INLIERS:  # (also: at least two to match against)
         return None
-    # nearest two descriptors and Lowe's ratio test; torch.cdist is OpenCV's brute-force L2 matcher
-    # in one matrix product (22 against 54 ms for 1,200 x 1,200 SIFT descriptors)
-    dist = torch.cdist(*(torch.from_numpy(np.ascontiguousarray(d, np.float32)) for d in (da, db)))
-    two, idx = dist.topk(2, dim=1, largest=False)
-    good = (two[:, 0] < 0.8 * two[:, 1]).numpy()
-    if good.sum() < MIN_INLIERS:
+    a, b = _ratio_matches(pa, da, pb, db)
+    if len(a) < MIN_INLIERS:
         return None
-    a = pa[good]
-    b = pb[idx[:, 0].numpy()[good]]
     K1, K2 = ref_cam.K, nbr_cam.K
     na = cv2.undistortPoints(a.reshape(-1, 1, 2), K1, None).reshape(-1, 2)
     nb = cv2.undistortPoints(b.reshape(-1, 1, 2), K2, None).reshape(-1, 2)
