@@ -12,7 +12,6 @@ metadata; plus a colour-mapped ``.png`` preview beside it.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import math
@@ -323,7 +322,7 @@ def apply_consistency(ws: Workspace, plan: list[tuple[str, list[str]]]) -> list[
     however many of the views have it as a neighbour. Each view's update depends only on the
     disparities (which it never changes), so parts of a plan may run in parallel (the Ray path).
     Returns the names updated."""
-    from .fuse import depth_disagreement
+    from .fuse import at_swept_pose, depth_disagreement
     from .posecheck import swept_poses
 
     maps: dict[str, DepthMap] = {}
@@ -333,21 +332,13 @@ def apply_consistency(ws: Workspace, plan: list[tuple[str, list[str]]]) -> list[
             maps[n] = DepthMap.load(ws.depth_path(n))
         return maps[n]
 
-    def swept(n: str, fixed: dict[str, np.ndarray]) -> DepthMap:
-        # a neighbour the view was swept against with a corrected pose (depth --pose-check) is
-        # compared at that pose: its map's own camera is the given one
-        dm = load(n)
-        if n not in fixed:
-            return dm
-        c = dm.camera
-        return dataclasses.replace(dm, camera=Camera(c.K, fixed[n], c.width, c.height))
-
     done = []
     for name, others in plan:
         path = ws.depth_path(name)
         arrays = read_arrays(path)
         fixed = swept_poses(meta_of(arrays).get("pose_check", {}))
-        rel = depth_disagreement(load(name), [swept(n, fixed) for n in others])
+        # a neighbour swept with a corrected pose is compared at that pose (its map's camera is the given one)
+        rel = depth_disagreement(load(name), [at_swept_pose(load(n), fixed) for n in others])
         photo = arrays.get(CONFIDENCE_PHOTOMETRIC, arrays[CONFIDENCE]).astype(np.float32)
         arrays[CONFIDENCE_PHOTOMETRIC] = photo
         arrays[CONFIDENCE] = (photo * np.exp(-rel / CONSISTENCY_SCALE)).astype(np.float32)

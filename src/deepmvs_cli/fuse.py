@@ -596,16 +596,21 @@ def _check_span(
     return out
 
 
+def at_swept_pose(dm: DepthMap, swept: dict[str, np.ndarray] | None) -> DepthMap:
+    """A neighbour's map at the pose the view was swept against it with (``depth --pose-check`` may
+    have corrected it: ``swept`` maps its name to that ``cam_from_world``, :func:`posecheck.swept_poses`),
+    else as it is; the fusion and the consistency pass compare the views this way."""
+    if not swept or dm.name not in swept:
+        return dm
+    c = dm.camera
+    return dataclasses.replace(dm, camera=Camera(c.K, swept[dm.name], c.width, c.height))
+
+
 def _as_swept(
     entry: tuple[DepthMap, np.ndarray], swept: dict[str, np.ndarray] | None
 ) -> tuple[DepthMap, np.ndarray]:
-    """A neighbour's map at the pose the view was swept against it with (``depth --pose-check`` may
-    have corrected it: ``swept`` maps its name to that ``cam_from_world``), else as it is."""
-    dm, valid = entry
-    if not swept or dm.name not in swept:
-        return entry
-    c = dm.camera
-    return dataclasses.replace(dm, camera=Camera(c.K, swept[dm.name], c.width, c.height)), valid
+    """:func:`at_swept_pose` of a :class:`MapCache` entry (map, valid mask)."""
+    return at_swept_pose(entry[0], swept), entry[1]
 
 
 def _check_view(

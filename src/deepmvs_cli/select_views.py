@@ -223,7 +223,8 @@ def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -
         range_rule: str | None = "own_points"
         if used < options.min_points:
             # too few points of its own (its features matched badly): the points the other views
-            # triangulated inside its view, else (None) depth's baseline rule
+            # triangulated inside its view, else (None) depth's fallbacks (its own triangulated SIFT
+            # matches, then the baseline rule)
             max_disp, range_rule = None, None
             seen = model.points[ref.camera.sees(model.points)] if len(model.points) else model.points
             frustum_disp, n_seen = max_disparity_from_points(ref, seen, options.quantile, options.stretch)
