@@ -70,7 +70,7 @@ VGG19_SLICES = ((0, 4), (4, 9), (9, 14), (14, 23), (23, 32))
 VGG19_CHANNELS = (64, 128, 256, 512, 512)
 VGG_FILE_NAME = "vgg19-dcbb9e9d.pth"  # torchvision's ImageNet weights, as kept in the torch hub cache
 
-ARCHS = ("paper", "lite")
+ARCHS = ("paper", "lite", "residual")
 AGGREGATIONS = ("unet", "plain")
 VGG_INPUTS = ("imagenet", "raw")
 BACKBONES = ("cnn", "mobilenet_v2")
@@ -154,6 +154,8 @@ class ModelConfig:
     zncc_window: int = 5
     zncc_stride: int = 4
     zncc_skip: bool = False
+    res_channels: int = 16  # residual: width of the 3D correction network
+    res_pool: int = 4  # residual: the correction's grid is the matching grid pooled by this
 
     def __post_init__(self) -> None:
         for f in fields(self):  # lists from JSON / weight files -> tuples (hashable, frozen)
@@ -168,8 +170,8 @@ class ModelConfig:
             )
         if self.backbone not in BACKBONES:
             raise ValueError(f"ModelConfig.backbone must be one of {BACKBONES}, got {self.backbone!r}")
-        if self.backbone != "cnn" and self.arch != "lite":
-            raise ValueError("ModelConfig.backbone applies to the lite architecture only")
+        if self.backbone != "cnn" and self.arch == "paper":
+            raise ValueError("ModelConfig.backbone applies to the lite and residual architectures only")
         if self.zncc and (self.arch != "lite" or self.zncc_window < 1 or self.zncc_window % 2 == 0):
             raise ValueError("ModelConfig.zncc needs the lite architecture and an odd zncc_window >= 1")
         if self.zncc_stride not in (2, 4):
@@ -182,7 +184,12 @@ class ModelConfig:
             raise ValueError("ModelConfig.num_planes must be >= 2")
         if len(self.dec_channels) != 2 or len(self.enc_channels) != 2:
             raise ValueError("ModelConfig.enc_channels and dec_channels take two widths each")
-        if self.arch == "paper":
+        if self.arch == "residual":
+            if self.use_vgg or self.backbone != "mobilenet_v2" or self.zncc:
+                raise ValueError("the residual architecture takes a MobileNetV2 stem, no VGG, no lite ZNCC")
+            if self.res_channels < 4 or self.res_channels % 4 or self.res_pool < 1:
+                raise ValueError("residual: res_channels a multiple of 4, res_pool >= 1")
+        elif self.arch == "paper":
             if self.use_vgg and self.aggregation == "unet" and len(self.vgg_buffer) != self.unet_levels + 1:
                 raise ValueError("ModelConfig.vgg_buffer needs one width per U-Net level (unet_levels + 1)")
             if self.use_vgg and self.unet_levels > 4:
@@ -249,6 +256,10 @@ PRESETS: dict[str, ModelConfig] = {
 PRESETS["lite2"] = replace(PRESETS["lite"], name="lite2", backbone="mobilenet_v2", zncc=True, zncc_skip=True)
 PRESETS["lite2-no-zncc"] = replace(PRESETS["lite2"], name="lite2-no-zncc", zncc=False, zncc_skip=False)
 PRESETS["lite2-no-skip"] = replace(PRESETS["lite2"], name="lite2-no-skip", zncc_skip=False)
+# residual: a plane-shared 3D correction added to the classical matcher's logits (deepmvs_cli.residual)
+PRESETS["residual"] = ModelConfig(
+    name="residual", arch="residual", use_vgg=False, backbone="mobilenet_v2", vgg_buffer=()
+)
 
 
 def get_config(config: str | ModelConfig, **overrides: Any) -> ModelConfig:
@@ -266,7 +277,12 @@ def build_model(config: str | ModelConfig, **overrides: Any) -> DeepMVSNet:
     Load VGG-19 ImageNet weights with :func:`deepmvs_cli.weights.load_vgg19` (paper stage 2) and trained
     weights with :func:`deepmvs_cli.weights.load_weights` / ``load_authors_checkpoint``.
     """
-    return DeepMVSNet(get_config(config, **overrides))
+    cfg = get_config(config, **overrides)
+    if cfg.arch == "residual":
+        from .residual import ResidualNet  # imports this module (its MobileNetV2 stem)
+
+        return ResidualNet(cfg)  # type: ignore[return-value] - same slot: config, state_dict, forward
+    return DeepMVSNet(cfg)
 
 
 # --- geometry helpers ------------------------------------------------------------------------------

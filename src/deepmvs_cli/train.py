@@ -67,6 +67,10 @@ LOG_COLUMNS = (
     "hold_geo",
     "hold_abs_rel",
     "hold_a1",
+    "hold_crf_abs_rel",
+    "hold_crf_a1",
+    "hold_classical_abs_rel",
+    "hold_classical_a1",
 )
 _CKPT_FORMAT = 1
 
@@ -457,6 +461,7 @@ class _Run:
         self.last_ckpt: Path | None = None
         self.final_loss: float | None = None
         self.best_path = out / "best.pt"
+        self.classical_score: dict[str, float] | None = None
         self.window: dict[str, list[float]] = {
             k: [] for k in ("loss", "acc", "within2", "grad_norm", "data_s", "step_s")
         }
@@ -549,7 +554,7 @@ class _Run:
 
     def _loader(self) -> torch.utils.data.DataLoader:
         config = self.config
-        excl = (config.holdout,) if config.holdout else ()
+        excl = holdout_names(config)
         sources = [
             make_source(s, self.sample_opt, self.synth_opt, config.seed, exclude=excl) for s in config.data
         ]
@@ -659,6 +664,12 @@ class _Run:
         if self.holdout:
             hv = validate(self.model, self.holdout, self.device)
             last_val.update({f"hold_{k[4:]}": v for k, v in hv.items() if k[4:] in ("geo", "abs_rel", "a1")})
+            if getattr(self.model, "config", None) is not None and self.model.config.arch == "residual":
+                if self.classical_score is None:  # fixed samples: the classical score never changes
+                    self.classical_score = validate_refined(self.model, self.holdout, self.device, True)
+                rv = validate_refined(self.model, self.holdout, self.device)
+                last_val.update({f"hold_crf_{k}": v for k, v in rv.items()})
+                last_val.update({f"hold_classical_{k}": v for k, v in self.classical_score.items()})
         self.last_val = last_val
         self.log.write(
             {"step": self.step, "time_s": round(time.perf_counter() - self.t_start, 2), **last_val}
@@ -666,6 +677,8 @@ class _Run:
         key = "val_abs_rel" if math.isfinite(last_val.get("val_abs_rel", float("nan"))) else "val_loss"
         if math.isfinite(last_val.get("hold_abs_rel", float("nan"))):
             key = "hold_abs_rel"  # real held-out data decides the best weights when there is some
+        if math.isfinite(last_val.get("hold_crf_abs_rel", float("nan"))):
+            key = "hold_crf_abs_rel"  # a residual model: the product's score after the CRF decides
         if self.best is None or last_val[key] < self.best.get(key, float("inf")):
             self.best = {**last_val, "step": self.step}
             export_weights(
@@ -678,6 +691,13 @@ class _Run:
             f"acc {last_val['val_acc']:.3f} "
             f"geo {last_val['val_geo']:.4f} abs_rel {last_val['val_abs_rel']:.4f}"
             + (f"; held-out {config.holdout} abs_rel {last_val['hold_abs_rel']:.4f}" if self.holdout else "")
+            + (
+                f"; after the CRF {last_val['hold_crf_abs_rel']:.4f} (classical "
+                f"{last_val['hold_classical_abs_rel']:.4f}), a1 {last_val['hold_crf_a1']:.3f} "
+                f"(classical {last_val['hold_classical_a1']:.3f})"
+                if "hold_crf_abs_rel" in last_val
+                else ""
+            )
         )
 
     def checkpointed_now(self) -> bool:
@@ -740,25 +760,72 @@ class _Run:
         return res
 
 
+def holdout_names(config: TrainConfig) -> tuple[str, ...]:
+    """The held-out posed-rgbd sequences (``holdout`` is one folder name or several, comma-separated)."""
+    return tuple(n.strip() for n in (config.holdout or "").split(",") if n.strip())
+
+
 def _holdout_batches(config: TrainConfig, sample_opt: SampleOptions) -> list[dict[str, torch.Tensor]]:
-    """Validation batches cut from the held-out posed-rgbd sequence ``config.holdout``."""
+    """Validation batches cut from each held-out posed-rgbd sequence (``holdout_samples`` per sequence)."""
+    out: list[dict[str, torch.Tensor]] = []
+    for name in holdout_names(config):
+        out += _holdout_sequence(config, sample_opt, name)
+    return out
+
+
+def _holdout_sequence(config: TrainConfig, sample_opt: SampleOptions, name: str) -> list[dict[str, torch.Tensor]]:
     for spec in config.data:
         kind, _, rest = spec.partition(":")
         if kind != "posed-rgbd" or not rest:
             continue
         root = Path(rest)
-        if (root / "K.txt").is_file() and root.name == config.holdout:
-            raise InputError(
-                f"holdout {config.holdout}: it is the only sequence of {spec}; nothing left to train on"
-            )
-        if (root / config.holdout / "K.txt").is_file():
-            console.info(f"train: validating on the held-out sequence {root / config.holdout}")
-            return holdout_batches(
-                root, config.holdout, sample_opt, config.holdout_samples, config.val_patch, config.seed
-            )
-    raise InputError(
-        f"holdout {config.holdout!r}: no posed-rgbd data source holds a sequence folder of that name"
-    )
+        if (root / "K.txt").is_file() and root.name == name:
+            raise InputError(f"holdout {name}: it is the only sequence of {spec}; nothing left to train on")
+        if (root / name / "K.txt").is_file():
+            console.info(f"train: validating on the held-out sequence {root / name}")
+            return holdout_batches(root, name, sample_opt, config.holdout_samples, config.val_patch, config.seed)
+    raise InputError(f"holdout {name!r}: no posed-rgbd data source holds a sequence folder of that name")
+
+
+@torch.no_grad()
+def validate_refined(
+    model: nn.Module, batches: list[dict[str, torch.Tensor]], device: torch.device, classical: bool = False
+) -> dict[str, float]:
+    """The product's score of a residual model: each sample's grid log-probabilities through the guided
+    aggregation and the CRF exactly as ``deepmvs depth`` runs them (default options), then abs_rel / a1
+    against the GT depth. ``classical``: the same with a zero correction (``--method classical``)."""
+    from .crf import aggregate_and_refine
+    from .metrics import depth_metrics
+    from .settings import DepthOptions
+
+    was_training = model.training
+    model.eval()
+    opts = DepthOptions()
+    rel: list[float] = []
+    a1: list[float] = []
+    for b in batches:
+        b = _to(b, device)
+        scores = model.evidence(b["ref"], b["nbrs"], b["homographies"])
+        if classical:
+            logits = scores / model.classical_temperature
+        else:
+            logits = model.grid_logits(b["ref"], scores)
+        for i in range(logits.shape[0]):
+            lp = torch.log_softmax(logits[i].float().cpu(), dim=0)
+            rgb = ((b["ref"][i].cpu().permute(1, 2, 0).numpy() + 0.5) * 255).clip(0, 255).astype(np.uint8)
+            res, _ = aggregate_and_refine(lp, np.ascontiguousarray(rgb), float(b["max_disparity"][i]), opts)
+            gt = b["disparity"][i].cpu().numpy()
+            vm = b["valid"][i].cpu().numpy() & (gt > 0)
+            with np.errstate(divide="ignore"):
+                pd = np.where(res.disparity > 0, 1.0 / np.maximum(res.disparity, 1e-12), 0.0)
+                gd = np.where(vm, 1.0 / np.maximum(gt, 1e-12), 0.0)
+            m = depth_metrics(pd, gd)
+            if m.get("n", 0):
+                rel.append(m["abs_rel"])
+                a1.append(m["a1"])
+    if was_training:
+        model.train()
+    return {"abs_rel": float(np.mean(rel)) if rel else float("nan"), "a1": float(np.mean(a1)) if a1 else float("nan")}
 
 
 _DATA_FIELDS = {f.name for f in fields(SampleOptions)} | {"seed", "batch_size", "data", "synth_reuse"}

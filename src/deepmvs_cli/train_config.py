@@ -295,6 +295,32 @@ PRESETS["lite2-random"] = replace(PRESETS["lite2"], name="lite2-random", backbon
 PRESETS["lite2-no-skip"] = replace(PRESETS["lite2"], name="lite2-no-skip", model="lite2-no-skip")
 
 
+# residual: a zero-initialised, plane-shared correction on top of the classical evidence (docs/network.md).
+# About 7 samples/s on the 2 CPU cores at 96 x 128 (8x lite2); half the samples synthetic (unlimited
+# scenes), the other half every real sequence but the two held out, whose 20 fixed samples each are
+# scored after the product's guided aggregation and CRF next to the classical pipeline's score.
+PRESETS["residual"] = replace(
+    PRESETS["lite2"],
+    name="residual",
+    model="residual",
+    data_weights=(0.5, 0.5),
+    holdout="sun3d_studyroom_b,tum_fr3_cabinet",
+    holdout_samples=20,
+    val_patch=(192, 256),
+    freeze=("mobilenet.features.0.", "mobilenet.features.1."),
+    crop_neighbors=False,
+    batch_size=8,
+    steps=20_000,
+    lr=3e-4,
+    warmup_steps=200,
+    min_lr_ratio=0.05,
+    val_scenes=4,
+    val_every=500,
+    checkpoint_every=250,
+    max_disp_wide_prob=0.3,
+)
+
+
 def parse_sets(items: tuple[str, ...] | list[str]) -> dict[str, str]:
     """``--set KEY=VALUE`` items -> {key: raw value} (dashes in keys become underscores)."""
     out = {}
