@@ -37,6 +37,7 @@ import torch
 
 from .devices import resolve_device
 from .errors import InputError
+from .matching import ClassicalMatcher, upsample_planes
 from .network import PRESETS, VGG_INPUTS, DeepMVSNet, translation_matrix, warp_stack
 from .sweep import PlaneSweep
 from .weights import load_vgg19, load_weights
@@ -125,6 +126,8 @@ class DeepMVSMatcher:
         if self.net.config.uses_vgg:
             self.vgg_file = load_vgg19(self.net, vgg_weights)
         self.net.eval().requires_grad_(False)
+        if self.net.config.arch == "residual" and mode != "full":
+            raise InputError("the residual model runs on the whole image (no --mode tiled)")
         if self.device is not None:
             self.net.to(self.device)
 
@@ -308,3 +311,46 @@ class DeepMVSMatcher:
             r0, c0 = ylo - y0 - a0, xlo - x0 - b0
             out[:, ylo:yhi, xlo:xhi] = lg[:, r0 : r0 + yhi - ylo, c0 : c0 + xhi - xlo]
         return out
+
+
+class ResidualMatcher:
+    """The ``residual`` network in the matcher slot (:mod:`deepmvs_cli.residual`): the classical
+    matcher's grid logits (``--method classical`` exactly, default options) plus the learned correction.
+    Like the classical matcher it answers on its stride-2 grid (:meth:`grid_log_probs`), which the guided
+    aggregation and the CRF take as they take the classical evidence; with a zero correction (an
+    untrained model) the maps equal ``--method classical``'s bit for bit. Any plane count, any N >= 1."""
+
+    name = "deepmvs"
+
+    def __init__(self, loaded: DeepMVSMatcher) -> None:
+        self.net, self.meta, self.device = loaded.net, loaded.meta, loaded.device
+        self.classical = ClassicalMatcher()
+
+    @property
+    def config(self):  # noqa: ANN201 - ModelConfig
+        return self.net.config
+
+    @torch.no_grad()
+    def grid_logits(self, sweep: PlaneSweep) -> torch.Tensor:
+        """(D, h, w) classical logits + correction on the classical grid, on the sweep's device."""
+        if sweep.num_neighbors == 0:
+            raise InputError("DeepMVS needs at least one neighbour view")
+        if sweep.stored is not None:
+            raise InputError(
+                "the residual DeepMVS model reads the neighbour images (a stored sweep volume holds warped "
+                "RGB only); run `deepmvs depth` (sweeps on the fly) or delete the stored sweep"
+            )
+        scores = self.classical.grid_scores(sweep)
+        dev = self.device or sweep.ref_image.device
+        self.net.to(dev)
+        corr = self.net.correction(sweep.ref_image.to(dev)[None], scores.to(dev)[None])[0]
+        out_dev = sweep.ref_image.device
+        return scores.to(out_dev) / self.classical.temperature + corr.float().to(out_dev)
+
+    def grid_log_probs(self, sweep: PlaneSweep) -> torch.Tensor:
+        """(D, h, w) log-probabilities on the stride grid (the aggregation upsamples them)."""
+        return torch.log_softmax(self.grid_logits(sweep), dim=0)
+
+    def __call__(self, sweep: PlaneSweep) -> torch.Tensor:
+        """(D, H, W) log-probabilities at the sweep resolution (bilinear from the grid)."""
+        return torch.log_softmax(upsample_planes(self.grid_logits(sweep), sweep.hw), dim=0)

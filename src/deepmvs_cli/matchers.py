@@ -17,7 +17,8 @@ def get_matcher(method: str, **options: object) -> Matcher:
     if method == "classical":
         return ClassicalMatcher(**options)  # type: ignore[arg-type]
     if method == "deepmvs":
-        from .deep_matcher import DeepMVSMatcher
+        from .deep_matcher import DeepMVSMatcher, ResidualMatcher
 
-        return DeepMVSMatcher(**options)  # type: ignore[arg-type]
+        m = DeepMVSMatcher(**options)  # type: ignore[arg-type]
+        return ResidualMatcher(m) if m.config.arch == "residual" else m
     raise InputError(f"unknown method {method!r}; choose one of: {', '.join(METHODS)}")

@@ -37,7 +37,9 @@ def classical_matcher() -> ClassicalMatcher:
 
 
 def _conv3(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
-    return nn.Sequential(nn.Conv3d(cin, cout, 3, stride, 1, bias=False), nn.GroupNorm(4, cout), nn.ReLU(True))
+    # no normalisation layer: statistics over the volume would couple every plane and pixel to the
+    # image's size and borders (training crops vs whole images at inference)
+    return nn.Sequential(nn.Conv3d(cin, cout, 3, stride, 1), nn.ReLU(True))
 
 
 class ResidualNet(nn.Module):

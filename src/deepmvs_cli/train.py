@@ -773,7 +773,9 @@ def _holdout_batches(config: TrainConfig, sample_opt: SampleOptions) -> list[dic
     return out
 
 
-def _holdout_sequence(config: TrainConfig, sample_opt: SampleOptions, name: str) -> list[dict[str, torch.Tensor]]:
+def _holdout_sequence(
+    config: TrainConfig, sample_opt: SampleOptions, name: str
+) -> list[dict[str, torch.Tensor]]:
     for spec in config.data:
         kind, _, rest = spec.partition(":")
         if kind != "posed-rgbd" or not rest:
@@ -783,7 +785,9 @@ def _holdout_sequence(config: TrainConfig, sample_opt: SampleOptions, name: str)
             raise InputError(f"holdout {name}: it is the only sequence of {spec}; nothing left to train on")
         if (root / name / "K.txt").is_file():
             console.info(f"train: validating on the held-out sequence {root / name}")
-            return holdout_batches(root, name, sample_opt, config.holdout_samples, config.val_patch, config.seed)
+            return holdout_batches(
+                root, name, sample_opt, config.holdout_samples, config.val_patch, config.seed
+            )
     raise InputError(f"holdout {name!r}: no posed-rgbd data source holds a sequence folder of that name")
 
 
@@ -806,10 +810,7 @@ def validate_refined(
     for b in batches:
         b = _to(b, device)
         scores = model.evidence(b["ref"], b["nbrs"], b["homographies"])
-        if classical:
-            logits = scores / model.classical_temperature
-        else:
-            logits = model.grid_logits(b["ref"], scores)
+        logits = scores / model.classical_temperature if classical else model.grid_logits(b["ref"], scores)
         for i in range(logits.shape[0]):
             lp = torch.log_softmax(logits[i].float().cpu(), dim=0)
             rgb = ((b["ref"][i].cpu().permute(1, 2, 0).numpy() + 0.5) * 255).clip(0, 255).astype(np.uint8)
@@ -825,7 +826,10 @@ def validate_refined(
                 a1.append(m["a1"])
     if was_training:
         model.train()
-    return {"abs_rel": float(np.mean(rel)) if rel else float("nan"), "a1": float(np.mean(a1)) if a1 else float("nan")}
+    return {
+        "abs_rel": float(np.mean(rel)) if rel else float("nan"),
+        "a1": float(np.mean(a1)) if a1 else float("nan"),
+    }
 
 
 _DATA_FIELDS = {f.name for f in fields(SampleOptions)} | {"seed", "batch_size", "data", "synth_reuse"}

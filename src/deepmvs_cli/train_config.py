@@ -54,6 +54,7 @@ class TrainConfig:
     # samples (REFERENCE section 3)
     patch: tuple[int, int] = (64, 64)
     num_planes: int = 100
+    plane_range: tuple[int, int] | None = None  # per-batch random D (residual: any D works)
     min_neighbors: int = 1
     max_neighbors: int = 4
     min_valid: float = 0.8
@@ -307,6 +308,9 @@ PRESETS["residual"] = replace(
     holdout="sun3d_studyroom_b,tum_fr3_cabinet",
     holdout_samples=20,
     val_patch=(192, 256),
+    plane_range=(48, 128),
+    image_size=(480, 640),  # the product's scale (--image-height 540), not lite2's 240 x 320
+    synth_size=(360, 480),
     freeze=("mobilenet.features.0.", "mobilenet.features.1."),
     crop_neighbors=False,
     batch_size=8,

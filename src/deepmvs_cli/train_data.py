@@ -41,7 +41,7 @@ import json
 import os
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +79,9 @@ class SampleOptions:
 
     patch: tuple[int, int] = (64, 64)  # (h, w) of the reference crop
     num_planes: int = 100
+    # per batch, D uniform in this range instead of ``num_planes`` (networks that take any D: a plane
+    # index then carries no depth prior); validation keeps ``num_planes``
+    plane_range: tuple[int, int] | None = None
     min_neighbors: int = 1
     max_neighbors: int = 4
     min_valid: float = 0.8  # reject crops with less valid GT than this
@@ -945,11 +948,14 @@ class TrainStream(IterableDataset):
         si = int(rng.choice(len(self.sources), p=self.weights))
         src = self.sources[si]
         n = int(rng.integers(self.options.min_neighbors, self.options.max_neighbors + 1))
+        opt = self.options
+        if opt.plane_range is not None:
+            opt = replace(opt, num_planes=int(rng.integers(opt.plane_range[0], opt.plane_range[1] + 1)))
         samples: list[dict[str, torch.Tensor]] = []
         failures = 0
         while len(samples) < self.batch_size:
             key = src.key(block, rng, failures)
-            s = draw_sample(self._sequence(si, key), n, rng, self.options)
+            s = draw_sample(self._sequence(si, key), n, rng, opt)
             if s is None:
                 failures += 1
                 if failures > 50:

@@ -357,7 +357,20 @@ def read_weights(path: Path | str) -> tuple[ModelConfig, dict[str, Tensor], dict
     if is_authors_state_dict(obj):
         model = model_from_authors_state_dict(obj, str(p))
         return model.config, model.state_dict(), {"source": "authors", "file": str(p)}
+    if _is_train_checkpoint(obj):  # a `deepmvs train` checkpoint (model + optimiser + RNG state)
+        meta = {"source": "train checkpoint", "file": str(p), "step": int(obj.get("step", 0))}
+        return _config(obj["model_config"], p), dict(obj["model"]), meta
     raise InputError(f"{p}: neither a deepmvs weights file nor a DeepMVS checkpoint in the authors' naming")
+
+
+def _is_train_checkpoint(obj: Any) -> bool:
+    """A checkpoint of :func:`deepmvs_cli.train.save_checkpoint` (format 1) with its network config."""
+    return (
+        isinstance(obj, Mapping)
+        and obj.get("format") == 1
+        and isinstance(obj.get("model"), Mapping)
+        and isinstance(obj.get("model_config"), Mapping)
+    )
 
 
 def _config(d: Mapping[str, Any], p: Path) -> ModelConfig:
