@@ -52,13 +52,14 @@ class ResidualNet(nn.Module):
         self.config = config
         c = int(config.res_channels)
         self.mobilenet = MobileNetV2Stem()
+        # the reference context enters every plane alike, as a per-pixel bias of the first 3D layer
         self.context = nn.Sequential(nn.Conv2d(24 + 32, c, 1), nn.ReLU(True), nn.Conv2d(c, c, 1))
-        self.inp = _conv3(3 + c, c)
+        self.inp = nn.Conv3d(3, c, 3, 1, 1)
         self.enc1 = _conv3(c, c)
         self.down = _conv3(c, 2 * c, stride=2)
         self.enc2 = nn.Sequential(_conv3(2 * c, 2 * c), _conv3(2 * c, 2 * c))
-        self.up = _conv3(2 * c, c)
-        self.dec = _conv3(2 * c, c)
+        self.up = nn.Conv3d(2 * c, c, 1)  # at the coarse level, then trilinear up and added to the skip
+        self.dec = _conv3(c, c)
         self.out = nn.Conv3d(c, 1, 3, 1, 1)
         self.reset_parameters()
 
@@ -79,7 +80,8 @@ class ResidualNet(nn.Module):
     # -- the classical evidence (never differentiated) --------------------------------------------------
     @torch.no_grad()
     def evidence(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
-        """(B, 3, H, W), (B, N, 3, Hn, Wn), (B, N, D, 3, 3) -> (B, D, h, w) classical grid scores."""
+        """(B, 3, H, W), (B, N, 3, Hn, Wn), (B, N, D, 3, 3) -> (B, D, h, w) classical grid scores
+        (cropping the neighbours does not pay here: the per-plane warps and box sums dominate)."""
         matcher = classical_matcher()
         out = []
         for b in range(ref.shape[0]):
@@ -108,11 +110,11 @@ class ResidualNet(nn.Module):
             dim=1,
         )
         ctx = self.context(feat)  # (B, c, hc, wc)
-        x = torch.cat([torch.stack([s, q, inf], dim=1), ctx[:, :, None].expand(-1, -1, D, -1, -1)], dim=1)
-        x1 = self.enc1(self.inp(x))
+        x = torch.relu(self.inp(torch.stack([s, q, inf], dim=1)) + ctx[:, :, None])
+        x1 = self.enc1(x)
         x2 = self.enc2(self.down(x1))
-        u = F.interpolate(x2, size=x1.shape[-3:], mode="trilinear", align_corners=False)
-        y = self.dec(torch.cat([self.up(u), x1], dim=1))
+        u = F.interpolate(self.up(x2), size=x1.shape[-3:], mode="trilinear", align_corners=False)
+        y = self.dec(x1 + u)
         corr = self.out(y)[:, 0]  # (B, D, hc, wc)
         if (hc, wc) != (h, w):
             corr = F.interpolate(corr, size=(h, w), mode="bilinear", align_corners=False)
