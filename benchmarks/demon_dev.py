@@ -1,8 +1,11 @@
 """abs_rel etc. on ../shared/data/demon_test_dev with the given poses (view 0 = reference).
 
-Usage: .venv/bin/python benchmarks/demon_dev.py [--method classical] [--image-height 480] [--no-crf]
-       [--aggregate none|sgm|guided] [--prior [--prior-options JSON]] [--no-pose-check]
-Prints one row per sample and the per-group means (GT masked to [0.5, 10] m, max disparity 2).
+Usage: .venv/bin/python benchmarks/demon_dev.py [--method classical|deepmvs [--model PATH]]
+       [--image-height 480] [--no-crf] [--aggregate none|sgm|guided] [--prior [--prior-options JSON]]
+       [--no-pose-check] [--auto-range] [--samples mvs_000,sun3d_001]
+Prints one row per sample and the per-group means (GT masked to [0.5, 10] m; max disparity 2, the
+protocol range, or with --auto-range the product's own range rule: points triangulated as
+``sfm --known-poses`` does, select's range, no --max-disparity).
 """
 
 from __future__ import annotations
@@ -33,6 +36,9 @@ def main() -> None:
     ap.add_argument("--prior", action="store_true", help="sfm --known-poses points, then depth --prior")
     ap.add_argument("--prior-options", default="{}", help="PriorOptions fields as JSON")
     ap.add_argument("--no-pose-check", action="store_true", help="sweep with the given poses as they are")
+    ap.add_argument("--model", default=None, help="--method deepmvs: a preset or a weights/checkpoint file")
+    ap.add_argument("--auto-range", action="store_true", help="the product's range rule, not 1 / 0.5 m")
+    ap.add_argument("--samples", default=None, help="comma-separated subset of samples.txt")
     args = ap.parse_args()
     if not DATA.is_dir():
         sys.exit(f"skipped: {DATA} not found")
@@ -46,6 +52,7 @@ def main() -> None:
         prior=args.prior,
         pose_check=not args.no_pose_check,
         prior_options=PriorOptions(**json.loads(args.prior_options)),
+        **({"model": args.model} if args.model else {}),
     )
     rows = []
     print(
@@ -53,8 +60,13 @@ def main() -> None:
         f"{'a1':>6s} {'a2':>6s} {'a3':>6s} {'sec':>6s}"
     )
     with tempfile.TemporaryDirectory() as tmp:
-        for name in (DATA / "samples.txt").read_text().split():
-            m = evaluate_posed_sample(DATA / name, Workspace(Path(tmp) / name), opts)
+        names = (DATA / "samples.txt").read_text().split()
+        if args.samples:
+            names = [n for n in names if n in args.samples.split(",")]
+        for name in names:
+            m = evaluate_posed_sample(
+                DATA / name, Workspace(Path(tmp) / name), opts, auto_range=args.auto_range
+            )
             rows.append((name, m))
             print(
                 f"{name:24s} {m['abs_rel']:8.3f} {m['abs_diff']:8.3f} {m['sq_rel']:8.3f} {m['rmse']:8.3f} "
@@ -64,6 +76,8 @@ def main() -> None:
     print("\ngroup means (abs_rel; abs_rel of the most confident 50 %):")
     for g in ("mvs", "sun3d", "rgbd", "scenes11"):
         vals = [m["abs_rel"] for n, m in rows if n.startswith(g + "_")]
+        if not vals:
+            continue
         half = [m["abs_rel@conf50"] for n, m in rows if n.startswith(g + "_")]
         print(f"  {g:9s} {np.mean(vals):.3f}  conf50 {np.mean(half):.3f}  (n={len(vals)})")
     real = [

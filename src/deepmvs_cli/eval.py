@@ -530,6 +530,7 @@ def evaluate_posed_sample(
     depth_options: DepthOptions,
     min_depth: float = 0.5,
     max_depth: float = 10.0,
+    auto_range: bool = False,
 ) -> dict[str, Any]:
     """Run the dense pipeline on a DeMoN/DPSNet-format sample with its given poses and score view 0.
 
@@ -539,7 +540,9 @@ def evaluate_posed_sample(
     """
     from .datasets import load_demon_sample
 
-    return score_posed_sample(load_demon_sample(sample_dir), ws, depth_options, min_depth, max_depth)
+    return score_posed_sample(
+        load_demon_sample(sample_dir), ws, depth_options, min_depth, max_depth, auto_range=auto_range
+    )
 
 
 def score_posed_sample(
@@ -552,20 +555,23 @@ def score_posed_sample(
     thresholds: tuple[float, ...] = DEFAULT_THRESHOLDS,
     rephoto: bool = False,
     border: int = 0,
+    auto_range: bool = False,
 ) -> dict[str, Any]:
     """The one per-sample evaluation (``deepmvs eval --demon`` and the benchmarks): write the sample as
     a posed workspace, select, run ``depth`` on view 0 (max disparity 1 / ``min_depth`` unless the
-    options set one) and score it with :func:`image_metrics` (``seconds`` = the depth step)."""
+    options set one) and score it with :func:`image_metrics` (``seconds`` = the depth step).
+    ``auto_range``: the product's own range rule instead, as a user with these poses gets it (points
+    triangulated as ``sfm --known-poses`` does, ``select``'s range, no ``--max-disparity``)."""
     from .datasets import triangulate_posed_workspace, write_posed_workspace
     from .depth import run_depth
     from .select_views import run_select
 
-    if depth_options.prior:  # the prior needs sparse points: triangulate them as sfm --known-poses does
+    if depth_options.prior or auto_range:  # sparse points, as sfm --known-poses triangulates them
         triangulate_posed_workspace(ws, sample)
     else:
         write_posed_workspace(ws, sample, overwrite=True)
         run_select(ws, SelectOptions())
-    if depth_options.max_disparity is None:
+    if depth_options.max_disparity is None and not auto_range:
         depth_options = dataclasses.replace(depth_options, max_disparity=1.0 / min_depth)
     t0 = time.perf_counter()
     run_depth(ws, [sample.names[0]], False, dataclasses.replace(depth_options, overwrite=True))

@@ -55,6 +55,7 @@ class TrainConfig:
     patch: tuple[int, int] = (64, 64)
     num_planes: int = 100
     plane_range: tuple[int, int] | None = None  # per-batch random D (residual: any D works)
+    sequence_weighting: str = "frames"  # posed-rgbd: "frames" (proportional) or "sqrt"
     min_neighbors: int = 1
     max_neighbors: int = 4
     min_valid: float = 0.8
@@ -309,6 +310,7 @@ PRESETS["residual"] = replace(
     holdout_samples=20,
     val_patch=(192, 256),
     plane_range=(48, 128),
+    sequence_weighting="sqrt",  # 7-Scenes is 63 % of the real frames
     image_size=(480, 640),  # the product's scale (--image-height 540), not lite2's 240 x 320
     synth_size=(360, 480),
     freeze=("mobilenet.features.0.", "mobilenet.features.1."),

@@ -82,6 +82,9 @@ class SampleOptions:
     # per batch, D uniform in this range instead of ``num_planes`` (networks that take any D: a plane
     # index then carries no depth prior); validation keeps ``num_planes``
     plane_range: tuple[int, int] | None = None
+    # posed-rgbd sequences drawn in proportion to their frame counts ("frames", as the original) or to
+    # its square root ("sqrt": one long sequence does not dominate a set of few scenes)
+    sequence_weighting: str = "frames"
     min_neighbors: int = 1
     max_neighbors: int = 4
     min_valid: float = 0.8  # reject crops with less valid GT than this
@@ -639,6 +642,13 @@ class PosedRGBDSource(_FileSource):
         self.options = options or SampleOptions()
         self.seed = seed
         super().__init__(entries, tuple(size) if size else (480, 640))
+        if self.options.sequence_weighting == "sqrt":
+            w = np.sqrt(np.array([max(n, 1) for _, n in entries], np.float64))
+            self.p = w / w.sum()
+        elif self.options.sequence_weighting != "frames":
+            raise InputError(
+                f"sequence_weighting must be 'frames' or 'sqrt', not {self.options.sequence_weighting!r}"
+            )
 
     @staticmethod
     def _frames(seq: Path) -> list[str]:
