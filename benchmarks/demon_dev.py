@@ -80,10 +80,9 @@ def main() -> None:
             continue
         half = [m["abs_rel@conf50"] for n, m in rows if n.startswith(g + "_")]
         print(f"  {g:9s} {np.mean(vals):.3f}  conf50 {np.mean(half):.3f}  (n={len(vals)})")
-    real = [
-        np.mean([m["abs_rel"] for n, m in rows if n.startswith(g + "_")]) for g in ("mvs", "sun3d", "rgbd")
-    ]
-    print(f"  mean of mvs, sun3d, rgbd: {np.mean(real):.3f}")
+    groups = [[m["abs_rel"] for n, m in rows if n.startswith(g + "_")] for g in ("mvs", "sun3d", "rgbd")]
+    if all(groups):
+        print(f"  mean of mvs, sun3d, rgbd: {np.mean([np.mean(v) for v in groups]):.3f}")
     allm = np.mean([m["abs_rel"] for _, m in rows])
     allh = np.mean([m["abs_rel@conf50"] for _, m in rows])
     print(f"  all: abs_rel {allm:.3f}, most confident 50 %: {allh:.3f} (ratio {allh / allm:.2f})")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 
@@ -436,8 +437,9 @@ def test_seeded_runs_are_identical_and_validation_is_logged(tmp_path):
     assert ra.final_loss == rb.final_loss
     assert set(ra.validation) >= {"val_loss", "val_acc", "val_geo", "val_abs_rel"}
     assert ra.validation == rb.validation
-    rows = (tmp_path / "a" / "log.csv").read_text().splitlines()
-    assert any(r.split(",")[-5] for r in rows[1:])  # a validation row
+    with open(tmp_path / "a" / "log.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert any(r["val_abs_rel"] for r in rows)  # a validation row
     assert (tmp_path / "a" / "best.pt").exists()
 
 
