@@ -1,7 +1,8 @@
 """The one place that reads image files (OpenCV), one function per need.
 
 * :func:`read_rgb` -- an (H, W, 3) uint8 RGB image that must be there (raises :class:`InputError`
-  naming the file and a fix); ``size=(width, height)`` resizes it (area interpolation) when it differs.
+  naming the file and a fix); ``size=(width, height)`` resizes it (area interpolation) when it differs,
+  and refuses a size of another aspect ratio (a squashed image would be matched silently).
 * :func:`try_read_rgb` -- the same, None where the file is missing or undecodable (optional colours).
 * :func:`workspace_rgb` -- a workspace image (``WS/images/<name>``) at a camera's resolution; an
   unreadable one is a :class:`WorkspaceError` (rerun ``deepmvs sfm``).
@@ -9,6 +10,9 @@
 * :func:`read_unchanged` -- the stored pixels as they are (16-bit depth PNGs, EXR, alpha), or None.
 * :func:`image_size` -- (width, height) of a decodable image, else None.
 * :func:`read_exr` -- a single-channel float EXR (depth), OpenCV or the ``openexr`` package.
+
+Colour images are read as COLMAP reads them: the pixels as stored, the EXIF Orientation tag ignored
+(``cv2.IMREAD_IGNORE_ORIENTATION``), so a phone photo stored sideways is the image its camera describes.
 
 Writing stays with the formats that write (they know their atomic paths and codecs).
 """
@@ -31,14 +35,28 @@ if TYPE_CHECKING:
     from .workspace import Workspace
 
 DEFAULT_FIX = "check that it exists and is an image OpenCV can decode (jpg, png, tif, bmp)"
+#: the stored pixels, as COLMAP decodes them (OpenCV would otherwise apply the EXIF Orientation tag)
+COLOR_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
 
 
-def _resized(img: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
+def same_aspect(a: tuple[int, int], b: tuple[int, int]) -> bool:
+    """Whether sizes ``a`` and ``b`` (width, height) have the same aspect ratio up to the rounding of
+    a resize (one pixel of the larger image)."""
+    (w, h), (W, H) = a, b
+    return abs(w * H - h * W) <= max(w, h, W, H)
+
+
+def _resized(img: np.ndarray, size: tuple[int, int] | None, path: Path | str) -> np.ndarray:
     if size is None:
         return img
     w, h = int(size[0]), int(size[1])
     if img.shape[:2] == (h, w):
         return img
+    if not same_aspect((img.shape[1], img.shape[0]), (w, h)):
+        raise InputError(
+            f"{path} is {img.shape[1]} x {img.shape[0]} pixels but its camera is {w} x {h}: resizing would "
+            "squash it; give the image at its camera's size (rerun `deepmvs sfm` for a workspace image)"
+        )
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
 
 
@@ -50,19 +68,20 @@ def _imread(path: Path | str, flags: int) -> np.ndarray | None:
 
 
 def read_bgr(path: Path | str, fix: str | None = None) -> np.ndarray:
-    """(H, W, 3) uint8 in OpenCV's BGR order; :class:`InputError` (path and ``fix``) when unreadable."""
-    img = _imread(path, cv2.IMREAD_COLOR)
+    """(H, W, 3) uint8 in OpenCV's BGR order (EXIF orientation ignored); :class:`InputError` (path and ``fix``) when unreadable."""
+    img = _imread(path, COLOR_FLAGS)
     if img is None:
         raise InputError(f"cannot read {path}; {fix or DEFAULT_FIX}")
     return img
 
 
 def try_read_rgb(path: Path | str, size: tuple[int, int] | None = None) -> np.ndarray | None:
-    """(H, W, 3) uint8 RGB (resized to ``size`` = (width, height) when given), None when unreadable."""
-    img = _imread(path, cv2.IMREAD_COLOR)
+    """(H, W, 3) uint8 RGB (resized to ``size`` = (width, height) when given), None when unreadable;
+    :class:`InputError` when ``size`` has another aspect ratio."""
+    img = _imread(path, COLOR_FLAGS)
     if img is None:
         return None
-    return np.ascontiguousarray(cv2.cvtColor(_resized(img, size), cv2.COLOR_BGR2RGB))
+    return np.ascontiguousarray(cv2.cvtColor(_resized(img, size, path), cv2.COLOR_BGR2RGB))
 
 
 def read_rgb(path: Path | str, size: tuple[int, int] | None = None, fix: str | None = None) -> np.ndarray:
@@ -78,7 +97,10 @@ def workspace_rgb(ws: Workspace, name: str, camera: Camera | None = None) -> np.
     """The workspace image ``name`` as uint8 RGB, at ``camera``'s resolution when given."""
     path = ws.image_path(name)
     size = None if camera is None else (camera.width, camera.height)
-    img = try_read_rgb(path, size)
+    try:
+        img = try_read_rgb(path, size)
+    except InputError as exc:
+        raise WorkspaceError(str(exc)) from None
     if img is None:
         raise WorkspaceError(f"cannot read {path}; rerun `deepmvs sfm` to regenerate the workspace images")
     return img
