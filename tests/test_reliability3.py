@@ -3,9 +3,7 @@ reproduction (``../shared/reliability/round3.sh CASE``) turned into an assertion
 
 from __future__ import annotations
 
-import json
 import os
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -50,3 +48,75 @@ def test_exif_rotated_photo_is_read_as_stored_and_never_squashed(tmp_path):
         workspace_rgb(Workspace(tmp_path), "p.jpg", Cam)
     assert try_read_rgb(path, (30, 40)).shape == (40, 30, 3)  # a plain downscale still works
 
+
+@pytest.fixture(scope="module")
+def _done_ws(tmp_path_factory):
+    """posed_ws's three views of a plane with views.json and every depth map (made once)."""
+
+    from deepmvs_cli.camera import Camera
+    from deepmvs_cli.datasets import PosedSample, write_posed_workspace
+    from deepmvs_cli.depth import DepthOptions, run_depth
+    from deepmvs_cli.select_views import run_select
+    from helpers import pinhole, render_plane, rot_y, texture
+
+    tex = texture(np.random.default_rng(0))
+    cams = [
+        Camera(pinhole(), np.c_[rot_y(a), [tx, 0, 0]], 160, 120)
+        for a, tx in [(0, 0), (0.03, -0.3), (-0.03, 0.3)]
+    ]
+    ws = Workspace(tmp_path_factory.mktemp("done") / "ws")
+    write_posed_workspace(
+        ws,
+        PosedSample(["a.png", "b.png", "c.png"], [render_plane(c, 3.0, tex) for c in cams], cams, [None] * 3),
+    )
+    run_select(ws)
+    run_depth(ws, [], True, DepthOptions(max_disparity=1.0, num_disparities=16))
+    return ws
+
+
+@pytest.fixture()
+def done_ws(_done_ws, tmp_path):
+    import shutil
+
+    shutil.copytree(_done_ws.root, tmp_path / "ws", symlinks=True)
+    return Workspace(tmp_path / "ws")
+
+
+# 2. symlock: no writer follows a symlink inside the workspace ------------------------------------
+def test_a_symlinked_lock_file_is_refused_and_its_target_untouched(done_ws, tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("my precious file")
+    lock = done_ws.root / ".deepmvs.lock"
+    lock.unlink(missing_ok=True)
+    lock.symlink_to(victim)
+    one_error_line(_run("depth", "--all", "-w", done_ws.root), 2, "symbolic link")
+    assert victim.read_text() == "my precious file"
+
+
+@pytest.mark.parametrize("link", ["stereo", "export/pfm"])
+def test_export_never_writes_through_a_symlinked_folder(done_ws, tmp_path, link):
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (done_ws.root / link).parent.mkdir(parents=True, exist_ok=True)
+    (done_ws.root / link).symlink_to(outside, target_is_directory=True)
+    fmt = "colmap" if link == "stereo" else "pfm"
+    one_error_line(_run("export", "-w", done_ws.root, "--format", fmt), 2, "symbolic link")
+    assert list(outside.rglob("*")) == []
+
+
+def test_stale_temp_clean_up_never_deletes_through_a_symlinked_folder(done_ws, tmp_path):
+    import shutil
+    import time
+
+    from deepmvs_cli.workspace import clean_stale
+
+    outside = tmp_path / "outside"
+    shutil.move(done_ws.depth_dir, outside)
+    done_ws.depth_dir.symlink_to(outside, target_is_directory=True)
+    theirs = outside / ".tmp-theirs.npz"
+    theirs.write_bytes(b"keep")
+    old = time.time() - 3600
+    os.utime(theirs, (old, old))
+    clean_stale(done_ws.root)
+    assert theirs.exists()
+    one_error_line(_run("depth", "--ref", "a.png", "--overwrite", "-w", done_ws.root), 2, "symbolic link")

@@ -58,7 +58,7 @@ from .settings import AGGREGATIONS, DepthOptions, SelectOptions
 from .sparse import SparseModel, read_model
 from .status import consistency_pending
 from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, normalize_image
-from .workspace import Workspace, locked, write_npz
+from .workspace import Workspace, locked, refuse_links, write_npz
 
 SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
 
@@ -453,6 +453,7 @@ def _run_per_ref(
                     on_skip(entry.name)
                 prog.advance(task)
             else:
+                refuse_links(out_path(entry.name).parent)  # before computing, not when writing
                 todo.append(entry)
         if options.ray:
             from .distributed import run_views_on_ray

@@ -49,7 +49,7 @@ from .depthmap import DepthMap, load_depth_maps
 from .errors import InputError, PipelineError, WorkspaceError
 from .images import read_bgr, read_unchanged
 from .settings import ExportOptions
-from .workspace import Workspace, atomic_path, write_json
+from .workspace import Workspace, atomic_path, locked, write_json
 
 if TYPE_CHECKING:
     from .select_views import ViewEntry
@@ -533,6 +533,7 @@ def export_mvsnet(ws: Workspace, options: ExportOptions = ExportOptions()) -> li
 # ------------------------------------------------------------------------------------------------
 # Driver
 # ------------------------------------------------------------------------------------------------
+@locked("export")
 def run_export(
     ws: Workspace, formats: Sequence[str], options: ExportOptions = ExportOptions()
 ) -> ExportReport:

@@ -68,7 +68,8 @@ def _imread(path: Path | str, flags: int) -> np.ndarray | None:
 
 
 def read_bgr(path: Path | str, fix: str | None = None) -> np.ndarray:
-    """(H, W, 3) uint8 in OpenCV's BGR order (EXIF orientation ignored); :class:`InputError` (path and ``fix``) when unreadable."""
+    """(H, W, 3) uint8 in OpenCV's BGR order (EXIF orientation ignored); :class:`InputError` (path
+    and ``fix``) when unreadable."""
     img = _imread(path, COLOR_FLAGS)
     if img is None:
         raise InputError(f"cannot read {path}; {fix or DEFAULT_FIX}")

@@ -40,7 +40,7 @@ from .errors import InputError, PipelineError
 from .settings import SFM_MATCHERS as MATCHERS
 from .settings import SfmOptions
 from .sparse import add_camera_copy
-from .workspace import Workspace, locked
+from .workspace import Workspace, locked, refuse_links
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 #: Minimum triangulation angle (degrees) with known poses: small-baseline pairs (video frames, DeMoN-style
@@ -593,6 +593,8 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
 
     # -- work in scratch -----------------------------------------------------------------------------
     log_path = ws.colmap_log_path("sfm")
+    for p in (ws.scratch_dir, log_path):
+        refuse_links(p)  # COLMAP writes into these itself (not through atomic_path)
     created = [p for p in (ws.root, ws.scratch_dir) if not p.exists()]
     ws.scratch_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="sfm-", dir=ws.scratch_dir))

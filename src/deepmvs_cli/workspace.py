@@ -14,6 +14,8 @@ Layout (COLMAP-compatible, so COLMAP, pycolmap and OpenMVS tools can read it)::
 
 Every file is written under a temporary name in the same folder and renamed into place
 (:func:`atomic_path`), so a killed run never leaves a half-written file that a later step would read.
+A writer never follows a symbolic link inside a workspace it holds the lock of (:func:`refuse_links`):
+a workspace received from someone else cannot make deepmvs write or delete files elsewhere.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import contextlib
 import json
 import os
 import platform
+import stat
 import sys
 import tempfile
 import time
@@ -44,14 +47,49 @@ def _umask() -> int:
     return mask
 
 
+_WRITING: set[str] = set()  # absolute (unresolved) roots of the workspaces whose lock this process holds
+
+
+def _link_below(path: Path) -> tuple[Path, Path] | None:
+    """(the first symlink, the workspace root) among the folders from a workspace this process writes
+    down to ``path`` (``path`` included), else None (also for paths outside every such workspace)."""
+    a = Path(os.path.abspath(path))
+    for root in _WRITING:
+        r = Path(root)
+        try:
+            rel = a.relative_to(r)
+        except ValueError:
+            continue
+        p = r
+        for part in rel.parts:
+            p = p / part
+            if p.is_symlink():
+                return p, r
+    return None
+
+
+def refuse_links(path: Path) -> None:
+    """WorkspaceError when ``path`` or a folder above it, inside a workspace this process holds the
+    lock of, is a symbolic link: writing through it could replace or delete a file outside."""
+    hit = _link_below(path)
+    if hit is not None:
+        link, root = hit
+        raise WorkspaceError(
+            f"{link} is a symbolic link: deepmvs does not write through links inside the workspace {root} "
+            "(it could change files outside it); replace it with a real folder or file"
+        )
+
+
 @contextlib.contextmanager
 def atomic_path(path: Path, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds.
 
     ``suffix`` keeps a file extension on the temporary name for writers that look at it
-    (open3d picks the format from the extension).
+    (open3d picks the format from the extension). Refuses a folder that is a symbolic link inside
+    a locked workspace (:func:`refuse_links`).
     """
     path = Path(path)
+    refuse_links(path.parent)
     path.parent.mkdir(parents=True, exist_ok=True)
     suffix = path.suffix if suffix is None else suffix
     fd, tmp = tempfile.mkstemp(prefix=TMP_MARK + path.name + ".", suffix=suffix, dir=path.parent)
@@ -74,6 +112,7 @@ def atomic_dir(path: Path) -> Iterator[Path]:
     import shutil
 
     path = Path(path)
+    refuse_links(path.parent)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=TMP_MARK + path.name + ".", dir=path.parent))
     try:
@@ -178,7 +217,19 @@ def workspace_lock(root: Path, step: str, create: bool = True, shared: bool = Fa
     if key in _HELD:  # an outer step of this process holds it (and releases it)
         yield
         return
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+    refuse_links(root)  # a held workspace above (sfm's scratch) must not lead elsewhere either
+    try:  # never through a link: a crafted WS/.deepmvs.lock -> ~/file would be overwritten
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o666 & ~_umask())
+    except OSError as exc:
+        if not path.is_symlink():
+            raise
+        raise WorkspaceError(
+            f"{path} is a symbolic link: deepmvs does not write through it (it could overwrite the file it "
+            "points to); delete the link and rerun"
+        ) from exc
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise WorkspaceError(f"{path} is not a regular file; delete it and rerun")
     try:
         fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
     except OSError:
@@ -196,12 +247,14 @@ def workspace_lock(root: Path, step: str, create: bool = True, shared: bool = Fa
     except OSError:
         pass  # the lock holds even if its note cannot be written (full disk)
     _HELD.add(key)
+    _WRITING.add(os.path.abspath(root))
     try:
         if not shared:  # another part may be writing its temporary files right now
             clean_stale(root)
         yield
     finally:
         _HELD.discard(key)
+        _WRITING.discard(os.path.abspath(root))
         if made and {p.name for p in root.iterdir()} <= {LOCK_NAME}:  # the step left nothing: no folder
             path.unlink(missing_ok=True)
             with contextlib.suppress(OSError):
@@ -222,6 +275,8 @@ def clean_stale(root: Path, min_age: float = 120.0) -> list[Path]:
     candidates = [*root.glob(TMP_MARK + "*"), *root.glob("*/" + TMP_MARK + "*"), *root.glob("scratch/sfm-*")]
     now = time.time()
     for p in candidates:
+        if p.parent != root and p.parent.is_symlink():  # WS/depth -> elsewhere: not ours to delete
+            continue
         try:
             if now - p.lstat().st_mtime < min_age:
                 continue
