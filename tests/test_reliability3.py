@@ -3,6 +3,7 @@ reproduction (``../shared/reliability/round3.sh CASE``) turned into an assertion
 
 from __future__ import annotations
 
+import json
 import os
 
 import cv2
@@ -120,3 +121,44 @@ def test_stale_temp_clean_up_never_deletes_through_a_symlinked_folder(done_ws, t
     clean_stale(done_ws.root)
     assert theirs.exists()
     one_error_line(_run("depth", "--ref", "a.png", "--overwrite", "-w", done_ws.root), 2, "symbolic link")
+
+
+# 3. trunc: a corrupt or empty map is not finished: status, depth's skip and fuse agree ------------
+@pytest.mark.parametrize("damage", ["half", "empty", "nan"])
+def test_a_corrupt_map_is_recomputed_with_a_warning_not_skipped(done_ws, damage):
+    from deepmvs_cli.status import workspace_status
+    from deepmvs_cli.workspace import write_npz
+
+    path = done_ws.depth_path("b.png")
+    if damage == "nan":  # a readable map without one valid pixel
+        with np.load(path) as z:
+            arrays = dict(z)
+        arrays["disparity"] = np.full_like(arrays["disparity"], np.nan)
+        write_npz(path, **arrays)
+    else:
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) // 2] if damage == "half" else b"")
+    assert workspace_status(done_ws).missing == ["b.png"]
+    res = _run("depth", "--all", "-w", done_ws.root)
+    assert res.exit_code == 0, res.output
+    assert "b.png.npz" in res.stderr and "recomputing it" in res.stderr
+    assert workspace_status(done_ws).missing == []
+    assert _run("fuse", "-w", done_ws.root, "--min-views", "1").exit_code == 0
+
+
+# 4. stray: only the model's views are fused, meshed and exported, each map checked to be its own ----
+def test_a_stray_map_is_not_fused_and_a_misnamed_map_is_refused(done_ws):
+    import shutil
+
+    shutil.copy(done_ws.depth_path("a.png"), done_ws.depth_dir / "ghost.png.npz")  # not in the model
+    res = _run("fuse", "-w", done_ws.root, "--min-views", "1", "--json")
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["num_views"] == 3 and "ghost.png" in res.stderr
+    assert "ghost.png" in _run("mesh", "-w", done_ws.root).stderr
+    (done_ws.depth_dir / "ghost.png.npz").unlink()
+    shutil.copy(done_ws.depth_path("a.png"), done_ws.depth_path("c.png"))  # c's file holds a's map
+    one_error_line(_run("fuse", "-w", done_ws.root), 2, "holds the map of 'a.png', not of 'c.png'")
+    one_error_line(_run("export", "-w", done_ws.root, "--format", "colmap"), 2, "not of 'c.png'")
+    from deepmvs_cli.status import workspace_status
+
+    assert workspace_status(done_ws).missing == ["c.png"]

@@ -34,6 +34,7 @@ from .depthmap import (  # disparity_preview, restore_preview, write_depth: re-e
     META,
     DepthMap,
     disparity_preview,  # noqa: F401
+    map_problem,
     meta_of,
     read_arrays,
     restore_preview,
@@ -428,9 +429,11 @@ def _run_per_ref(
     work,  # noqa: ANN001
     on_skip=None,  # noqa: ANN001
     before_log=None,  # noqa: ANN001 - called with the report once every view ran (its timings are logged)
+    problem=None,  # noqa: ANN001 - name -> why its existing output is not finished (None: it is)
 ) -> StageReport:
-    """Shared loop: resolve refs, skip finished outputs (calling ``on_skip(name)`` for each), run
-    ``work`` per reference, log the step."""
+    """Shared loop: resolve refs, skip finished outputs (calling ``on_skip(name)`` for each; with
+    ``problem``, an existing output it finds fault with is recomputed with a warning), run ``work``
+    per reference, log the step."""
     if options.aggregate not in AGGREGATIONS:
         choices = ", ".join(AGGREGATIONS)
         raise InputError(f"unknown aggregation {options.aggregate!r}; choose one of: {choices}")
@@ -447,7 +450,12 @@ def _run_per_ref(
     with console.progress() as prog:
         task = prog.add_task(step, total=len(entries))
         for entry in entries:
-            if out_path(entry.name).exists() and not options.overwrite:
+            done = out_path(entry.name).exists() and not options.overwrite
+            why = problem(entry.name) if done and problem is not None else None
+            if why is not None:
+                console.warn(f"{why}; recomputing it")
+                done = False
+            if done:
                 rep.skipped.append(entry.name)
                 if on_skip is not None:
                     on_skip(entry.name)
@@ -564,6 +572,7 @@ def run_depth(
         work,
         lambda n: restore_preview(ws, n),
         consistency,
+        lambda n: map_problem(ws, n),
     )
 
 
@@ -681,7 +690,15 @@ def run_refine(
         rep.add_time("refine", time.perf_counter() - t0)
 
     return _run_per_ref(
-        ws, "refine", refs, all_views, options, ws.depth_path, work, lambda n: restore_preview(ws, n)
+        ws,
+        "refine",
+        refs,
+        all_views,
+        options,
+        ws.depth_path,
+        work,
+        lambda n: restore_preview(ws, n),
+        problem=lambda n: map_problem(ws, n),
     )
 
 

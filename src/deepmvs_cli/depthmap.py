@@ -7,8 +7,10 @@ resolution, array-index pixel convention), ``cam_from_world`` (3 x 4), ``image_i
 ``meta`` (a JSON string); after the consistency pass also ``confidence_photometric`` and
 ``disagreement``. The preview beside it is a turbo colour map of the disparity (near = red).
 
-Reading: :meth:`DepthMap.load` (a complete, checked map), :func:`load_depth_maps` (all of a
-workspace), :func:`read_arrays` / :func:`read_meta` (what a lenient reader needs); writing:
+Reading: :meth:`DepthMap.load` (a complete, checked map), :func:`map_problem` (why a stored map is
+not finished: the one check ``status``, ``depth``'s skip and ``fuse`` share), :func:`map_names` (the
+maps of the model's images), :func:`load_depth_maps` (all of a workspace), :func:`read_arrays` /
+:func:`read_meta` (what a lenient reader needs); writing:
 :func:`write_depth` (a new map and its preview), :func:`write_arrays` (an in-place update),
 :func:`restore_preview`.
 """
@@ -41,7 +43,7 @@ IMAGE_ID = "image_id"
 IMAGE_NAME = "image_name"
 META = "meta"
 
-FIX = "rerun `deepmvs depth --overwrite`"
+FIX = "rerun `deepmvs depth --all` (it recomputes every map that is not finished)"
 #: Depth maps are stored uncompressed: their float32 arrays deflate by only ~30 % (4.5 vs 6.4 MB at
 #: 657 x 486) while deflating cost 0.2 s a map, twice with the consistency pass's rewrite (np.load
 #: reads both kinds, so maps written compressed by older versions still load).
@@ -85,8 +87,9 @@ class DepthMap:
     camera: Camera
 
     @classmethod
-    def load(cls, path: Path, unrefined: bool = False) -> DepthMap:
-        """A complete map (disparity, confidence, K, cam_from_world, image id and name), checked. With
+    def load(cls, path: Path, unrefined: bool = False, name: str | None = None) -> DepthMap:
+        """A complete map (disparity, confidence, K, cam_from_world, image id and name), checked: it
+        has a pixel of finite non-negative disparity and, with ``name``, that stored image name. With
         ``unrefined`` its disparity is ``disparity_unrefined`` where the map has one (of the same
         size), read in the same pass."""
         need = (DISPARITY, CONFIDENCE, K, CAM_FROM_WORLD, IMAGE_ID, IMAGE_NAME)
@@ -102,7 +105,7 @@ class DepthMap:
             conf = arrays[CONFIDENCE].astype(np.float32)
             Km = np.asarray(arrays[K], np.float64)
             pose = np.asarray(arrays[CAM_FROM_WORLD], np.float64)
-            image_id, name = int(arrays[IMAGE_ID]), str(arrays[IMAGE_NAME])
+            image_id, stored = int(arrays[IMAGE_ID]), str(arrays[IMAGE_NAME])
         except (ValueError, TypeError) as exc:
             raise WorkspaceError(f"{path} is not a deepmvs depth map ({exc}); {FIX}") from exc
         if disp.ndim != 2 or conf.shape != disp.shape or Km.shape != (3, 3) or pose.shape != (3, 4):
@@ -116,16 +119,51 @@ class DepthMap:
             raise WorkspaceError(
                 f"{path}: its K (principal point {cx:.4g}, {cy:.4g}) does not describe a {W} x {H} map; {FIX}"
             )
-        return cls(image_id, name, disp, conf, Camera(Km, pose, W, H))
+        if name is not None and stored != name:
+            raise WorkspaceError(f"{path} holds the map of {stored!r}, not of {name!r}; {FIX}")
+        if not (np.isfinite(disp) & (disp >= 0)).any():  # 0 is infinity: an all-sky map is a map
+            raise WorkspaceError(f"{path}: no pixel has a finite, non-negative disparity; {FIX}")
+        return cls(image_id, stored, disp, conf, Camera(Km, pose, W, H))
+
+
+def map_problem(ws: Workspace, name: str) -> str | None:
+    """Why ``WS/depth/<name>.npz`` is not a finished map of ``name`` (unreadable, truncated, empty,
+    incomplete, another image's, no valid pixel), None when it is one. The check ``status`` and
+    ``depth`` (deciding what to skip) share with :meth:`DepthMap.load`."""
+    try:
+        DepthMap.load(ws.depth_path(name), name=name)
+    except WorkspaceError as exc:
+        return str(exc).removesuffix(f"; {FIX}")
+    return None
+
+
+def map_names(ws: Workspace) -> list[str]:
+    """The stored maps of the workspace model's images, sorted; a map of any other image (a stray
+    file in ``depth/``) is left out with a warning naming it."""
+    from . import console
+    from .sparse import read_model
+
+    names = ws.depth_names()
+    if not names or not ws.has_model():
+        return names
+    known = {v.name for v in read_model(ws.sparse_dir).views}
+    stray = [n for n in names if n not in known]
+    if stray:
+        shown = ", ".join(stray[:5]) + (f" and {len(stray) - 5} more" if len(stray) > 5 else "")
+        console.warn(
+            f"ignoring {len(stray)} map(s) in {ws.depth_dir} of images not in the model: {shown} "
+            "(delete them, or rerun `deepmvs sfm` with those images)"
+        )
+    return [n for n in names if n in known]
 
 
 def load_depth_maps(ws: Workspace, unrefined: bool = False) -> list[DepthMap]:
-    """Every finished depth map of the workspace, sorted by image name (``unrefined``: see
-    :meth:`DepthMap.load`)."""
-    names = ws.depth_names()
+    """Every finished depth map of the model's images (:func:`map_names`), each checked to hold its
+    own image's map, sorted by image name (``unrefined``: see :meth:`DepthMap.load`)."""
+    names = map_names(ws)
     if not names:
         raise WorkspaceError(f"no depth maps in {ws.depth_dir}: run `deepmvs depth --all -w {ws.root}` first")
-    return [DepthMap.load(ws.depth_path(n), unrefined) for n in names]
+    return [DepthMap.load(ws.depth_path(n), unrefined, name=n) for n in names]
 
 
 def disparity_preview(disparity: np.ndarray, max_disparity: float) -> np.ndarray:

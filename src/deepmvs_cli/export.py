@@ -45,7 +45,7 @@ import numpy as np
 
 from . import console
 from .camera import Camera, K_to_colmap
-from .depthmap import DepthMap, load_depth_maps
+from .depthmap import DepthMap, load_depth_maps, map_names
 from .errors import InputError, PipelineError, WorkspaceError
 from .images import read_bgr, read_unchanged
 from .settings import ExportOptions
@@ -497,7 +497,7 @@ def export_mvsnet(ws: Workspace, options: ExportOptions = ExportOptions()) -> li
     stretch = float(doc.options.get("stretch", 1.333333))
     entries = doc.by_id()
     index = {v.image_id: i for i, v in enumerate(model.views)}
-    have_depth = set(ws.depth_names())
+    have_depth = set(map_names(ws))
     pair_lines = [str(len(model.views))]
     name_lines = []
     done = []

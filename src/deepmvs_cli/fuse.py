@@ -52,7 +52,7 @@ import numpy as np
 
 from . import console
 from .camera import Camera
-from .depthmap import CAM_FROM_WORLD, IMAGE_ID, DepthMap, read_arrays, read_meta
+from .depthmap import CAM_FROM_WORLD, IMAGE_ID, IMAGE_NAME, DepthMap, map_names, read_arrays, read_meta
 from .depthmap import load_depth_maps as load_depth_maps  # re-exported (its old home)
 from .errors import InputError, PipelineError, WorkspaceError
 from .images import try_read_rgb
@@ -303,20 +303,22 @@ class MapEntry:
 
 
 def scan_depth_maps(ws: Workspace) -> list[MapEntry]:
-    """Every finished depth map of the workspace (id, name, camera centre; its pixels are not read),
-    sorted by image name."""
-    names = ws.depth_names()
+    """Every finished depth map of the model's images (id, name, camera centre; its pixels are not
+    read), each checked to hold its own image's map, sorted by image name."""
+    names = map_names(ws)
     if not names:
         raise WorkspaceError(f"no depth maps in {ws.depth_dir}: run `deepmvs depth --all -w {ws.root}` first")
     out = []
     for name in names:
         path = ws.depth_path(name)
-        arrays = read_arrays(path, (IMAGE_ID, CAM_FROM_WORLD))
+        arrays = read_arrays(path, (IMAGE_ID, IMAGE_NAME, CAM_FROM_WORLD))
         try:
             pose = np.asarray(arrays[CAM_FROM_WORLD], np.float64).reshape(3, 4)
             image_id = int(arrays[IMAGE_ID])
+            if str(arrays[IMAGE_NAME]) != name:
+                raise ValueError("another image's map")
         except (KeyError, ValueError, TypeError):
-            DepthMap.load(path)  # raises the checked error naming the file and the fix
+            DepthMap.load(path, name=name)  # raises the checked error naming the file and the fix
             raise
         out.append(MapEntry(image_id, name, -pose[:, :3].T @ pose[:, 3]))
     return out

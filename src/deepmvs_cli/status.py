@@ -1,6 +1,7 @@
 """``deepmvs status``: which views of a workspace have a depth map, which are missing or failed.
 
-For schedulers and job arrays: a view is **done** when ``WS/depth/<name>.npz`` is a readable map,
+For schedulers and job arrays: a view is **done** when ``WS/depth/<name>.npz`` is a finished map of
+that view (:func:`depthmap.map_problem`, the check ``depth`` uses to skip it),
 **failed** when the last ``depth`` run of its shard (``WS/logs/depth*.json``) listed it as failed and
 it still has no map, and **missing** otherwise. ``consistency_pending`` lists done maps whose
 multi-view consistency has not seen every neighbour map that now exists (a job array's shards write
@@ -64,7 +65,7 @@ def consistency_pending(ws: Workspace, names: list[str]) -> list[str]:
 
 def workspace_status(ws: Workspace, shard: str | None = None) -> WorkspaceStatus:
     """The state of every view (of shard ``I/N`` when given) of the workspace's ``views.json``."""
-    from .depthmap import read_meta
+    from .depthmap import map_problem, read_meta
 
     entries = list(load_views(ws))
     if shard is not None:
@@ -76,11 +77,10 @@ def workspace_status(ws: Workspace, shard: str | None = None) -> WorkspaceStatus
         if not ws.depth_path(name).is_file():
             (st.failed if name in failed else st.missing).append(name)
             continue
-        try:
-            meta = read_meta(ws.depth_path(name))
-        except WorkspaceError:
-            st.missing.append(name)  # unreadable: `depth --ref NAME --overwrite` recomputes it
+        if map_problem(ws, name) is not None:
+            st.missing.append(name)  # not a finished map: `depth --ref NAME` recomputes it
             continue
+        meta = read_meta(ws.depth_path(name))
         st.done.append(name)
         if _pending(ws, meta):
             st.consistency_pending.append(name)
