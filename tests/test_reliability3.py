@@ -162,3 +162,33 @@ def test_a_stray_map_is_not_fused_and_a_misnamed_map_is_refused(done_ws):
     from deepmvs_cli.status import workspace_status
 
     assert workspace_status(done_ws).missing == ["c.png"]
+
+
+def _plane_ws(root: Path, poses, names=None) -> Workspace:
+    """A posed workspace of views of a textured plane at depth 3, one per (rotation angle, x shift)."""
+    from deepmvs_cli.camera import Camera
+    from deepmvs_cli.datasets import PosedSample, write_posed_workspace
+    from helpers import pinhole, render_plane, rot_y, texture
+
+    tex = texture(np.random.default_rng(0))
+    cams = [Camera(pinhole(), np.c_[rot_y(a), [tx, 0, 0]], 160, 120) for a, tx in poses]
+    names = names or [f"{chr(97 + i)}.png" for i in range(len(cams))]
+    ws = Workspace(root)
+    write_posed_workspace(
+        ws, PosedSample(names, [render_plane(c, 3.0, tex) for c in cams], cams, [None] * len(cams))
+    )
+    return ws
+
+
+# 5. dupimg: a duplicate photo (zero baseline) is never a neighbour, and select says so -------------
+def test_a_duplicate_photo_is_not_a_neighbour(tmp_path, capsys):
+    from deepmvs_cli.select_views import load_views, run_select
+
+    poses = [(0, 0), (0.03, -0.3), (-0.03, 0.3), (0, 0)]  # d.png: a.png again
+    ws = _plane_ws(tmp_path / "ws", poses)
+    run_select(ws)
+    by_name = {e.name: [n.name for n in e.neighbors] for e in load_views(ws)}
+    assert "d.png" not in by_name["a.png"] and "a.png" not in by_name["d.png"]
+    assert by_name["a.png"] and by_name["b.png"]
+    err = capsys.readouterr().err
+    assert "a.png: d.png was taken from the same place" in err and "duplicate" in err

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from . import console
 from .camera import Camera
 from .errors import InputError, WorkspaceError
 from .settings import SelectOptions
@@ -209,6 +210,33 @@ def rank_by_viewing_direction(
     return out
 
 
+#: A neighbour whose camera centre is closer to the reference's than this fraction of the scene depth
+#: (median depth of the reference's points, else of the median distance to the other cameras) adds
+#: no parallax: a duplicate photo, or a second shot from the same place. It is never a neighbour.
+MIN_BASELINE_RATIO = 1e-3
+
+
+def same_place(ref: View, views: list[View], centers: np.ndarray, pts: np.ndarray) -> set[int]:
+    """Ids of the views taken from (nearly) the same place as ``ref`` (``centers``: the views' camera
+    centres, (N, 3)), each named in a warning: a duplicate photo shares every point, so it would rank
+    first, and adds no parallax."""
+    dist = np.linalg.norm(centers - ref.camera.center, axis=1)
+    z = ref.camera.to_cam(pts)[:, 2] if len(pts) else np.zeros(0)
+    scale = float(np.median(z[z > 0])) if (z > 0).any() else float(np.median(dist))
+    out = set()
+    for j in np.flatnonzero(~(dist > MIN_BASELINE_RATIO * scale)):  # NaN centres too
+        v = views[j]
+        if v.image_id == ref.image_id:
+            continue
+        out.add(v.image_id)
+        console.warn(
+            f"select: {ref.name}: {v.name} was taken from the same place (baseline {dist[j]:.3g}, scene "
+            f"depth {scale:.3g}), a duplicate photo?; it is not used as its neighbour "
+            "(remove duplicate photos)"
+        )
+    return out
+
+
 def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -> dict[str, Any]:
     """Build the ``views.json`` document for every registered view of ``model``."""
     if options.max_neighbors < 1:
@@ -217,6 +245,7 @@ def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -
         raise InputError("--quantile must be in (0, 1]")
     entries = []
     shared_points = SharedPoints(model.views)
+    centers = np.array([v.camera.center for v in model.views], np.float64).reshape(-1, 3)
     for ref in model.views:
         pts = model.points_of(ref)
         max_disp, used = max_disparity_from_points(ref, pts, options.quantile, options.stretch)
@@ -231,10 +260,13 @@ def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -
             if n_seen >= options.min_points:
                 max_disp, used, range_rule = frustum_disp, n_seen, "frustum_points"
         counts = shared_points.counts(ref)
-        ranked = shared_points.ranked(ref, options.max_neighbors, counts)
-        if ranked and ranked[0][1] >= options.min_shared:
+        dup = same_place(ref, model.views, centers, pts)
+        ranked = shared_points.ranked(ref, None if dup else options.max_neighbors, counts)
+        nbrs = [
+            {"id": v.image_id, "name": v.name, "shared_points": n} for v, n in ranked if v.image_id not in dup
+        ]
+        if nbrs and nbrs[0]["shared_points"] >= options.min_shared:
             rule = "shared_points"
-            nbrs = [{"id": v.image_id, "name": v.name, "shared_points": n} for v, n in ranked]
         else:
             rule = "viewing_direction"
             z = ref.camera.to_cam(pts)[:, 2] if len(pts) else np.zeros(0)
@@ -249,6 +281,7 @@ def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -
                 for v, c in rank_by_viewing_direction(
                     ref, [v for v in model.views if v.image_id != ref.image_id], median_depth
                 )
+                if v.image_id not in dup
             ]
         entries.append(
             {
