@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -192,3 +193,40 @@ def test_a_duplicate_photo_is_not_a_neighbour(tmp_path, capsys):
     assert by_name["a.png"] and by_name["b.png"]
     err = capsys.readouterr().err
     assert "a.png: d.png was taken from the same place" in err and "duplicate" in err
+
+
+# 6. focal: known-pose intrinsics (and poses, names) are checked on import ------------------------
+@pytest.mark.parametrize(
+    "K, t, names, pattern",
+    [
+        ([[0.0, 0, 31.5], [0, 0.0, 31.5]], 0.0, ["a.png", "b.png"], "focal length (0, 0) is not positive"),
+        (
+            [[-50.0, 0, 31.5], [0, 50.0, 31.5]],
+            0.0,
+            ["a.png", "b.png"],
+            "focal length (-50, 50) is not positive",
+        ),
+        ([[50.0, 0, 500], [0, 50.0, 31.5]], 0.0, ["a.png", "b.png"], "outside the 64x64 image"),
+        (
+            [[50.0, 0, 31.5], [0, 50.0, 31.5]],
+            np.nan,
+            ["a.png", "b.png"],
+            "non-finite translation (b.png)",
+        ),
+        ([[50.0, 0, 31.5], [0, 50.0, 31.5]], 0.0, ["a.png", "a.png", "b.png"], "listed twice (a.png)"),
+    ],
+)
+def test_bad_known_pose_intrinsics_are_one_line_on_import(tmp_path, K, t, names, pattern):
+    from deepmvs_cli.camera import Camera
+    from deepmvs_cli.sparse import write_model
+
+    img = tmp_path / "img"
+    img.mkdir()
+    rng = np.random.default_rng(0)
+    for n in ("a.png", "b.png"):
+        cv2.imwrite(str(img / n), (rng.random((64, 64, 3)) * 255).astype(np.uint8))
+    Km = np.array([*K, [0, 0, 1]], np.float64)
+    cams = [Camera(Km, np.c_[np.eye(3), [i, t if i else 0.0, 0.0]], 64, 64) for i in range(len(names))]
+    write_model(tmp_path / "poses", names, cams)  # binary: a text NaN would not even parse
+    one_error_line(_run("sfm", img, "-w", tmp_path / "ws", "--known-poses", tmp_path / "poses"), 2, pattern)
+    assert not (tmp_path / "ws").exists()

@@ -391,6 +391,25 @@ def raw_quaternions(path: Path) -> dict[str, tuple[float, float, float, float]]:
     return out
 
 
+def intrinsics_problem(cam: Any) -> str | None:
+    """Why the pycolmap camera ``cam`` cannot describe its images (non-finite parameters, a focal
+    length that is not positive, a principal point outside the image), else None."""
+    import numpy as np
+
+    w, h = cam.width, cam.height
+    if w < 2 or h < 2:
+        return f"its size {w}x{h} is not an image size"
+    if not np.isfinite(np.asarray(cam.params, np.float64)).all():
+        return f"its parameters {list(cam.params)} are not all finite"
+    K = np.asarray(cam.calibration_matrix(), np.float64)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not (fx > 0 and fy > 0):
+        return f"its focal length ({fx:.4g}, {fy:.4g}) is not positive"
+    if not (0 <= cx <= w and 0 <= cy <= h):
+        return f"its principal point ({cx:.4g}, {cy:.4g}) lies outside the {w}x{h} image"
+    return None
+
+
 def _load_known_poses(path: Path, names: Sequence[str], sizes: dict[str, tuple[int, int]], images_dir: Path):
     """Read the trusted model; returns a clean reconstruction (posed images, trivial rigs, no points).
 
@@ -421,6 +440,26 @@ def _load_known_poses(path: Path, names: Sequence[str], sizes: dict[str, tuple[i
             f"known-poses model {path}: {_plural(len(bad), 'image')} with a zero or non-finite rotation "
             f"quaternion ({_name_list(bad)}); write QW QX QY QZ of a unit quaternion (identity: 1 0 0 0)"
         )
+    seen: set[str] = set()
+    twice = sorted({im.name for im in posed if im.name in seen or seen.add(im.name)})
+    if twice:
+        raise InputError(
+            f"known-poses model {path}: {_plural(len(twice), 'image name')} listed twice "
+            f"({_name_list(twice)}); give each image once"
+        )
+    nan_pose = [im.name for im in posed if not np.isfinite(im.cam_from_world().translation).all()]
+    if nan_pose:
+        raise InputError(
+            f"known-poses model {path}: {_plural(len(nan_pose), 'image')} with a non-finite translation "
+            f"({_name_list(nan_pose)}); write TX TY TZ as finite numbers"
+        )
+    for cam in {im.camera_id: model.camera(im.camera_id) for im in posed}.values():
+        problem = intrinsics_problem(cam)
+        if problem:
+            raise InputError(
+                f"known-poses camera {cam.camera_id} ({path}): {problem}; give the intrinsics of the images "
+                "in pixels (focal lengths > 0, principal point inside the image)"
+            )
     listed = set(names)
     missing = [im.name for im in posed if im.name not in listed]
     if missing:
