@@ -230,3 +230,35 @@ def test_bad_known_pose_intrinsics_are_one_line_on_import(tmp_path, K, t, names,
     write_model(tmp_path / "poses", names, cams)  # binary: a text NaN would not even parse
     one_error_line(_run("sfm", img, "-w", tmp_path / "ws", "--known-poses", tmp_path / "poses"), 2, pattern)
     assert not (tmp_path / "ws").exists()
+
+
+# 7. viewsjson: views.json is cross-checked with the model before any map is computed ---------------
+def _edit_views(ws, edit):
+    doc = json.loads(ws.views_path.read_text())
+    edit(doc["views"])
+    ws.views_path.write_text(json.dumps(doc))
+
+
+def _swap_ids(v):
+    v[0]["id"], v[1]["id"] = v[1]["id"], v[0]["id"]
+
+
+@pytest.mark.parametrize(
+    "edit, pattern",
+    [
+        (
+            lambda v: v[0]["neighbors"].insert(0, {"id": 99, "name": "ghost.png"}),
+            "image id 99 is not in the model",
+        ),
+        (lambda v: v[0]["neighbors"].insert(0, {"id": v[0]["id"], "name": v[0]["name"]}), "lists itself"),
+        (_swap_ids, "in the model, not 'a.png'"),
+        (lambda v: v[0]["neighbors"].append(dict(v[0]["neighbors"][0])), "lists a neighbour twice"),
+        (lambda v: v[0].update(max_disparity=1e30), "not a finite positive number"),
+        (lambda v: v[0].update(max_disparity=1e-30), "not a finite positive number"),
+    ],
+)
+def test_views_json_is_cross_checked_with_the_model(done_ws, edit, pattern):
+    before = done_ws.depth_path("a.png").read_bytes()
+    _edit_views(done_ws, edit)
+    one_error_line(_run("depth", "--all", "--overwrite", "-w", done_ws.root), 2, pattern)
+    assert done_ws.depth_path("a.png").read_bytes() == before

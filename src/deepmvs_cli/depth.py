@@ -48,6 +48,7 @@ from .matchers import get_matcher
 from .prior import apply_prior
 from .select_views import (  # resolve_refs: also re-exported (old home)
     ViewEntry,
+    check_views,
     load_views,
     max_disparity_from_baseline,
     max_disparity_from_depths,
@@ -444,6 +445,7 @@ def _run_per_ref(
         entries = shard_entries(entries, shard)
         console.info(f"{step}: shard {shard[0]}/{shard[1]}: {len(entries)} view(s)")
     model = read_model(ws.sparse_dir)
+    check_views(ws, views, model)
     rep = StageReport()
     errors: list[tuple[str, bool]] = []  # (message, is an input error) of each failed view
     todo = []

@@ -298,6 +298,44 @@ def select_views(model: SparseModel, options: SelectOptions = SelectOptions()) -
     return {"format": VIEWS_FORMAT, "options": asdict(options), "views": entries}
 
 
+#: The disparity ranges (1 / model units) views.json may give: beyond them a sweep is meaningless
+#: (1e30: every plane nearer than the camera's own size; 1e-30: all planes at infinity).
+MIN_RANGE, MAX_RANGE = 1e-12, 1e12
+
+
+def check_views(ws: Workspace, views: Views, model: SparseModel) -> None:
+    """Cross-check ``views.json`` with the workspace model: every view and neighbour is a registered
+    image of that id and name, no view is its own neighbour, none is listed twice; else one
+    WorkspaceError naming the entry (a swapped id would sweep a view at another view's pose)."""
+    names = {v.image_id: v.name for v in model.views}
+    fix = f"rerun `deepmvs select -w {ws.root}`"
+
+    def check(what: str, e: Any) -> None:
+        if e.id not in names:
+            raise WorkspaceError(
+                f"{ws.views_path}: {what}: image id {e.id} is not in the model {ws.sparse_dir}; {fix}"
+            )
+        if names[e.id] != e.name:
+            raise WorkspaceError(
+                f"{ws.views_path}: {what}: image id {e.id} is {names[e.id]!r} in the model, not {e.name!r}; "
+                + fix
+            )
+
+    seen: set[int] = set()
+    for i, e in enumerate(views):
+        check(f"views[{i}] ({e.name})", e)
+        if e.id in seen:
+            raise WorkspaceError(f"{ws.views_path}: views[{i}] ({e.name}) is listed twice; {fix}")
+        seen.add(e.id)
+        ids = [n.id for n in e.neighbors]
+        for n in e.neighbors:
+            check(f"views[{i}] ({e.name}), neighbour {n.name}", n)
+        if e.id in ids:
+            raise WorkspaceError(f"{ws.views_path}: views[{i}] ({e.name}) lists itself as a neighbour; {fix}")
+        if len(set(ids)) != len(ids):
+            raise WorkspaceError(f"{ws.views_path}: views[{i}] ({e.name}) lists a neighbour twice; {fix}")
+
+
 def load_views(ws: Workspace) -> Views:
     """``views.json``, checked (every entry has an integer ``id``, a string ``name``, a list of
     ``neighbors`` (each with ``id`` and ``name``) and a ``max_disparity`` that is a number or null) and
@@ -330,10 +368,16 @@ def load_views(ws: Workspace) -> Views:
         ):
             raise bad(f'views[{i}] ({e["name"]}): "neighbors" must be a list of objects with "id" and "name"')
         md = e.get("max_disparity")
-        if md is not None and (isinstance(md, bool) or not isinstance(md, (int, float))):
+        if md is not None and (
+            isinstance(md, bool) or not isinstance(md, (int, float)) or not MIN_RANGE <= md <= MAX_RANGE
+        ):
             raise bad(
-                f'views[{i}] ({e["name"]}): "max_disparity" is {md!r}, not a finite positive number (or null)'
+                f'views[{i}] ({e["name"]}): "max_disparity" is {md!r}, not a finite positive number '
+                f"between {MIN_RANGE:g} and {MAX_RANGE:g} (or null)"
             )
+        lo = e.get("min_disparity", 0.0)
+        if isinstance(lo, bool) or not isinstance(lo, (int, float)) or not 0 <= lo < (md or MAX_RANGE):
+            raise bad(f'views[{i}] ({e["name"]}): "min_disparity" is {lo!r}, not in [0, max_disparity)')
     options = doc.get("options")
     return Views(
         tuple(ViewEntry.from_dict(e) for e in doc["views"]),
