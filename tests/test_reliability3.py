@@ -262,3 +262,64 @@ def test_views_json_is_cross_checked_with_the_model(done_ws, edit, pattern):
     _edit_views(done_ws, edit)
     one_error_line(_run("depth", "--all", "--overwrite", "-w", done_ws.root), 2, pattern)
     assert done_ws.depth_path("a.png").read_bytes() == before
+
+
+# 8. runlock: `run` holds the workspace lock across its steps --------------------------------------
+def test_run_holds_the_lock_between_its_steps(tmp_path, monkeypatch):
+    import fcntl
+
+    from deepmvs_cli import pipeline
+    from deepmvs_cli.settings import DepthOptions, FuseOptions, SelectOptions, SfmOptions
+    from deepmvs_cli.synth import make_scene, write_scene
+
+    write_scene(make_scene(seed=1, num_views=3, width=160, height=120), tmp_path / "s")
+    ws = Workspace(tmp_path / "ws")
+    free_at: list[str] = []
+
+    class Probe:  # at each step's start, before the step takes its own lock: could another writer?
+        @staticmethod
+        def info(msg):
+            lock = ws.root / ".deepmvs.lock"
+            if not lock.exists():
+                free_at.append(msg)
+                return
+            fd = os.open(lock, os.O_RDWR)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                free_at.append(msg)
+            except OSError:
+                pass
+            finally:
+                os.close(fd)
+
+    monkeypatch.setattr(pipeline, "console", Probe)
+    sfm = SfmOptions(known_poses=tmp_path / "s" / "sparse")
+    depth = DepthOptions(num_disparities=16, consistency=False)
+    pipeline.run_pipeline(
+        tmp_path / "s" / "images", ws, None, sfm, SelectOptions(), depth, FuseOptions(min_views=1)
+    )
+    assert free_at == [] and ws.fused_path.exists()
+
+
+# 14. shardnote: a refusal while job-array parts run names them, not a dead pid's step --------------
+def test_the_refusal_during_shards_names_the_shards(done_ws):
+    import subprocess
+    import sys
+    import textwrap
+
+    (done_ws.root / ".deepmvs.lock").write_text("deepmvs pid 1 running sfm")  # a dead holder's note
+    code = textwrap.dedent(f"""
+        import sys
+        from deepmvs_cli.workspace import workspace_lock
+        with workspace_lock({str(done_ws.root)!r}, "depth", shared=True):
+            print("held", flush=True)
+            sys.stdin.read()
+    """)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        one_error_line(_run("fuse", "-w", done_ws.root), 2, "in use (deepmvs job-array parts running depth)")
+    finally:
+        holder.communicate("")

@@ -11,7 +11,7 @@ from .depth import run_depth
 from .fuse import run_fuse
 from .select_views import run_select
 from .settings import DepthOptions, FuseOptions, SelectOptions, SfmOptions
-from .workspace import Workspace
+from .workspace import Workspace, workspace_lock
 
 
 def run_pipeline(
@@ -42,10 +42,12 @@ def run_pipeline(
         else:
             console.info("select: views.json exists (use --overwrite to redo)")
 
-    step(1, "sfm", lambda: run_sfm(images, ws, sfm_options))
-    step(2, "select", select)
-    rep = step(3, "depth", lambda: run_depth(ws, [], True, depth_options))
-    frep = step(4, "fuse", lambda: run_fuse(ws, output, fuse_options))
+    # one lock across the steps (each step's own lock is re-entrant): no other writer slips in between
+    with workspace_lock(ws.root, "run", create=True):
+        step(1, "sfm", lambda: run_sfm(images, ws, sfm_options))
+        step(2, "select", select)
+        rep = step(3, "depth", lambda: run_depth(ws, [], True, depth_options))
+        frep = step(4, "fuse", lambda: run_fuse(ws, output, fuse_options))
     return {
         "cloud": frep.output,
         "num_points": frep.num_points,

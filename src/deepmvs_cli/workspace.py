@@ -240,10 +240,14 @@ def workspace_lock(root: Path, step: str, create: bool = True, shared: bool = Fa
         raise WorkspaceError(
             f"{root} is in use ({holder}); wait for it to finish or use another workspace"
         ) from None
-    try:
-        if not shared:  # shared holders would overwrite each other's note: the exclusive one tells
-            os.ftruncate(fd, 0)
-            os.write(fd, f"deepmvs pid {os.getpid()} running {step}".encode())
+    try:  # the note a refused writer shows; job-array parts share one (no pid: any of them may end first)
+        note = (
+            f"deepmvs job-array parts running {step}"
+            if shared
+            else f"deepmvs pid {os.getpid()} running {step}"
+        )
+        os.ftruncate(fd, 0)
+        os.write(fd, note.encode())
     except OSError:
         pass  # the lock holds even if its note cannot be written (full disk)
     _HELD.add(key)
