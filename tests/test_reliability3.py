@@ -323,3 +323,46 @@ def test_the_refusal_during_shards_names_the_shards(done_ws):
         one_error_line(_run("fuse", "-w", done_ws.root), 2, "in use (deepmvs job-array parts running depth)")
     finally:
         holder.communicate("")
+
+
+# 10. toml_bool: a number for a boolean or a boolean for a number in deepmvs.toml is one line -------
+@pytest.mark.parametrize(
+    "text, pattern",
+    [
+        ("[depth]\ncrf = 0\n", "crf = 0 must be true or false"),
+        ("[depth]\nno-crf = 1\n", "must be true or false"),
+        ("[depth]\nmax-disparity = true\n", "max-disparity = True must be a number"),
+        ("[depth]\nmax-disparity = [1]\n", "must be a number"),
+    ],
+)
+def test_toml_types_are_checked(done_ws, text, pattern):
+    (done_ws.root / "deepmvs.toml").write_text(text)
+    one_error_line(_run("depth", "--ref", "a.png", "--overwrite", "-w", done_ws.root), 2, pattern)
+
+
+# 14. emptyref: `status | depth --ref -` with nothing left is not a failure (set -e job scripts) ------
+def test_depth_ref_stdin_with_nothing_left_exits_0(done_ws):
+    status = CliRunner().invoke(cli, ["status", "-w", str(done_ws.root)])
+    assert status.exit_code == 0 and status.stdout.strip() == ""
+    res = CliRunner().invoke(cli, ["depth", "--ref", "-", "-w", str(done_ws.root)], input=status.stdout)
+    assert res.exit_code == 0, res.output
+    assert "nothing to do" in res.stderr
+
+
+# 12. mesh1px: a too small --image-height is refused; open3d's failures are one line ----------------
+def test_a_one_pixel_image_height_is_refused(done_ws):
+    one_error_line(
+        _run("depth", "--ref", "a.png", "--overwrite", "--image-height", "1", "-w", done_ws.root),
+        2,
+        "--image-height 1 is too small",
+    )
+
+
+def test_an_open3d_integration_failure_is_one_line(done_ws, monkeypatch):
+    from deepmvs_cli import mesh
+
+    def boom(*a, **k):
+        raise RuntimeError("[Open3D Error] (void open3d::t::geometry::kernel::voxel_grid::DepthTouchCPU ...)")
+
+    monkeypatch.setattr(mesh, "tsdf_mesh", boom)
+    one_error_line(_run("mesh", "-w", done_ws.root), 1, "open3d could not integrate the 3 depth map(s)")

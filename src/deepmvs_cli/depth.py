@@ -300,6 +300,7 @@ def prepare_sweep(
     )
 
 
+MIN_IMAGE_HEIGHT = 16  # --image-height below this gives maps no later step can use (1 x 1: mesh died)
 CONSISTENCY_SCALE = 0.05  # relative depth disagreement at which the confidence falls to 1/e
 CONSISTENCY_CHUNK = 25  # views per Ray task of the consistency pass (each task reads a map once)
 
@@ -438,6 +439,11 @@ def _run_per_ref(
     if options.aggregate not in AGGREGATIONS:
         choices = ", ".join(AGGREGATIONS)
         raise InputError(f"unknown aggregation {options.aggregate!r}; choose one of: {choices}")
+    if options.image_height is not None and options.image_height < MIN_IMAGE_HEIGHT:
+        raise InputError(
+            f"--image-height {options.image_height} is too small for a depth map: give at least "
+            f"{MIN_IMAGE_HEIGHT} pixels, or 0 to keep the images' size"
+        )
     views = load_views(ws)
     entries = resolve_refs(views, refs, all_views)
     shard = parse_shard(options.shard) if options.shard else None

@@ -281,7 +281,15 @@ def run_mesh(ws: Workspace, output: Path | None = None, options: MeshOptions | N
     )
     t1 = time.perf_counter()
     if options.method == "tsdf":
-        mesh = tsdf_mesh(ws, maps, voxel, trunc, options)
+        try:
+            mesh = tsdf_mesh(ws, maps, voxel, trunc, options)
+        except RuntimeError as exc:  # open3d's voxel hash map on degenerate input (e.g. 1 x 1 maps)
+            first = (str(exc).splitlines() or [""])[0][:160]
+            raise PipelineError(
+                f"open3d could not integrate the {len(maps)} depth map(s) ({first}); recompute them at a "
+                "larger "
+                "--image-height or pass --voxel-size / --sdf-trunc"
+            ) from exc
         source = "depth maps"
     else:
         pcd, source = _input_cloud(ws, maps, options)

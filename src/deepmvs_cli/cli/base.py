@@ -159,9 +159,17 @@ class DeepMVSCommand(click.Command):
                 isinstance(value, int) and not isinstance(value, bool)
             ):
                 raise InputError(f"{src}: [{self.name}] {key} = {value!r} must be a whole number")
+            if isinstance(param.type, click.types.FloatParamType) and (
+                isinstance(value, bool) or not isinstance(value, (int, float))
+            ):
+                raise InputError(f"{src}: [{self.name}] {key} = {value!r} must be a number")
+            if (
+                negated
+                or getattr(param, "is_flag", False)
+                or isinstance(param.type, click.types.BoolParamType)
+            ) and (not isinstance(value, bool)):
+                raise InputError(f"{src}: [{self.name}] {key} = {value!r} must be true or false")
             if negated:
-                if not isinstance(value, bool):
-                    raise InputError(f"{src}: [{self.name}] {key} = {value!r} must be true or false")
                 value = not value
             out[name] = value
         return out

@@ -87,7 +87,12 @@ def _dense_command(step: str, doc: str, groups: tuple[str, ...]) -> click.Comman
             "depth": depth.run_depth,
         }[step]
         ws = Workspace(workspace)
-        rep = runner(ws, read_refs(refs), all_views, to_settings(DepthOptions, kw, overwrite=overwrite))
+        names = read_refs(refs)
+        if "-" in refs and not names and not all_views:  # `deepmvs status | deepmvs depth --ref -`: all done
+            console.info(f"{step}: no references on stdin: nothing to do")
+            emit(as_json, {"done": [], "skipped": [], "timings_s": {}, "outputs": []}, [])
+            return
+        rep = runner(ws, names, all_views, to_settings(DepthOptions, kw, overwrite=overwrite))
         path_of = {"sweep": ws.sweep_path, "infer": ws.probs_path}.get(step, ws.depth_path)
         outputs = [str(path_of(n)) for n in rep.done + rep.skipped]
         emit(
