@@ -366,3 +366,29 @@ def test_an_open3d_integration_failure_is_one_line(done_ws, monkeypatch):
 
     monkeypatch.setattr(mesh, "tsdf_mesh", boom)
     one_error_line(_run("mesh", "-w", done_ws.root), 1, "open3d could not integrate the 3 depth map(s)")
+
+
+# 9. train_enospc: torch's zip writer failing on a full disk is the disk-full line, not a traceback --
+def test_a_checkpoint_on_a_full_disk_is_an_enospc_error(tmp_path, monkeypatch):
+    import errno
+    import shutil
+    from collections import namedtuple
+
+    import torch
+
+    from deepmvs_cli import weights
+
+    def full(obj, f, *a, **k):
+        Path(f).write_bytes(b"\0" * 10)  # half written
+        raise RuntimeError(
+            "[enforce fail at inline_container.cc:626] . PytorchStreamWriter failed writing file data/3: "
+            "file write failed"
+        )
+
+    monkeypatch.setattr(torch, "save", full)
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(8 << 20, 8 << 20, 0))
+    with pytest.raises(OSError) as exc:
+        weights.save_torch({"a": torch.zeros(3)}, tmp_path / "ck" / "step_1.pt")
+    assert exc.value.errno == errno.ENOSPC and exc.value.filename == str(tmp_path / "ck" / "step_1.pt")
+    assert list((tmp_path / "ck").iterdir()) == []  # nothing half-written is left

@@ -46,6 +46,7 @@ from .train_data import (
     make_source,
     validation_batches,
 )
+from .weights import save_torch
 from .workspace import atomic_path, write_json
 
 LOG_COLUMNS = (
@@ -244,8 +245,7 @@ def export_weights(model: nn.Module, path: Path, meta: dict[str, Any]) -> Path:
         payload = {"config": model.config.to_dict(), "state_dict": model_cpu_state, "meta": _jsonable(meta)}
     else:
         payload = {"state_dict": model_cpu_state, "meta": _jsonable(meta)}
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+    save_torch(payload, path)
     return path
 
 
@@ -307,8 +307,7 @@ def save_checkpoint(
         "rng": _rng_state(),
         "extra": _jsonable(extra),
     }
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+    save_torch(payload, path)
     for old in list_checkpoints(out)[: -max(1, config.keep_checkpoints)]:
         old.unlink(missing_ok=True)
     return path

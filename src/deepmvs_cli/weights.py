@@ -292,6 +292,28 @@ def trainable_state_dict(model: DeepMVSNet) -> dict[str, Tensor]:
     return {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
 
 
+def save_torch(obj: Any, path: Path | str) -> None:
+    """``torch.save(obj)`` to ``path`` atomically. torch reports a failed write (a full disk) as a
+    RuntimeError of its zip writer: it becomes an ``OSError`` (ENOSPC when the disk is nearly full),
+    which the CLI turns into its one line; nothing is left under ``path``."""
+    import errno
+    import shutil
+
+    from .workspace import atomic_path
+
+    path = Path(path)
+    try:
+        with atomic_path(path) as tmp:
+            torch.save(obj, tmp)
+    except RuntimeError as exc:
+        if "writ" not in str(exc).lower():
+            raise
+        free = shutil.disk_usage(path.parent).free
+        first = (str(exc).splitlines() or [""])[0][:160]
+        code = errno.ENOSPC if free < 64 * 2**20 else errno.EIO
+        raise OSError(code, f"torch could not write it ({first})", str(path)) from None
+
+
 def save_weights(model: DeepMVSNet, path: Path | str, meta: dict[str, Any] | None = None) -> Path:
     """Write ``model``'s weights + config + ``meta`` (JSON-able values) atomically (.pt or .safetensors)."""
     p = Path(path)
@@ -308,8 +330,9 @@ def save_weights(model: DeepMVSNet, path: Path | str, meta: dict[str, Any] | Non
             "meta": json.dumps(meta),
         }
         st.save_file({k: v.contiguous() for k, v in sd.items()}, str(tmp), metadata=header)
+        os.replace(tmp, p)
     else:
-        torch.save(
+        save_torch(
             {
                 "format": FORMAT,
                 "version": VERSION,
@@ -317,9 +340,8 @@ def save_weights(model: DeepMVSNet, path: Path | str, meta: dict[str, Any] | Non
                 "meta": meta,
                 "state_dict": sd,
             },
-            tmp,
+            p,
         )
-    os.replace(tmp, p)
     return p
 
 
