@@ -392,3 +392,32 @@ def test_a_checkpoint_on_a_full_disk_is_an_enospc_error(tmp_path, monkeypatch):
         weights.save_torch({"a": torch.zeros(3)}, tmp_path / "ck" / "step_1.pt")
     assert exc.value.errno == errno.ENOSPC and exc.value.filename == str(tmp_path / "ck" / "step_1.pt")
     assert list((tmp_path / "ck").iterdir()) == []  # nothing half-written is left
+
+
+# 11. ply: crafted or odd PLY files are one line (or a warning), never a traceback ----------------
+def test_crafted_ply_files_are_one_line_in_preview_and_report(done_ws, tmp_path):
+    import struct
+
+    hdr = (
+        "ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    bad = tmp_path / "badface.ply"
+    bad.write_bytes(
+        hdr.encode() + struct.pack("<9f", 0, 0, 0, 1, 0, 0, 0, 1, 0) + struct.pack("<B3i", 3, 0, 1, 10**9)
+    )
+    one_error_line(_run("preview", bad, "-o", tmp_path / "p.png"), 2, "face 0 names vertex 1000000000")
+    ascii_hdr = "ply\nformat ascii 1.0\nelement vertex {}\n" + "".join(
+        f"property double {k}\n" for k in "xyz"
+    )
+    ascii_hdr += "end_header\n"
+    far = tmp_path / "far.ply"
+    far.write_text(ascii_hdr.format(4) + "1e300 1e300 1e300\n-1e300 0 0\n0 0 0\n0 0 1\n")
+    res = _run("preview", far, "-o", tmp_path / "p.png")
+    assert res.exit_code == 0 and "ignoring 2 point(s)" in res.stderr, res.output
+    allbad = tmp_path / "allbad.ply"
+    allbad.write_text(ascii_hdr.format(2) + "1e300 0 0\ninf 0 0\n")
+    one_error_line(_run("preview", allbad, "-o", tmp_path / "p.png"), 2, "no point has finite coordinates")
+    done_ws.fused_path.write_text(ascii_hdr.format(4) + "nan nan nan\ninf 0 0\n0 0 0\n0 1 0\n")
+    res = _run("report", "-w", done_ws.root)
+    assert res.exit_code == 0 and "Traceback" not in res.output, res.output

@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 import torch
 
+from . import console
 from . import depthmap as dm
 from .camera import Camera
 from .errors import InputError, WorkspaceError
@@ -113,23 +114,97 @@ def load_geometry(path: Path) -> Geometry:
     faces = counts.get("face", 0) if counts is not None else 0
     if counts is None and path.suffix.lower() in (".obj", ".off", ".stl", ".glb", ".gltf"):
         faces = 1
+    declared = counts.get("vertex") if counts is not None else None
+    quiet = o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error)
     if faces:
-        mesh = o3d.io.read_triangle_mesh(str(path))
+        with quiet:
+            mesh = o3d.io.read_triangle_mesh(str(path))
         V = np.asarray(mesh.vertices, dtype=np.float64)
         T = np.asarray(mesh.triangles, dtype=np.int64)
         if len(V) and len(T):
+            _check_read(path, len(V), declared)
+            bad = (T < 0) | (len(V) <= T)
+            if bad.any():
+                i = int(np.flatnonzero(bad.any(axis=1))[0])
+                raise InputError(
+                    f"{path}: face {i} names vertex {int(T[i][bad[i]][0])} but the mesh has {len(V)} "
+                    "vertices; the file is damaged (rewrite it with the tool that made it)"
+                )
+            ok = _usable(path, V)
+            T = T[ok[T].all(axis=1)]  # faces on unusable vertices are dropped with them
+            if not len(T):
+                raise InputError(f"{path}: no face has three finite vertices")
             C = np.asarray(mesh.vertex_colors, dtype=np.float32) if mesh.has_vertex_colors() else None
             return Geometry(V, C, None, T)
-    pcd = o3d.io.read_point_cloud(str(path))
+    with quiet:
+        pcd = o3d.io.read_point_cloud(str(path))
     P = np.asarray(pcd.points, dtype=np.float64)
+    exact = _ascii_vertices(path)
+    if exact is not None and not (exact.shape == P.shape and np.allclose(P, exact, equal_nan=True)):
+        P = exact  # open3d's ASCII reader stops at nan / inf and returns uninitialised points
+        pcd = o3d.geometry.PointCloud()
     if len(P) == 0:
         raise InputError(f"{path} holds no points (or is not a point cloud / mesh open3d can read)")
+    _check_read(path, len(P), declared)
     C = np.asarray(pcd.colors, dtype=np.float32) if pcd.has_colors() else None
     N = np.asarray(pcd.normals, dtype=np.float32) if pcd.has_normals() else None
-    ok = np.isfinite(P).all(axis=1)
+    ok = _usable(path, P)
     if not ok.all():
         P, C, N = P[ok], None if C is None else C[ok], None if N is None else N[ok]
     return Geometry(P, C, N, None)
+
+
+#: Coordinates beyond this magnitude are not a scene (1e300 overflows every distance computed)
+MAX_COORDINATE = 1e12
+
+
+def _ascii_vertices(path: Path) -> np.ndarray | None:
+    """(N, 3) x, y, z of an ASCII PLY whose first element is ``vertex`` (numpy parses nan and inf),
+    else None."""
+    try:
+        with open(path, "rb") as f:
+            lines = [f.readline() for _ in range(2)]
+            if lines[0].strip() != b"ply" or not lines[1].startswith(b"format ascii"):
+                return None
+            props: list[str] = []
+            n, skip, element = None, 2, None
+            for _ in range(200):
+                tok = f.readline().split()
+                skip += 1
+                if not tok or tok[0] == b"end_header":
+                    break
+                if tok[0] == b"element":
+                    element = tok[1]
+                    if n is None and element == b"vertex":
+                        n = int(tok[2])
+                elif tok[0] == b"property" and element == b"vertex" and tok[1] != b"list":
+                    props.append(tok[-1].decode("ascii", "replace"))
+        if n is None or not {"x", "y", "z"} <= set(props):
+            return None
+        cols = [props.index(k) for k in "xyz"]
+        rows = np.loadtxt(path, skiprows=skip, max_rows=n, usecols=cols, ndmin=2, dtype=np.float64)
+    except (OSError, ValueError, IndexError):
+        return None
+    return rows if rows.shape == (n, 3) else None
+
+
+def _check_read(path: Path, got: int, declared: int | None) -> None:
+    if declared is not None and got != declared:  # open3d returns what it read before failing
+        raise InputError(
+            f"{path}: open3d read {got} of the {declared} vertices its header declares (a damaged file, or "
+            "values such as nan it cannot parse); rewrite it with the tool that made it"
+        )
+
+
+def _usable(path: Path, P: np.ndarray) -> np.ndarray:
+    """Mask of the points with finite coordinates within MAX_COORDINATE; a warning names the file
+    when some are not, an InputError when none is."""
+    ok = np.isfinite(P).all(axis=1) & (np.abs(np.where(np.isfinite(P), P, 0)) <= MAX_COORDINATE).all(axis=1)
+    if not ok.any():
+        raise InputError(f"{path}: no point has finite coordinates within {MAX_COORDINATE:g}")
+    if not ok.all():
+        console.warn(f"{path}: ignoring {int((~ok).sum())} point(s) with non-finite or huge coordinates")
+    return ok
 
 
 def point_spacing(points: np.ndarray, num_queries: int = 4000, seed: int = 0) -> float:
