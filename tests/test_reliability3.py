@@ -421,3 +421,32 @@ def test_crafted_ply_files_are_one_line_in_preview_and_report(done_ws, tmp_path)
     done_ws.fused_path.write_text(ascii_hdr.format(4) + "nan nan nan\ninf 0 0\n0 0 0\n0 1 0\n")
     res = _run("report", "-w", done_ws.root)
     assert res.exit_code == 0 and "Traceback" not in res.output, res.output
+
+
+# 13. sigterm: pycolmap's glog handler does not replace deepmvs's (one line, exit 143) ---------------
+def test_sigterm_after_pycolmap_is_imported_is_one_line(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = (
+        "import sys, time\n"
+        "from deepmvs_cli import cli as c\n"
+        "from deepmvs_cli.cli.main import main\n"
+        "@c.cli.command('sleepy')\n"
+        "def sleepy():\n"
+        "    import pycolmap  # noqa: F401 - installs glog's signal handlers\n"
+        "    print('ready', flush=True); time.sleep(30)\n"
+        "sys.argv = ['deepmvs', 'sleepy']\n"
+        "main()\n"
+    )
+    p = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    assert p.stdout.readline().strip() == "ready"
+    time.sleep(0.2)
+    os.kill(p.pid, signal.SIGTERM)
+    _, err = p.communicate(timeout=20)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert p.returncode == 143 and len(lines) == 1 and "terminated" in lines[0], err

@@ -50,10 +50,39 @@ for _command in [c for m in _MODULES for c in m.COMMANDS]:
     cli.add_command(_command)
 
 
+class _KeepSigterm:
+    """Import hook: importing pycolmap installs glog's failure handler for SIGTERM (a ~35-line C++
+    stack dump, no clean-up); this re-installs deepmvs's own handler once pycolmap has loaded."""
+
+    def find_spec(self, name: str, path: object = None, target: object = None) -> object:
+        if name != "pycolmap":
+            return None
+        import importlib.util
+        import signal
+        import sys
+
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        loader = getattr(spec, "loader", None)
+        if loader is None or not hasattr(loader, "exec_module"):
+            return spec
+        run = loader.exec_module
+
+        def exec_module(module: object) -> None:
+            run(module)
+            signal.signal(signal.SIGTERM, on_sigterm)
+
+        loader.exec_module = exec_module
+        return spec
+
+
 def main() -> None:
     import signal
+    import sys
 
     signal.signal(signal.SIGTERM, on_sigterm)
+    if "pycolmap" not in sys.modules:
+        sys.meta_path.insert(0, _KeepSigterm())
     cli(prog_name="deepmvs")
 
 
