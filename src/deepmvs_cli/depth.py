@@ -439,7 +439,7 @@ def _run_per_ref(
     if options.aggregate not in AGGREGATIONS:
         choices = ", ".join(AGGREGATIONS)
         raise InputError(f"unknown aggregation {options.aggregate!r}; choose one of: {choices}")
-    if options.image_height is not None and options.image_height < MIN_IMAGE_HEIGHT:
+    if options.image_height and options.image_height < MIN_IMAGE_HEIGHT:  # 0 or None: keep the size
         raise InputError(
             f"--image-height {options.image_height} is too small for a depth map: give at least "
             f"{MIN_IMAGE_HEIGHT} pixels, or 0 to keep the images' size"
