@@ -450,3 +450,23 @@ def test_sigterm_after_pycolmap_is_imported_is_one_line(tmp_path):
     _, err = p.communicate(timeout=20)
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert p.returncode == 143 and len(lines) == 1 and "terminated" in lines[0], err
+
+
+# 14. fuse warns about a registered view missing from views.json; png16 on a full disk says so -----
+def test_fuse_warns_about_a_registered_view_missing_from_views_json(done_ws):
+    _edit_views(done_ws, lambda v: v.pop())  # c.png is registered but no longer listed
+    res = _run("fuse", "-w", done_ws.root, "--min-views", "1")
+    assert res.exit_code == 0, res.output
+    assert "1 registered view(s) are not in" in res.stderr and "c.png" in res.stderr
+
+
+def test_png16_export_on_a_full_disk_says_the_disk_is_full(done_ws, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    from deepmvs_cli import export
+
+    monkeypatch.setattr(export.cv2, "imwrite", lambda *a, **k: False)
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(8 << 20, 8 << 20, 0))
+    one_error_line(_run("export", "-w", done_ws.root, "--format", "png16"), 1, "the disk is full")

@@ -268,7 +268,12 @@ def read_pfm(path: Path) -> np.ndarray:
 def _write_png16(path: Path, array: np.ndarray) -> None:
     with atomic_path(path, suffix=".png") as tmp:
         if not cv2.imwrite(str(tmp), np.asarray(array, np.uint16)):
-            raise PipelineError(f"cannot write {path}")
+            import errno
+            import shutil
+
+            if shutil.disk_usage(tmp.parent).free < 64 * 2**20:  # OpenCV says only "False"
+                raise OSError(errno.ENOSPC, "the disk is full", str(path))
+            raise PipelineError(f"OpenCV could not write {path}")
 
 
 def read_png16_depth(path: Path) -> np.ndarray:

@@ -1026,7 +1026,20 @@ def run_fuse(
     entries = scan_depth_maps(ws)
     if ws.views_path.is_file():
         have = {e.name for e in entries}
-        missing = [e.name for e in load_views(ws) if e.name not in have]
+        listed = [e.name for e in load_views(ws)]
+        if ws.has_model():
+            from .sparse import read_model
+
+            unlisted = sorted({v.name for v in read_model(ws.sparse_dir).views} - set(listed))
+            if unlisted:
+                shown = ", ".join(unlisted[:5]) + (
+                    f" and {len(unlisted) - 5} more" if len(unlisted) > 5 else ""
+                )
+                console.warn(
+                    f"{len(unlisted)} registered view(s) are not in {ws.views_path} ({shown}): they have no "
+                    f"neighbours; `deepmvs select -w {ws.root}` lists every view"
+                )
+        missing = [n for n in listed if n not in have]
         if missing:
             shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
             console.warn(
