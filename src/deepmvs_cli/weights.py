@@ -38,7 +38,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .errors import InputError
+from .errors import InputError, PipelineError
 from .network import (
     MOBILENET_V2_FILE_NAME,
     PRESETS,
@@ -294,8 +294,8 @@ def trainable_state_dict(model: DeepMVSNet) -> dict[str, Tensor]:
 
 def save_torch(obj: Any, path: Path | str) -> None:
     """``torch.save(obj)`` to ``path`` atomically. torch reports a failed write (a full disk) as a
-    RuntimeError of its zip writer: it becomes an ``OSError`` (ENOSPC when the disk is nearly full),
-    which the CLI turns into its one line; nothing is left under ``path``."""
+    RuntimeError of its zip writer: on a nearly full disk it becomes an ENOSPC ``OSError`` (the CLI's
+    disk-full line), otherwise a PipelineError; nothing is left under ``path``."""
     import errno
     import shutil
 
@@ -305,13 +305,14 @@ def save_torch(obj: Any, path: Path | str) -> None:
     try:
         with atomic_path(path) as tmp:
             torch.save(obj, tmp)
-    except RuntimeError as exc:
-        if "writ" not in str(exc).lower():
+    except RuntimeError as exc:  # "file write failed", "unexpected pos N vs M", ... (inline_container.cc)
+        full = shutil.disk_usage(path.parent).free < 64 * 2**20
+        if not full and "inline_container" not in str(exc):
             raise
-        free = shutil.disk_usage(path.parent).free
         first = (str(exc).splitlines() or [""])[0][:160]
-        code = errno.ENOSPC if free < 64 * 2**20 else errno.EIO
-        raise OSError(code, f"torch could not write it ({first})", str(path)) from None
+        if full:
+            raise OSError(errno.ENOSPC, f"torch could not write it ({first})", str(path)) from None
+        raise PipelineError(f"torch could not write {path} ({first})") from None
 
 
 def save_weights(model: DeepMVSNet, path: Path | str, meta: dict[str, Any] | None = None) -> Path:
