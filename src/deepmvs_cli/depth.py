@@ -34,6 +34,7 @@ from .depthmap import (  # disparity_preview, restore_preview, write_depth: re-e
     META,
     DepthMap,
     disparity_preview,  # noqa: F401
+    map_problem,
     meta_of,
     read_arrays,
     restore_preview,
@@ -47,6 +48,7 @@ from .matchers import get_matcher
 from .prior import apply_prior
 from .select_views import (  # resolve_refs: also re-exported (old home)
     ViewEntry,
+    check_views,
     load_views,
     max_disparity_from_baseline,
     max_disparity_from_depths,
@@ -58,7 +60,7 @@ from .settings import AGGREGATIONS, DepthOptions, SelectOptions
 from .sparse import SparseModel, read_model
 from .status import consistency_pending
 from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, normalize_image
-from .workspace import Workspace, locked, write_npz
+from .workspace import Workspace, locked, refuse_links, write_npz
 
 SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
 
@@ -298,6 +300,7 @@ def prepare_sweep(
     )
 
 
+MIN_IMAGE_HEIGHT = 16  # --image-height below this gives maps no later step can use (1 x 1: mesh died)
 CONSISTENCY_SCALE = 0.05  # relative depth disagreement at which the confidence falls to 1/e
 CONSISTENCY_CHUNK = 25  # views per Ray task of the consistency pass (each task reads a map once)
 
@@ -428,12 +431,19 @@ def _run_per_ref(
     work,  # noqa: ANN001
     on_skip=None,  # noqa: ANN001
     before_log=None,  # noqa: ANN001 - called with the report once every view ran (its timings are logged)
+    problem=None,  # noqa: ANN001 - name -> why its existing output is not finished (None: it is)
 ) -> StageReport:
-    """Shared loop: resolve refs, skip finished outputs (calling ``on_skip(name)`` for each), run
-    ``work`` per reference, log the step."""
+    """Shared loop: resolve refs, skip finished outputs (calling ``on_skip(name)`` for each; with
+    ``problem``, an existing output it finds fault with is recomputed with a warning), run ``work``
+    per reference, log the step."""
     if options.aggregate not in AGGREGATIONS:
         choices = ", ".join(AGGREGATIONS)
         raise InputError(f"unknown aggregation {options.aggregate!r}; choose one of: {choices}")
+    if options.image_height and options.image_height < MIN_IMAGE_HEIGHT:  # 0 or None: keep the size
+        raise InputError(
+            f"--image-height {options.image_height} is too small for a depth map: give at least "
+            f"{MIN_IMAGE_HEIGHT} pixels, or 0 to keep the images' size"
+        )
     views = load_views(ws)
     entries = resolve_refs(views, refs, all_views)
     shard = parse_shard(options.shard) if options.shard else None
@@ -441,18 +451,25 @@ def _run_per_ref(
         entries = shard_entries(entries, shard)
         console.info(f"{step}: shard {shard[0]}/{shard[1]}: {len(entries)} view(s)")
     model = read_model(ws.sparse_dir)
+    check_views(ws, views, model)
     rep = StageReport()
     errors: list[tuple[str, bool]] = []  # (message, is an input error) of each failed view
     todo = []
     with console.progress() as prog:
         task = prog.add_task(step, total=len(entries))
         for entry in entries:
-            if out_path(entry.name).exists() and not options.overwrite:
+            done = out_path(entry.name).exists() and not options.overwrite
+            why = problem(entry.name) if done and problem is not None else None
+            if why is not None:
+                console.warn(f"{why}; recomputing it")
+                done = False
+            if done:
                 rep.skipped.append(entry.name)
                 if on_skip is not None:
                     on_skip(entry.name)
                 prog.advance(task)
             else:
+                refuse_links(out_path(entry.name).parent)  # before computing, not when writing
                 todo.append(entry)
         if options.ray:
             from .distributed import run_views_on_ray
@@ -563,6 +580,7 @@ def run_depth(
         work,
         lambda n: restore_preview(ws, n),
         consistency,
+        lambda n: map_problem(ws, n),
     )
 
 
@@ -680,7 +698,15 @@ def run_refine(
         rep.add_time("refine", time.perf_counter() - t0)
 
     return _run_per_ref(
-        ws, "refine", refs, all_views, options, ws.depth_path, work, lambda n: restore_preview(ws, n)
+        ws,
+        "refine",
+        refs,
+        all_views,
+        options,
+        ws.depth_path,
+        work,
+        lambda n: restore_preview(ws, n),
+        problem=lambda n: map_problem(ws, n),
     )
 
 

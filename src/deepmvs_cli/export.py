@@ -45,11 +45,11 @@ import numpy as np
 
 from . import console
 from .camera import Camera, K_to_colmap
-from .depthmap import DepthMap, load_depth_maps
+from .depthmap import DepthMap, load_depth_maps, map_names
 from .errors import InputError, PipelineError, WorkspaceError
 from .images import read_bgr, read_unchanged
 from .settings import ExportOptions
-from .workspace import Workspace, atomic_path, write_json
+from .workspace import Workspace, atomic_path, locked, write_json
 
 if TYPE_CHECKING:
     from .select_views import ViewEntry
@@ -268,7 +268,12 @@ def read_pfm(path: Path) -> np.ndarray:
 def _write_png16(path: Path, array: np.ndarray) -> None:
     with atomic_path(path, suffix=".png") as tmp:
         if not cv2.imwrite(str(tmp), np.asarray(array, np.uint16)):
-            raise PipelineError(f"cannot write {path}")
+            import errno
+            import shutil
+
+            if shutil.disk_usage(tmp.parent).free < 64 * 2**20:  # OpenCV says only "False"
+                raise OSError(errno.ENOSPC, "the disk is full", str(path))
+            raise PipelineError(f"OpenCV could not write {path}")
 
 
 def read_png16_depth(path: Path) -> np.ndarray:
@@ -497,7 +502,7 @@ def export_mvsnet(ws: Workspace, options: ExportOptions = ExportOptions()) -> li
     stretch = float(doc.options.get("stretch", 1.333333))
     entries = doc.by_id()
     index = {v.image_id: i for i, v in enumerate(model.views)}
-    have_depth = set(ws.depth_names())
+    have_depth = set(map_names(ws))
     pair_lines = [str(len(model.views))]
     name_lines = []
     done = []
@@ -533,6 +538,7 @@ def export_mvsnet(ws: Workspace, options: ExportOptions = ExportOptions()) -> li
 # ------------------------------------------------------------------------------------------------
 # Driver
 # ------------------------------------------------------------------------------------------------
+@locked("export")
 def run_export(
     ws: Workspace, formats: Sequence[str], options: ExportOptions = ExportOptions()
 ) -> ExportReport:

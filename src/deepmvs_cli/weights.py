@@ -38,7 +38,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .errors import InputError
+from .errors import InputError, PipelineError
 from .network import (
     MOBILENET_V2_FILE_NAME,
     PRESETS,
@@ -292,6 +292,29 @@ def trainable_state_dict(model: DeepMVSNet) -> dict[str, Tensor]:
     return {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
 
 
+def save_torch(obj: Any, path: Path | str) -> None:
+    """``torch.save(obj)`` to ``path`` atomically. torch reports a failed write (a full disk) as a
+    RuntimeError of its zip writer: on a nearly full disk it becomes an ENOSPC ``OSError`` (the CLI's
+    disk-full line), otherwise a PipelineError; nothing is left under ``path``."""
+    import errno
+    import shutil
+
+    from .workspace import atomic_path
+
+    path = Path(path)
+    try:
+        with atomic_path(path) as tmp:
+            torch.save(obj, tmp)
+    except RuntimeError as exc:  # "file write failed", "unexpected pos N vs M", ... (inline_container.cc)
+        full = shutil.disk_usage(path.parent).free < 64 * 2**20
+        if not full and "inline_container" not in str(exc):
+            raise
+        first = (str(exc).splitlines() or [""])[0][:160]
+        if full:
+            raise OSError(errno.ENOSPC, f"torch could not write it ({first})", str(path)) from None
+        raise PipelineError(f"torch could not write {path} ({first})") from None
+
+
 def save_weights(model: DeepMVSNet, path: Path | str, meta: dict[str, Any] | None = None) -> Path:
     """Write ``model``'s weights + config + ``meta`` (JSON-able values) atomically (.pt or .safetensors)."""
     p = Path(path)
@@ -308,8 +331,9 @@ def save_weights(model: DeepMVSNet, path: Path | str, meta: dict[str, Any] | Non
             "meta": json.dumps(meta),
         }
         st.save_file({k: v.contiguous() for k, v in sd.items()}, str(tmp), metadata=header)
+        os.replace(tmp, p)
     else:
-        torch.save(
+        save_torch(
             {
                 "format": FORMAT,
                 "version": VERSION,
@@ -317,9 +341,8 @@ def save_weights(model: DeepMVSNet, path: Path | str, meta: dict[str, Any] | Non
                 "meta": meta,
                 "state_dict": sd,
             },
-            tmp,
+            p,
         )
-    os.replace(tmp, p)
     return p
 
 
