@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from deepmvs_cli.select_views import load_views
-from deepmvs_cli.workspace import Workspace
+from deepmvs_cli.core.workspace import Workspace
+from deepmvs_cli.sfm.select import load_views
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bundler_examples"
 

@@ -23,13 +23,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from deepmvs_cli.datasets import load_demon_sample, triangulate_posed_workspace, write_posed_workspace
-from deepmvs_cli.depth import DepthOptions, run_depth
-from deepmvs_cli.depthmap import read_arrays
-from deepmvs_cli.metrics import scored_pixels, sparsification_of_errors
-from deepmvs_cli.select_views import SelectOptions, run_select
-from deepmvs_cli.settings import PriorOptions
-from deepmvs_cli.workspace import Workspace
+from deepmvs_cli.core.settings import DepthOptions, PriorOptions, SelectOptions
+from deepmvs_cli.core.workspace import Workspace
+from deepmvs_cli.evaluation.metrics import scored_pixels, sparsification_of_errors
+from deepmvs_cli.evaluation.samples import (
+    load_demon_sample,
+    triangulate_posed_workspace,
+    write_posed_workspace,
+)
+from deepmvs_cli.io.depthmap import read_arrays
+from deepmvs_cli.mvs.stages import run_depth
+from deepmvs_cli.sfm.select import run_select
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demon_test_dev"
 

@@ -15,10 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from deepmvs_cli.depth import DepthOptions
-from deepmvs_cli.eval import evaluate_posed_sample
-from deepmvs_cli.settings import PriorOptions
-from deepmvs_cli.workspace import Workspace
+from deepmvs_cli.core.settings import DepthOptions, PriorOptions
+from deepmvs_cli.core.workspace import Workspace
+from deepmvs_cli.evaluation.runs import evaluate_posed_sample
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demon_test_dev"
 

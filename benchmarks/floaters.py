@@ -33,13 +33,13 @@ from pathlib import Path
 
 import numpy as np
 
-from deepmvs_cli.camera import Camera
-from deepmvs_cli.datasets import PosedSample, triangulate_posed_workspace
-from deepmvs_cli.depth import DepthOptions, run_depth
-from deepmvs_cli.fuse import run_fuse
-from deepmvs_cli.images import read_rgb
-from deepmvs_cli.settings import FuseOptions
-from deepmvs_cli.workspace import Workspace
+from deepmvs_cli.core.camera import Camera
+from deepmvs_cli.core.images import read_rgb
+from deepmvs_cli.core.settings import DepthOptions, FuseOptions
+from deepmvs_cli.core.workspace import Workspace
+from deepmvs_cli.evaluation.samples import PosedSample, triangulate_posed_workspace
+from deepmvs_cli.fusion.fuse import run_fuse
+from deepmvs_cli.mvs.stages import run_depth
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 FLOAT_TOL = 0.05
@@ -75,7 +75,7 @@ def train_clip(name: str, first: int, step: int, count: int) -> PosedSample:
 
 
 def eval_sets() -> list[tuple[str, PosedSample]]:
-    from deepmvs_cli.datasets import load_tum_style_rgbd
+    from deepmvs_cli.evaluation.samples import load_tum_style_rgbd
 
     out = []
     s5 = SHARED / "slambook2_rgbd5"

@@ -61,8 +61,8 @@ def _terrain(length: float):  # noqa: ANN202
 
 
 def _cameras(n: int, width: int, height: int) -> list:
-    from deepmvs_cli.camera import Camera
-    from deepmvs_cli.synth import look_at
+    from deepmvs_cli.core.camera import Camera
+    from deepmvs_cli.evaluation.synthetic import look_at
 
     rng = np.random.default_rng(0)
     f = 0.9 * width
@@ -80,9 +80,9 @@ def make_workspace(root: Path, n: int, width: int, height: int) -> None:
     import cv2
     import open3d as o3d
 
-    from deepmvs_cli.depthmap import write_arrays
-    from deepmvs_cli.sparse import write_model
-    from deepmvs_cli.workspace import Workspace, write_json
+    from deepmvs_cli.core.workspace import Workspace, write_json
+    from deepmvs_cli.io.colmap_model import write_model
+    from deepmvs_cli.io.depthmap import write_arrays
 
     ws = Workspace(root)
     ws.depth_dir.mkdir(parents=True, exist_ok=True)
@@ -155,8 +155,9 @@ def _probe() -> float:
 def child(root: Path, options: dict, profile: bool) -> None:
     import open3d  # noqa: F401 - counted with the imports
 
-    from deepmvs_cli.fuse import FuseOptions, run_fuse
-    from deepmvs_cli.workspace import Workspace
+    from deepmvs_cli.core.settings import FuseOptions
+    from deepmvs_cli.core.workspace import Workspace
+    from deepmvs_cli.fusion.fuse import run_fuse
 
     rss_imports = _peak_rss_mb()
     probe = _probe()

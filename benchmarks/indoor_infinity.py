@@ -15,11 +15,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from deepmvs_cli import depthmap as dm
-from deepmvs_cli.datasets import load_demon_sample
-from deepmvs_cli.eval import group_of, score_posed_sample
-from deepmvs_cli.settings import DepthOptions
-from deepmvs_cli.workspace import Workspace
+from deepmvs_cli.core.settings import DepthOptions
+from deepmvs_cli.core.workspace import Workspace
+from deepmvs_cli.evaluation.runs import group_of, score_posed_sample
+from deepmvs_cli.evaluation.samples import load_demon_sample
+from deepmvs_cli.io import depthmap as dm
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "demon_test_dev"
 MIN_DEPTH, MAX_DEPTH, D = 0.5, 10.0, 100

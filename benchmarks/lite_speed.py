@@ -26,11 +26,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from deepmvs_cli import weights as W
-from deepmvs_cli.camera import Camera
-from deepmvs_cli.deep_matcher import DeepMVSMatcher
-from deepmvs_cli.network import build_model, crop_neighbors, translation_matrix
-from deepmvs_cli.sweep import build_sweep
+from deepmvs_cli.core.camera import Camera
+from deepmvs_cli.learning import weights as W
+from deepmvs_cli.learning.network import build_model, crop_neighbors, translation_matrix
+from deepmvs_cli.mvs.matchers.learned import DeepMVSMatcher
+from deepmvs_cli.mvs.sweep import build_sweep
 
 
 def _scene(

@@ -17,10 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-from deepmvs_cli.datasets import PosedSample, load_scannet_mvs2d, load_tum_style_rgbd, write_posed_workspace
-from deepmvs_cli.depth import DepthOptions
-from deepmvs_cli.eval import EvalOptions, evaluate_workspace, summarise
-from deepmvs_cli.workspace import Workspace
+from deepmvs_cli.core.settings import DepthOptions
+from deepmvs_cli.core.workspace import Workspace
+from deepmvs_cli.evaluation.runs import EvalOptions, evaluate_workspace, summarise
+from deepmvs_cli.evaluation.samples import (
+    PosedSample,
+    load_scannet_mvs2d,
+    load_tum_style_rgbd,
+    write_posed_workspace,
+)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -41,7 +46,7 @@ def _sets(tmp: Path) -> list[tuple[str, PosedSample, list[int], dict]]:
         s = load_tum_style_rgbd(DATA / "slambook2_rgbd5" / "kinect_ch5", K, 1000.0, ".pgm")
         s.depths = [s.depths[0]] + [None] * (len(s.depths) - 1)
         out.append(("kinect_ch5", s, [1, 2, 4], {"max_disparity": 2.0, "min_depth": 0.5, "max_depth": 10.0}))
-    from deepmvs_cli.synth import make_scene
+    from deepmvs_cli.evaluation.synthetic import make_scene
 
     sc = make_scene(seed=11, num_views=6, width=320, height=240)
     s = PosedSample(

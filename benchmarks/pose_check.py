@@ -3,7 +3,7 @@
 Usage: .venv/bin/python benchmarks/pose_check.py [--train | --gt-fit]
 
 For each sample (view 0 = reference, view 1 its neighbour, given poses, full resolution): the
-pose check of ``deepmvs_cli.posecheck.check_pair`` -- RANSAC inliers, the median Sampson distance (px)
+pose check of ``deepmvs_cli.mvs.posecheck.check_pair`` -- RANSAC inliers, the median Sampson distance (px)
 of the given and of the re-estimated relative pose, the change in rotation and translation direction,
 and whether ``depth`` would sweep with the re-estimated pose. With ``../shared/data`` absent it says
 so and stops.
@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from deepmvs_cli.datasets import load_demon_sample
-from deepmvs_cli.posecheck import check_pair
+from deepmvs_cli.evaluation.samples import load_demon_sample
+from deepmvs_cli.mvs.posecheck import check_pair
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demon_test_dev"
 
@@ -40,9 +40,9 @@ def train() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import tune_prior as tp
 
-    from deepmvs_cli.depth import DepthOptions
-    from deepmvs_cli.eval import score_posed_sample
-    from deepmvs_cli.workspace import Workspace
+    from deepmvs_cli.core.settings import DepthOptions
+    from deepmvs_cli.core.workspace import Workspace
+    from deepmvs_cli.evaluation.runs import score_posed_sample
 
     if not tp.TRAIN.is_dir():
         sys.exit(f"skipped: {tp.TRAIN} not found")

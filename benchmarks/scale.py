@@ -4,7 +4,7 @@ Usage:
     .venv/bin/python benchmarks/scale.py --views 50,200,1000 --size 160x120
         [--num-disparities 100] [--out docs/img/scale.png] [--keep DIR] [--no-ray]
 
-For each N: a synthetic outdoor scene of N views (``deepmvs_cli.synth``, true poses), then as a user
+For each N: a synthetic outdoor scene of N views (``evaluation.synthetic``, true poses), then as a user
 with known poses would run it, each stage as its own ``deepmvs`` process timed by ``/usr/bin/time``
 (wall seconds, peak RSS of that process):
 
@@ -57,8 +57,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("docs/img/scale.png"))
     ap.add_argument("--keep", type=Path, default=None, help="keep the scenes and workspaces here")
     args = ap.parse_args()
-    from deepmvs_cli.eval import plot_lines
-    from deepmvs_cli.synth import make_scene, write_scene
+    from deepmvs_cli.evaluation.runs import plot_lines
+    from deepmvs_cli.evaluation.synthetic import make_scene, write_scene
 
     w, h = (int(x) for x in args.size.split("x"))
     sizes = [int(x) for x in args.views.split(",")]

@@ -16,13 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
-from deepmvs_cli.datasets import PosedSample, write_posed_workspace
-from deepmvs_cli.depth import DepthOptions, run_depth
-from deepmvs_cli.depthmap import DepthMap
-from deepmvs_cli.eval import image_metrics
-from deepmvs_cli.select_views import SelectOptions, run_select
-from deepmvs_cli.synth import make_scene
-from deepmvs_cli.workspace import Workspace
+from deepmvs_cli.core.settings import DepthOptions, SelectOptions
+from deepmvs_cli.core.workspace import Workspace
+from deepmvs_cli.evaluation.runs import image_metrics
+from deepmvs_cli.evaluation.samples import PosedSample, write_posed_workspace
+from deepmvs_cli.evaluation.synthetic import make_scene
+from deepmvs_cli.io.depthmap import DepthMap
+from deepmvs_cli.mvs.stages import run_depth
+from deepmvs_cli.sfm.select import run_select
 
 
 def main() -> None:

@@ -36,14 +36,16 @@ from pathlib import Path
 
 import torch
 
-from deepmvs_cli.crf import aggregate_and_refine
-from deepmvs_cli.depth import DepthOptions, prepare_sweep, run_depth, write_depth
-from deepmvs_cli.matching import ClassicalMatcher
-from deepmvs_cli.select_views import load_views, run_select
-from deepmvs_cli.sfm import SfmOptions, run_sfm
-from deepmvs_cli.sparse import read_model
-from deepmvs_cli.synth import make_scene, write_scene
-from deepmvs_cli.workspace import Workspace
+from deepmvs_cli.core.settings import DepthOptions, SfmOptions
+from deepmvs_cli.core.workspace import Workspace
+from deepmvs_cli.evaluation.synthetic import make_scene, write_scene
+from deepmvs_cli.io.colmap_model import read_model
+from deepmvs_cli.io.depthmap import write_depth
+from deepmvs_cli.mvs.matchers.classical import ClassicalMatcher
+from deepmvs_cli.mvs.refine.crf import aggregate_and_refine
+from deepmvs_cli.mvs.stages import prepare_sweep, run_depth
+from deepmvs_cli.sfm.reconstruction import run_sfm
+from deepmvs_cli.sfm.select import load_views, run_select
 
 # cProfile rows (C functions called from Python) -> matcher pieces
 PIECES = {

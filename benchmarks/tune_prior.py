@@ -31,23 +31,18 @@ import cv2
 import numpy as np
 import torch
 
-from deepmvs_cli.camera import Camera
-from deepmvs_cli.crf import aggregate_and_refine
-from deepmvs_cli.datasets import PosedSample, triangulate_posed_workspace
-from deepmvs_cli.depth import _infer, prepare_sweep
-from deepmvs_cli.eval import image_metrics
-from deepmvs_cli.images import read_rgb, read_unchanged
-from deepmvs_cli.matchers import get_matcher
-from deepmvs_cli.prior import (
-    PriorOptions,
-    apply_prior_arrays,
-    calibrated_weight,
-    view_points,
-)
-from deepmvs_cli.select_views import load_views
-from deepmvs_cli.settings import DepthOptions
-from deepmvs_cli.sparse import read_model
-from deepmvs_cli.workspace import Workspace
+from deepmvs_cli.core.camera import Camera
+from deepmvs_cli.core.images import read_rgb, read_unchanged
+from deepmvs_cli.core.settings import DepthOptions, PriorOptions
+from deepmvs_cli.core.workspace import Workspace
+from deepmvs_cli.evaluation.runs import image_metrics
+from deepmvs_cli.evaluation.samples import PosedSample, triangulate_posed_workspace
+from deepmvs_cli.io.colmap_model import read_model
+from deepmvs_cli.mvs.matchers import get_matcher
+from deepmvs_cli.mvs.prior import apply_prior_arrays, calibrated_weight, view_points
+from deepmvs_cli.mvs.refine.crf import aggregate_and_refine
+from deepmvs_cli.mvs.stages import _infer, prepare_sweep
+from deepmvs_cli.sfm.select import load_views
 
 TRAIN = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "train"
 # indoor sequences and the number of pairs drawn from each. Left out: KITTI (outdoor LiDAR, mostly
@@ -208,10 +203,11 @@ def timing(repeats: int) -> None:
     ``repeats``, with the load average."""
     import os
 
-    from deepmvs_cli.depth import run_depth
-    from deepmvs_cli.select_views import run_select
-    from deepmvs_cli.sfm import SfmOptions, run_sfm
-    from deepmvs_cli.synth import make_scene, write_scene
+    from deepmvs_cli.core.settings import SfmOptions
+    from deepmvs_cli.evaluation.synthetic import make_scene, write_scene
+    from deepmvs_cli.mvs.stages import run_depth
+    from deepmvs_cli.sfm.reconstruction import run_sfm
+    from deepmvs_cli.sfm.select import run_select
 
     load = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:

@@ -8,9 +8,9 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))  # tests/helpers.py
 
-from deepmvs_cli.camera import Camera  # noqa: E402
-from deepmvs_cli.datasets import PosedSample, write_posed_workspace  # noqa: E402
-from deepmvs_cli.workspace import Workspace  # noqa: E402
+from deepmvs_cli.core.camera import Camera  # noqa: E402
+from deepmvs_cli.core.workspace import Workspace  # noqa: E402
+from deepmvs_cli.evaluation.samples import PosedSample, write_posed_workspace  # noqa: E402
 from helpers import pinhole, render_plane, rot_y, texture  # noqa: E402
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -27,7 +27,7 @@ def shared_data() -> Path:
 @pytest.fixture(scope="session")
 def synth_scene(tmp_path_factory) -> Path:
     """A small synthetic outdoor scene on disk (6 views, 320 x 240), shared by the end-to-end tests."""
-    from deepmvs_cli.synth import make_scene, write_scene
+    from deepmvs_cli.evaluation.synthetic import make_scene, write_scene
 
     out = tmp_path_factory.mktemp("scene")
     write_scene(make_scene(seed=3, num_views=6, width=320, height=240), out)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from deepmvs_cli.camera import Camera
+from deepmvs_cli.core.camera import Camera
 
 
 def rot_y(a: float) -> np.ndarray:

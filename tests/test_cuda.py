@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from deepmvs_cli.camera import Camera
-from deepmvs_cli.matching import ClassicalMatcher
-from deepmvs_cli.network import build_model
-from deepmvs_cli.sweep import build_sweep
+from deepmvs_cli.core.camera import Camera
+from deepmvs_cli.learning.network import build_model
+from deepmvs_cli.mvs.matchers.classical import ClassicalMatcher
+from deepmvs_cli.mvs.sweep import build_sweep
 from helpers import pinhole, render_plane, rot_y, texture
 
 pytestmark = [

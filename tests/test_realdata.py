@@ -2,9 +2,9 @@
 
 import pytest
 
-from deepmvs_cli.depth import DepthOptions
-from deepmvs_cli.eval import evaluate_posed_sample
-from deepmvs_cli.workspace import Workspace
+from deepmvs_cli.core.settings import DepthOptions
+from deepmvs_cli.core.workspace import Workspace
+from deepmvs_cli.evaluation.runs import evaluate_posed_sample
 
 pytestmark = pytest.mark.realdata
 

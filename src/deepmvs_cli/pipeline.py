@@ -6,12 +6,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from . import console
-from .depth import run_depth
-from .fuse import run_fuse
-from .select_views import run_select
-from .settings import DepthOptions, FuseOptions, SelectOptions, SfmOptions
-from .workspace import Workspace
+from .core import console
+from .core.settings import DepthOptions, FuseOptions, SelectOptions, SfmOptions
+from .core.workspace import Workspace
+from .fusion.fuse import run_fuse
+from .mvs.stages import run_depth
+from .sfm.select import run_select
 
 
 def run_pipeline(
@@ -25,7 +25,7 @@ def run_pipeline(
     overwrite: bool = False,
 ) -> dict[str, Any]:
     """sfm -> select -> depth --all -> fuse, each step skipped where its output exists (unless overwrite)."""
-    from .sfm import run_sfm
+    from .sfm.reconstruction import run_sfm
 
     t: dict[str, float] = {}
 
@@ -59,7 +59,7 @@ def run_demo(
     out: Path, device: str = "auto", overwrite: bool = False, num_views: int = 8, seed: int = 0
 ) -> dict[str, Any]:
     """Generate the default synthetic scene, run the whole pipeline on its photos, evaluate against GT."""
-    from .synth import make_scene, write_scene
+    from .evaluation.synthetic import make_scene, write_scene
 
     t0 = time.perf_counter()
     out = Path(out)
@@ -78,7 +78,7 @@ def run_demo(
         FuseOptions(),
         overwrite,
     )
-    from .eval import evaluate_against_synth
+    from .evaluation.runs import evaluate_against_synth
 
     ev = evaluate_against_synth(ws, scene_dir, Path(res["cloud"]))
     res.update(

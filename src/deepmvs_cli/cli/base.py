@@ -1,7 +1,7 @@
 """The click plumbing of ``deepmvs``: errors to exit codes, config-file defaults, output helpers.
 
 Data (paths, JSON) goes to stdout; logs and progress go to stderr. Exit codes: 0 ok, 1 a step
-failed, 2 usage or bad input, 130 Ctrl-C, 143 SIGTERM. Library errors (:mod:`deepmvs_cli.errors`)
+failed, 2 usage or bad input, 130 Ctrl-C, 143 SIGTERM. Library errors (:mod:`deepmvs_cli.core.errors`)
 become one red line here and nowhere else.
 """
 
@@ -18,9 +18,9 @@ from typing import Any
 import click
 from rich.markup import escape
 
-from .. import console
-from ..errors import DeepMVSError, InputError
-from ..workspace import DEFAULT_WORKSPACE, Workspace
+from ..core import console
+from ..core.errors import DeepMVSError, InputError
+from ..core.workspace import DEFAULT_WORKSPACE, Workspace
 
 CONFIG_NAME = "deepmvs.toml"
 

@@ -10,9 +10,9 @@ from typing import Any
 
 import click
 
-from .. import console
-from ..errors import InputError
-from ..settings import DepthOptions
+from ..core import console
+from ..core.errors import InputError
+from ..core.settings import DepthOptions
 from .base import command
 from .options import settings_options, to_settings
 
@@ -111,7 +111,8 @@ def eval_cmd(
       deepmvs eval -w ws --gt gt_depth/
       deepmvs eval -w ws --gt gt_depth/ --method classical --json
     """
-    from ..eval import (
+    from ..core.workspace import Workspace
+    from ..evaluation.runs import (
         DEFAULT_THRESHOLDS,
         EvalOptions,
         evaluate_demon,
@@ -119,7 +120,6 @@ def eval_cmd(
         summarise,
         write_results,
     )
-    from ..workspace import Workspace
 
     if (demon is None) == (workspace is None):
         raise InputError("give either --demon DIR or --workspace WS with --gt DIR")
@@ -156,7 +156,7 @@ def eval_cmd(
     summary = summarise(rows, thresholds)
     files = write_results(out, rows, summary, title)
     if as_json:
-        from ..eval import clean
+        from ..evaluation.runs import clean
 
         click.echo(json.dumps(clean({"summary": summary, "images": rows, **files}), indent=2))
         return
@@ -169,7 +169,7 @@ def _print_tables(summary: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from ..eval import HEADLINE_THRESHOLDS, METRIC_KEYS
+    from ..evaluation.runs import HEADLINE_THRESHOLDS, METRIC_KEYS
 
     out = Console(file=sys.stdout, soft_wrap=False)
     methods = summary["methods"]

@@ -8,10 +8,10 @@ from typing import Any
 
 import click
 
-from .. import console
-from ..errors import InputError
-from ..settings import ExportOptions, FuseOptions, MeshOptions
-from ..workspace import Workspace
+from ..core import console
+from ..core.errors import InputError
+from ..core.settings import ExportOptions, FuseOptions, MeshOptions
+from ..core.workspace import Workspace
 from .base import command, emit
 from .options import cloud_output_option, json_option, settings_options, to_settings, workspace_option
 
@@ -45,8 +45,8 @@ def export_cmd(
       deepmvs export -w ws --format mvsnet              (WS/export/mvsnet: cams/, images/, pair.txt)
       deepmvs export -w ws --format colmap --fuse -o colmap_fused.ply --min-views 2
     """
-    from ..export import parse_formats, run_export
-    from ..fuse import fuse_colmap
+    from ..fusion.fuse import fuse_colmap
+    from ..io.export import parse_formats, run_export
 
     ws = Workspace(workspace)
     fmts = parse_formats(formats)
@@ -93,7 +93,7 @@ def mesh_cmd(workspace: Path, output: Path | None, as_json: bool, **kw: Any) -> 
       deepmvs mesh -w ws -o mesh.ply --method poisson --density-quantile 0.1
       deepmvs mesh -w ws --voxel-size 0.01 --min-confidence 0.3
     """
-    from ..mesh import run_mesh
+    from ..fusion.mesh import run_mesh
 
     opts = to_settings(MeshOptions, kw)
     rep = run_mesh(Workspace(workspace), output, opts)
@@ -123,7 +123,7 @@ def import_poses_cmd(source: Path, out: Path, images_dir: Path | None) -> None:
       deepmvs import-poses transforms.json poses_model/ --images frames/
       deepmvs sfm frames/ -w ws --known-poses poses_model/
     """
-    from ..poses_io import detect_pose_format, known_poses_to_model
+    from ..io.pose_import import detect_pose_format, known_poses_to_model
 
     fmt = detect_pose_format(source)
     path = known_poses_to_model(source, out, images_dir)

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import click
 
-from .. import __version__, console
+from .. import __version__
+from ..core import console
 from . import evaluation, exports, stages, training, view
 from .base import CONFIG_NAME, DeepMVSGroup, on_sigterm
 

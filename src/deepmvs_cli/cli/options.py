@@ -1,7 +1,7 @@
 """Command-line options: derived from the settings dataclasses, plus the few shared by every command.
 
-Each stage option is declared once, as a field of its settings dataclass (:mod:`deepmvs_cli.settings`,
-with its flags, range and help in :class:`~deepmvs_cli.settings.CliSpec`). :func:`settings_options`
+Each stage option is declared once, as a field of its settings dataclass (:mod:`deepmvs_cli.core.settings`,
+with its flags, range and help in :class:`~deepmvs_cli.core.settings.CliSpec`). :func:`settings_options`
 turns those fields into click options and :func:`to_settings` turns the parsed values back into the
 dataclass; commands never map option names by hand.
 """
@@ -15,8 +15,8 @@ from typing import Any, TypeVar
 
 import click
 
-from ..settings import CliSpec, cli_fields
-from ..workspace import DEFAULT_WORKSPACE
+from ..core.settings import CliSpec, cli_fields
+from ..core.workspace import DEFAULT_WORKSPACE
 
 T = TypeVar("T")
 

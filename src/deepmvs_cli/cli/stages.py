@@ -10,9 +10,9 @@ from typing import Any
 
 import click
 
-from .. import console
-from ..settings import DepthOptions, FuseOptions, SelectOptions, SfmOptions
-from ..workspace import Workspace
+from ..core import console
+from ..core.settings import DepthOptions, FuseOptions, SelectOptions, SfmOptions
+from ..core.workspace import Workspace
 from .base import command, emit, read_refs
 from .options import (
     cloud_output_option,
@@ -40,7 +40,7 @@ def sfm(images: Path, workspace: Path, overwrite: bool, as_json: bool, **kw: Any
       deepmvs sfm frames/ -w ws --matcher sequential --single-camera
       deepmvs sfm photos/ -w ws --known-poses poses_model/
     """
-    from ..sfm import run_sfm
+    from ..sfm.reconstruction import run_sfm
 
     ws = Workspace(workspace)
     res = run_sfm(images, ws, to_settings(SfmOptions, kw, overwrite=overwrite))
@@ -58,7 +58,7 @@ def select(workspace: Path, as_json: bool, **kw: Any) -> None:
     Example:
       deepmvs select -w ws --max-neighbors 8
     """
-    from ..select_views import run_select
+    from ..sfm.select import run_select
 
     ws = Workspace(workspace)
     doc = run_select(ws, to_settings(SelectOptions, kw))
@@ -78,7 +78,7 @@ def _dense_command(step: str, doc: str, groups: tuple[str, ...]) -> click.Comman
     def cmd(
         workspace: Path, refs: tuple[str, ...], all_views: bool, overwrite: bool, as_json: bool, **kw: Any
     ) -> None:
-        from .. import depth
+        from ..mvs import stages as depth
 
         runner = {
             "sweep": depth.run_sweep,
@@ -169,7 +169,7 @@ def fuse(workspace: Path, output: Path | None, backend: str, as_json: bool, **kw
       deepmvs fuse -w ws -o cloud.ply --min-views 2
       deepmvs fuse -w ws -o cloud.ply --backend colmap
     """
-    from ..fuse import run_fuse
+    from ..fusion.fuse import run_fuse
 
     rep = run_fuse(Workspace(workspace), output, to_settings(FuseOptions, kw), backend=backend)
     console.info(f"fuse ({backend}): {rep.num_points} points from {rep.num_views} depth maps")
@@ -228,7 +228,7 @@ def status(workspace: Path, shard: str | None, as_json: bool) -> None:
       deepmvs status -w ws | deepmvs depth --ref - -w ws        (finish what is left)
       deepmvs status -w ws --shard 3/8 --json
     """
-    from ..status import workspace_status
+    from ..mvs.status import workspace_status
 
     st = workspace_status(Workspace(workspace), shard)
     console.info(
@@ -252,7 +252,7 @@ def synth(out: Path, num_views: int, seed: int, width: int, height: int, kind: s
     Example:
       deepmvs synth scene/ --views 8 --seed 3 && deepmvs sfm scene/images -w ws
     """
-    from ..synth import make_scene, write_scene
+    from ..evaluation.synthetic import make_scene, write_scene
 
     t0 = time.perf_counter()
     scene = make_scene(seed=seed, num_views=num_views, width=width, height=height, kind=kind)

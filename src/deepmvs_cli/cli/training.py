@@ -9,8 +9,8 @@ from typing import Any
 
 import click
 
-from ..errors import InputError
-from ..train_config import TrainConfig, parse_sets, resolve_config
+from ..core.errors import InputError
+from ..learning.config import TrainConfig, parse_sets, resolve_config
 from .base import command
 from .options import overrides, settings_options
 
@@ -19,7 +19,7 @@ def _print_presets() -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from ..train_config import PRESETS, TrainConfig
+    from ..learning.config import PRESETS, TrainConfig
 
     names = list(PRESETS)
     t = Table(title="deepmvs train presets (--preset NAME, change any value with --set KEY=VALUE)")
@@ -116,12 +116,12 @@ def train(
         changes["init"] = str(init)
     config = resolve_config(out, preset, bool(resume or resume_from), changes, parse_sets(sets))
 
-    from ..train import train as run_train
+    from ..learning.train import train as run_train
 
     res = run_train(config, out, resume=resume_from or resume, export=export)
     payload = dict(vars(res))
     if as_json:
-        from ..eval import clean
+        from ..evaluation.runs import clean
 
         click.echo(json.dumps(clean(payload), indent=2))
     else:

@@ -11,9 +11,9 @@ from typing import Any
 
 import click
 
-from .. import console
-from ..errors import InputError
-from ..workspace import Workspace
+from ..core import console
+from ..core.errors import InputError
+from ..core.workspace import Workspace
 from .base import command
 from .options import json_option, workspace_option
 
@@ -105,7 +105,14 @@ def preview_cmd(
       deepmvs preview gt_mesh.ply -o mesh.png --width 1600
       deepmvs preview --sheet -w ws -o sheet.png --max-views 8
     """
-    from ..preview import RenderOptions, ViewRequest, contact_sheet, parse_color, render_file, write_png
+    from ..evaluation.preview import (
+        RenderOptions,
+        ViewRequest,
+        contact_sheet,
+        parse_color,
+        render_file,
+        write_png,
+    )
 
     ws = Workspace(workspace) if workspace is not None else None
     if sheet:
@@ -183,7 +190,7 @@ def report_cmd(
       deepmvs report -w ws
       deepmvs synth scene/ && ... && deepmvs report -w ws --gt scene/depth
     """
-    from ..report import ReportOptions, build_report
+    from ..evaluation.report import ReportOptions, build_report
 
     ws = Workspace(workspace)
     res = build_report(

@@ -1,0 +1,3 @@
+"""Shared ground: option dataclasses, the error family, stderr console, devices, the workspace layout,
+cameras, image reading.
+"""

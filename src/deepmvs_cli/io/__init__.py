@@ -1,0 +1,1 @@
+"""File formats: COLMAP models, depth-map files, PLY, views.json, exports and pose imports."""

@@ -1,0 +1,146 @@
+"""The ``residual`` network: a learned correction on top of the classical matcher's own evidence.
+
+logits = classical logits + correction, on the classical matcher's stride-2 grid
+(:meth:`mvs.matchers.classical.ClassicalMatcher.grid_scores` / temperature, exactly what ``--method
+classical`` feeds the guided aggregation and the CRF). The correction's last convolution starts at
+zero, so an untrained model gives ``--method classical``'s maps bit for bit; every trained step can
+only add to the classical pipeline.
+
+The correction treats all planes alike: 3D convolutions over plane x height x width (weights shared
+along the plane axis, as MVSNet / DPSNet regularise cost volumes), never a layer with per-plane-index
+weights, so a plane index carries no depth prior and any plane count D works. Its inputs per voxel of
+a coarse grid (the matching grid average-pooled by ``res_pool``): the aggregated ZNCC score, the
+classical log-probability (how peaked the evidence is there), an indicator of plane 0 (disparity 0 is
+infinity whatever the range: the sky), and ImageNet MobileNetV2 features of the reference broadcast
+along the planes (what the pixel shows: sky, wall, thin pole). The neighbours enter only through the
+classical top-k mean, so the network is order invariant and takes any N >= 1.
+Pixel convention: array-index pixel centres (see :mod:`deepmvs_cli.mvs.sweep`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..mvs.matchers.classical import ClassicalMatcher
+from ..mvs.sweep import PlaneSweep
+from .network import MobileNetV2Stem
+
+
+def classical_matcher() -> ClassicalMatcher:
+    """The classical matcher exactly as ``--method classical`` builds it with its defaults."""
+    return ClassicalMatcher()
+
+
+def _conv3(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    # no normalisation layer: statistics over the volume would couple every plane and pixel to the
+    # image's size and borders (training crops vs whole images at inference)
+    return nn.Sequential(nn.Conv3d(cin, cout, 3, stride, 1), nn.ReLU(True))
+
+
+class ResidualNet(nn.Module):
+    """See the module docstring. ``forward(ref, nbrs, homographies)`` (training batches) returns
+    (B, D, H, W) logits at the reference resolution (bilinear from the grid); inference uses
+    :meth:`grid_logits` on the classical grid scores of a :class:`PlaneSweep`."""
+
+    def __init__(self, config: Any) -> None:
+        super().__init__()
+        self.config = config
+        c = int(config.res_channels)
+        self.mobilenet = MobileNetV2Stem()
+        self.context = nn.Sequential(nn.Conv2d(24 + 32, c, 1), nn.ReLU(True), nn.Conv2d(c, c, 1))
+        self.inp = _conv3(3 + c, c)
+        self.enc1 = _conv3(c, c)
+        self.down = _conv3(c, 2 * c, stride=2)
+        self.enc2 = nn.Sequential(_conv3(2 * c, 2 * c), _conv3(2 * c, 2 * c))
+        self.up = _conv3(2 * c, c)
+        self.dec = _conv3(2 * c, c)
+        self.out = nn.Conv3d(c, 1, 3, 1, 1)
+        self.reset_parameters()
+
+    @property
+    def classical_temperature(self) -> float:
+        return classical_matcher().temperature
+
+    def reset_parameters(self) -> None:
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.Conv3d)) and m is not self.out:
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+        self.mobilenet.reset_parameters()
+        nn.init.zeros_(self.out.weight)  # the untrained correction is exactly zero: classical maps
+        nn.init.zeros_(self.out.bias)
+
+    # -- the classical evidence (never differentiated) --------------------------------------------------
+    @torch.no_grad()
+    def evidence(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
+        """(B, 3, H, W), (B, N, 3, Hn, Wn), (B, N, D, 3, 3) -> (B, D, h, w) classical grid scores."""
+        matcher = classical_matcher()
+        out = []
+        for b in range(ref.shape[0]):
+            sweep = sweep_from_batch(ref[b], nbrs[b], homographies[b])
+            out.append(matcher.grid_scores(sweep).to(ref.device))
+        return torch.stack(out)
+
+    # -- the correction ----------------------------------------------------------------------------------
+    def correction(self, ref: Tensor, scores: Tensor) -> Tensor:
+        """(B, 3, H, W) reference, (B, D, h, w) classical grid scores -> (B, D, h, w) correction."""
+        B, D, h, w = scores.shape
+        p = int(self.config.res_pool)
+        temp = classical_matcher().temperature
+        lp = torch.log_softmax(scores / temp, dim=1)
+        hc, wc = max(1, -(-h // p)), max(1, -(-w // p))
+        s = F.adaptive_avg_pool2d(scores, (hc, wc))
+        q = F.adaptive_avg_pool2d(lp.clamp_min(-30.0), (hc, wc)) / 10.0
+        inf = torch.zeros_like(s)
+        inf[:, 0] = 1.0  # plane 0 is disparity 0 (infinity) for any range
+        f4, f8 = self.mobilenet(ref)
+        feat = torch.cat(
+            [
+                F.interpolate(f4, size=(hc, wc), mode="bilinear", align_corners=False),
+                F.interpolate(f8, size=(hc, wc), mode="bilinear", align_corners=False),
+            ],
+            dim=1,
+        )
+        ctx = self.context(feat)  # (B, c, hc, wc)
+        x = torch.cat([torch.stack([s, q, inf], dim=1), ctx[:, :, None].expand(-1, -1, D, -1, -1)], dim=1)
+        x1 = self.enc1(self.inp(x))
+        x2 = self.enc2(self.down(x1))
+        u = F.interpolate(x2, size=x1.shape[-3:], mode="trilinear", align_corners=False)
+        y = self.dec(torch.cat([self.up(u), x1], dim=1))
+        corr = self.out(y)[:, 0]  # (B, D, hc, wc)
+        if (hc, wc) != (h, w):
+            corr = F.interpolate(corr, size=(h, w), mode="bilinear", align_corners=False)
+        return corr
+
+    def grid_logits(self, ref: Tensor, scores: Tensor) -> Tensor:
+        """Classical logits (scores / temperature) + the correction, (B, D, h, w)."""
+        return scores / classical_matcher().temperature + self.correction(ref, scores)
+
+    def forward(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
+        scores = self.evidence(ref, nbrs, homographies)
+        logits = self.grid_logits(ref, scores)
+        return F.interpolate(logits, size=tuple(ref.shape[-2:]), mode="bilinear", align_corners=False)
+
+
+def sweep_from_batch(ref: Tensor, nbrs: Tensor, homographies: Tensor) -> PlaneSweep:
+    """A :class:`PlaneSweep` of one training sample: ref (3, H, W), nbrs (N, 3, Hn, Wn) in [-0.5, 0.5],
+    homographies (N, D, 3, 3) mapping reference-crop pixels to neighbour pixels (plane d at disparity
+    d x step; only the homographies and images are used by the classical matcher)."""
+    ref = ref.detach().float().cpu()
+    D = int(homographies.shape[1])
+    rgb = ((ref.permute(1, 2, 0).numpy() + 0.5) * 255.0).clip(0, 255).astype(np.uint8)
+    return PlaneSweep(
+        ref_image=ref,
+        ref_rgb=rgb,
+        ref_camera=None,  # type: ignore[arg-type] - not used by the classical matcher
+        nbr_images=[n.detach().float().cpu() for n in nbrs],
+        nbr_cameras=[],
+        disparities=np.linspace(0.0, 1.0, D),
+        homographies=[h.detach().double().cpu() for h in homographies],
+    )

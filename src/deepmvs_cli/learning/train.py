@@ -1,0 +1,841 @@
+"""Training the DeepMVS network (REFERENCE section 3): ``deepmvs train``.
+
+Loss: cross-entropy over the D plane labels, pixels without GT ignored (label -1). Adam with
+gradient-norm clipping; stage 1 trains the pretraining network, stage 2 the full network initialised
+from stage 1 where parameter names (and shapes) match. Every value lives in the frozen
+:class:`TrainConfig`; :data:`PRESETS` holds the paper's two stages and a CPU-sized ``lite`` schedule.
+
+Output folder ``OUT``::
+
+    OUT/config.json                 the resolved TrainConfig (reloaded by ``--resume``)
+    OUT/log.csv, OUT/log.jsonl      one row per ``log_every`` steps: loss, accuracy, grad norm, lr,
+                                    timings; validation columns every ``val_every`` steps
+    OUT/summary.json                last state (step, losses, best validation, files)
+    OUT/checkpoints/step_N.pt       model + optimizer + step + RNG state (the last ``keep_checkpoints``)
+    OUT/best.pt, OUT/final.pt       exported weights (:func:`deepmvs_cli.learning.weights.save_weights`)
+
+Determinism: a seed fixes the initialisation and the data; batch p of the stream is a pure function of
+(seed, p, worker count) (:class:`deepmvs_cli.learning.sources.TrainStream`), so a resumed run sees exactly
+the batches the uninterrupted run would have seen (with the same ``num_workers``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import random
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..core import console
+from ..core.devices import resolve_device
+from ..core.errors import InputError
+from ..core.workspace import atomic_path, write_json
+from .config import PRESETS, TrainConfig  # noqa: F401 - re-exported
+from .sources import SampleOptions, TrainStream, holdout_batches, make_source, validation_batches
+
+LOG_COLUMNS = (
+    "step",
+    "time_s",
+    "lr",
+    "loss",
+    "acc",
+    "within2",
+    "grad_norm",
+    "step_s",
+    "data_s",
+    "samples_per_s",
+    "val_loss",
+    "val_acc",
+    "val_geo",
+    "val_abs_rel",
+    "val_a1",
+    "hold_geo",
+    "hold_abs_rel",
+    "hold_a1",
+    "hold_crf_abs_rel",
+    "hold_crf_a1",
+    "hold_classical_abs_rel",
+    "hold_classical_a1",
+)
+_CKPT_FORMAT = 1
+
+
+# --------------------------------------------------------------------------------------------------
+# Pieces
+# --------------------------------------------------------------------------------------------------
+def lr_at(config: TrainConfig, step: int) -> float:
+    """Learning rate for the update that makes step ``step`` (0-based)."""
+    if config.warmup_steps > 0 and step < config.warmup_steps:
+        return config.lr * (step + 1) / config.warmup_steps
+    if config.schedule == "cosine":
+        span = max(1, config.steps - config.warmup_steps)
+        t = min(1.0, (step - config.warmup_steps) / span)
+        lo = config.lr * config.min_lr_ratio
+        return lo + 0.5 * (config.lr - lo) * (1.0 + math.cos(math.pi * t))
+    return config.lr
+
+
+def build_network(config: TrainConfig) -> nn.Module:
+    """The network preset ``config.model`` with ``num_planes`` = ``config.num_planes``; VGG-19 ImageNet
+    weights loaded for the full network when :mod:`deepmvs_cli.learning.weights` can find them."""
+    from .network import PRESETS as MODEL_PRESETS
+    from .network import build_model
+
+    if config.model not in MODEL_PRESETS:
+        raise InputError(f"unknown model preset {config.model!r}; choose one of: {', '.join(MODEL_PRESETS)}")
+    model = build_model(config.model, num_planes=config.num_planes)
+    if getattr(model.config, "backbone", "cnn") == "mobilenet_v2" and config.backbone_init != "random":
+        from .weights import load_mobilenet_v2
+
+        src = None if config.backbone_init == "imagenet" else config.backbone_init
+        path = load_mobilenet_v2(model, src)  # a missing file is an error: no silent random start
+        console.info(f"train: MobileNetV2 stem initialised from {path}")
+    if getattr(model.config, "uses_vgg", False):
+        try:
+            from .weights import load_vgg19
+
+            load_vgg19(model)
+        except Exception as exc:  # noqa: BLE001 - a missing file must not stop stage-2 training silently
+            console.warn(f"VGG-19 ImageNet weights not loaded ({exc}); the VGG branch sees random features")
+    return model
+
+
+def forward(model: nn.Module, batch: dict[str, torch.Tensor], crop: bool = False) -> torch.Tensor:
+    """(B, D, h, w) logits of a batch. Networks with a VGG branch get the whole reference and the crop
+    offset, one sample at a time (the offset is per call); others get the crops only. ``crop`` (lite):
+    neighbours cropped to what the patch can sample (:func:`deepmvs_cli.learning.network.crop_neighbors`; the
+    same samples, a fraction of the feature work on large frames)."""
+    cfg = getattr(model, "config", None)
+    if cfg is not None and getattr(cfg, "uses_vgg", False):
+        outs = []
+        for i in range(batch["ref"].shape[0]):
+            top, left = (int(x) for x in batch["crop_offset"][i])
+            outs.append(
+                model(
+                    batch["ref"][i : i + 1],
+                    batch["nbrs"][i : i + 1],
+                    batch["homographies"][i : i + 1],
+                    ref_full=batch["ref_full"][i : i + 1],
+                    crop_offset=(top, left),
+                )
+            )
+        return torch.cat(outs)
+    nbrs, hom = batch["nbrs"], batch["homographies"]
+    if crop and cfg is not None and getattr(cfg, "arch", "") == "lite":
+        from .network import crop_neighbors
+
+        nbrs, hom, _ = crop_neighbors(nbrs, hom, tuple(batch["ref"].shape[-2:]), margin=16, align=4)
+    return model(batch["ref"], nbrs, hom)
+
+
+def label_loss(logits: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy over the planes; label -1 ignored."""
+    return F.cross_entropy(logits.float(), label, ignore_index=-1)
+
+
+def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+@torch.no_grad()
+def validate(
+    model: nn.Module, batches: list[dict[str, torch.Tensor]], device: torch.device
+) -> dict[str, float]:
+    """Validation of the argmax prediction: loss, label accuracy, geometric error (mean |disp - disp_gt|
+    over valid GT, sky included) and the depth metrics abs_rel / a1 (GT at infinity excluded)."""
+    from ..evaluation.metrics import depth_metrics
+
+    was_training = model.training
+    model.eval()
+    acc: dict[str, list[float]] = {
+        "val_loss": [],
+        "val_acc": [],
+        "val_geo": [],
+        "val_abs_rel": [],
+        "val_a1": [],
+    }
+    for b in batches:
+        b = _to(b, device)
+        logits = forward(model, b)
+        acc["val_loss"].append(float(label_loss(logits, b["label"])))
+        D = logits.shape[1]
+        pred = logits.argmax(1)
+        v = b["valid"]
+        acc["val_acc"].append(float((pred == b["label"])[v].float().mean()))
+        disp = (pred.float() * (b["max_disparity"].view(-1, 1, 1) / (D - 1))).cpu().numpy()
+        gt = b["disparity"].cpu().numpy()
+        vm = v.cpu().numpy()
+        acc["val_geo"].append(float(np.abs(disp - gt)[vm].mean()))
+        for i in range(disp.shape[0]):
+            with np.errstate(divide="ignore"):
+                pd = np.where(disp[i] > 0, 1.0 / np.maximum(disp[i], 1e-12), 0.0)
+                gd = np.where(vm[i] & (gt[i] > 0), 1.0 / np.maximum(gt[i], 1e-12), 0.0)
+            m = depth_metrics(pd, gd)
+            if m.get("n", 0):
+                acc["val_abs_rel"].append(m["abs_rel"])
+                acc["val_a1"].append(m["a1"])
+    if was_training:
+        model.train()
+    return {k: float(np.mean(x)) if x else float("nan") for k, x in acc.items()}
+
+
+def _state_dict_of(path: Path) -> dict[str, torch.Tensor]:
+    """Parameters from a weights file (weights.save_weights), a training checkpoint or a state_dict."""
+    try:
+        from .weights import load_weights
+
+        m, _ = load_weights(path)
+        return m.state_dict()
+    except Exception:  # noqa: BLE001 - not a weights file: try the other formats
+        pass
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001
+        raise InputError(f"--init {path}: not a weights file, checkpoint or state_dict ({exc})") from exc
+    if isinstance(obj, dict):
+        for k in ("model", "state_dict"):
+            if isinstance(obj.get(k), dict):
+                return obj[k]
+        if all(isinstance(v, torch.Tensor) for v in obj.values()):
+            return obj
+    raise InputError(f"--init {path}: no parameters found")
+
+
+def init_from(model: nn.Module, path: Path) -> tuple[list[str], list[str]]:
+    """Copy the parameters of ``path`` whose names and shapes match (stage 1 -> stage 2).
+    Returns (loaded names, model names left at their initialisation)."""
+    src = _state_dict_of(Path(path))
+    own = model.state_dict()
+    loaded = [k for k, v in src.items() if k in own and tuple(own[k].shape) == tuple(v.shape)]
+    own.update({k: src[k] for k in loaded})
+    model.load_state_dict(own)
+    return loaded, sorted(set(own) - set(loaded))
+
+
+def export_weights(model: nn.Module, path: Path, meta: dict[str, Any]) -> Path:
+    """Write inference weights with :func:`deepmvs_cli.learning.weights.save_weights` (a weights_only torch
+    file carrying the network config); a model without a ModelConfig gets a plain state_dict file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model_cpu_state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    if hasattr(model, "config") and hasattr(model.config, "to_dict"):
+        try:
+            from .weights import save_weights
+        except ImportError:
+            save_weights = None
+        if save_weights is not None:
+            save_weights(model, path, meta)
+            return path
+        payload = {"config": model.config.to_dict(), "state_dict": model_cpu_state, "meta": _jsonable(meta)}
+    else:
+        payload = {"state_dict": model_cpu_state, "meta": _jsonable(meta)}
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return path
+
+
+def _jsonable(obj: Any) -> Any:
+    return json.loads(json.dumps(obj, default=str))
+
+
+# --- checkpoints -----------------------------------------------------------------------------------
+def checkpoint_dir(out: Path) -> Path:
+    return Path(out) / "checkpoints"
+
+
+def list_checkpoints(out: Path) -> list[Path]:
+    d = checkpoint_dir(out)
+    if not d.is_dir():
+        return []
+    return sorted((p for p in d.glob("step_*.pt") if p.stem[5:].isdigit()), key=lambda p: int(p.stem[5:]))
+
+
+def _rng_state() -> dict[str, Any]:
+    st = np.random.get_state()
+    out: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": [st[0], torch.from_numpy(np.asarray(st[1], np.int64)), int(st[2]), int(st[3]), float(st[4])],
+        "python": random.getstate(),
+    }
+    if torch.cuda.is_available():
+        out["cuda"] = torch.cuda.get_rng_state_all()
+    return out
+
+
+def _set_rng_state(st: dict[str, Any]) -> None:
+    torch.set_rng_state(st["torch"])
+    n = st["numpy"]
+    np.random.set_state((n[0], n[1].numpy().astype(np.uint32), n[2], n[3], n[4]))
+    py = st["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    if "cuda" in st and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(st["cuda"])
+
+
+def save_checkpoint(
+    out: Path,
+    model: nn.Module,
+    opt: torch.optim.Optimizer,
+    step: int,
+    config: TrainConfig,
+    extra: dict[str, Any],
+) -> Path:
+    path = checkpoint_dir(out) / f"step_{step:08d}.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": _CKPT_FORMAT,
+        "step": int(step),
+        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "model_config": model.config.to_dict() if hasattr(model, "config") else None,
+        "optimizer": opt.state_dict(),
+        "config": config.to_dict(),
+        "rng": _rng_state(),
+        "extra": _jsonable(extra),
+    }
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    for old in list_checkpoints(out)[: -max(1, config.keep_checkpoints)]:
+        old.unlink(missing_ok=True)
+    return path
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001
+        raise InputError(f"cannot read checkpoint {path}: {exc}") from exc
+    if not isinstance(ck, dict) or ck.get("format") != _CKPT_FORMAT:
+        raise InputError(f"{path} is not a deepmvs training checkpoint")
+    return ck
+
+
+# --- logs ------------------------------------------------------------------------------------------
+class TrainLog:
+    """``log.csv`` (fixed columns) and ``log.jsonl`` in the output folder; on resume, rows after the
+    checkpoint's step are dropped so the logs match the restored state."""
+
+    def __init__(self, out: Path, resume_step: int | None) -> None:
+        self.csv_path = Path(out) / "log.csv"
+        self.jsonl_path = Path(out) / "log.jsonl"
+        if resume_step is None:
+            for p in (self.csv_path, self.jsonl_path):
+                p.unlink(missing_ok=True)
+        else:
+            self._truncate(resume_step)
+        new = not self.csv_path.exists()
+        self._csv = open(self.csv_path, "a", newline="")  # noqa: SIM115 - kept open for the run
+        self._writer = csv.DictWriter(self._csv, fieldnames=LOG_COLUMNS, extrasaction="ignore")
+        if new:
+            self._writer.writeheader()
+        self._json = open(self.jsonl_path, "a")  # noqa: SIM115
+
+    def _truncate(self, step: int) -> None:
+        if self.csv_path.exists():
+            with open(self.csv_path, newline="") as f:
+                rows = [
+                    r for r in csv.DictReader(f) if r.get("step", "").isdigit() and int(r["step"]) <= step
+                ]
+            with atomic_path(self.csv_path) as tmp, open(tmp, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=LOG_COLUMNS, extrasaction="ignore")
+                w.writeheader()
+                w.writerows(rows)
+        if self.jsonl_path.exists():
+            keep = []
+            for line in self.jsonl_path.read_text().splitlines():
+                try:
+                    if int(json.loads(line)["step"]) <= step:
+                        keep.append(line)
+                except (ValueError, KeyError, TypeError):
+                    continue
+            with atomic_path(self.jsonl_path) as tmp:
+                tmp.write_text("".join(k + "\n" for k in keep))
+
+    def write(self, row: dict[str, Any]) -> None:
+        self._writer.writerow({k: _fmt(row.get(k)) for k in LOG_COLUMNS})
+        self._csv.flush()
+        self._json.write(json.dumps({k: v for k, v in row.items() if v is not None}) + "\n")
+        self._json.flush()
+
+    def close(self) -> None:
+        self._csv.close()
+        self._json.close()
+
+
+def _fmt(v: Any) -> Any:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return v
+
+
+# --------------------------------------------------------------------------------------------------
+# The loop
+# --------------------------------------------------------------------------------------------------
+@dataclass
+class TrainResult:
+    out: str
+    steps: int
+    resumed_from: int | None
+    final_loss: float | None
+    validation: dict[str, float]
+    best_validation: dict[str, float] | None
+    weights: str | None
+    best_weights: str | None
+    checkpoint: str | None
+    seconds: float
+
+
+def _resolve_resume(out: Path, resume: bool | str | Path) -> Path | None:
+    if resume is False or resume is None:
+        return None
+    if resume is True:
+        cks = list_checkpoints(out)
+        return cks[-1] if cks else None
+    p = Path(resume)
+    if not p.is_file():
+        raise InputError(f"--resume {p}: no such checkpoint")
+    return p
+
+
+def train(
+    config: TrainConfig,
+    out: Path,
+    *,
+    resume: bool | str | Path = False,
+    export: Path | None = None,
+    model: nn.Module | None = None,
+    validation: list[dict[str, torch.Tensor]] | None = None,
+) -> TrainResult:
+    """Train ``config`` into the folder ``out``.
+
+    Args:
+        resume: True: continue from the latest checkpoint in ``OUT/checkpoints`` (a fresh start when there
+            is none); a path: that checkpoint; False: start over (existing logs are replaced).
+        export: where the final weights go (default ``OUT/final.pt``).
+        model: use this network instead of ``build_network(config)`` (tests, custom architectures); it
+            must follow :meth:`deepmvs_cli.learning.network.DeepMVSNet.forward`.
+        validation: fixed validation batches (default: ``config.val_scenes`` synthetic scenes).
+
+    With ``num_workers > 0`` the data comes from *spawned* loader processes (forked ones deadlock on
+    locks held by open3d's and torch's threads), so a script calling this needs the usual
+    ``if __name__ == "__main__":`` guard; the CLI has it.
+    """
+    run = _Run.start(config, Path(out), resume, model, validation)
+    try:
+        run.loop()
+    except KeyboardInterrupt:
+        if run.step > 0 and not run.checkpointed_now():
+            run.checkpoint()
+            console.info(f"train: interrupted; checkpoint {run.last_ckpt} (rerun with --resume)")
+        run.log.close()
+        raise
+    return run.finish(export)
+
+
+class _Run:
+    """One training run: set-up (:meth:`start`), steps (:meth:`step_once`), validation, checkpoints,
+    and the final export (:meth:`finish`)."""
+
+    def __init__(self, config: TrainConfig, out: Path) -> None:
+        self.config, self.out = config, out
+        self.t_start = time.perf_counter()
+        self.step = 0
+        self.extra: dict[str, Any] = {}
+        self.ck: dict[str, Any] | None = None
+        self.last_ckpt: Path | None = None
+        self.final_loss: float | None = None
+        self.best_path = out / "best.pt"
+        self.classical_score: dict[str, float] | None = None
+        self.window: dict[str, list[float]] = {
+            k: [] for k in ("loss", "acc", "within2", "grad_norm", "data_s", "step_s")
+        }
+
+    # -- set-up ------------------------------------------------------------------------------------
+    @classmethod
+    def start(
+        cls,
+        config: TrainConfig,
+        out: Path,
+        resume: bool | str | Path,
+        model: nn.Module | None,
+        validation: list[dict[str, torch.Tensor]] | None,
+    ) -> _Run:
+        """Validate the settings, build (or resume) the model and optimizer, the validation sets and the
+        log."""
+        config.validate()
+        out.mkdir(parents=True, exist_ok=True)
+        run = cls(config, out)
+        ck_path = _resolve_resume(out, resume)
+        run.ck = load_checkpoint(ck_path) if ck_path is not None else None
+        run.last_ckpt = ck_path
+        if resume is True and run.ck is None:
+            console.info(f"train: no checkpoint in {checkpoint_dir(out)}; starting from step 0")
+        if run.ck is not None:
+            _warn_config_changes(TrainConfig.from_dict(run.ck["config"]), config)
+        random.seed(config.seed)
+        np.random.seed(config.seed % 2**32)
+        torch.manual_seed(config.seed)
+        run.device = resolve_device(config.device)
+        run._build_model(model)
+        if run.ck is not None:
+            run._restore(ck_path)
+        write_json(out / "config.json", config.to_dict())
+        run.sample_opt, run.synth_opt = config.sample_options(), config.synth_options()
+        if validation is None and config.val_scenes > 0 and config.val_every > 0:
+            console.info(f"train: building {config.val_scenes} fixed synthetic validation samples")
+            validation = validation_batches(
+                run.sample_opt, run.synth_opt, config.val_scenes, config.val_patch
+            )
+        run.validation = validation or []
+        run.holdout = _holdout_batches(config, run.sample_opt) if config.holdout else []
+        run.log = TrainLog(out, run.step if run.ck is not None else None)
+        run.best = run.extra.get("best_validation")
+        run.last_val = run.extra.get("last_validation") or {}
+        return run
+
+    def _build_model(self, model: nn.Module | None) -> None:
+        config = self.config
+        self.model = model if model is not None else build_network(config)
+        self.model.to(self.device)
+        self.model.train()
+        if config.init and self.ck is None:
+            loaded, left = init_from(self.model, Path(config.init))
+            console.info(
+                f"train: initialised {len(loaded)} tensors from {config.init}; "
+                f"{len(left)} left as initialised"
+            )
+        if config.freeze:
+            frozen = [n for n, _ in self.model.named_parameters() if n.startswith(tuple(config.freeze))]
+            if not frozen:
+                raise InputError(
+                    f"freeze {list(config.freeze)}: no parameter name starts with these prefixes"
+                )
+            for n, p in self.model.named_parameters():
+                if n in frozen:
+                    p.requires_grad_(False)
+            console.info(f"train: {len(frozen)} parameter tensors frozen ({', '.join(config.freeze)})")
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        opt_cls = torch.optim.AdamW if config.optimizer == "adamw" else torch.optim.Adam
+        self.opt = opt_cls(
+            self.params, lr=config.lr, betas=tuple(config.betas), weight_decay=config.weight_decay
+        )
+
+    def _restore(self, ck_path: Path | None) -> None:
+        ck = self.ck
+        assert ck is not None
+        self.model.load_state_dict(ck["model"])
+        self.opt.load_state_dict(ck["optimizer"])
+        _set_rng_state(ck["rng"])
+        self.step = int(ck["step"])
+        self.extra = dict(ck.get("extra") or {})
+        if self.extra.get("num_workers") not in (None, self.config.num_workers):
+            console.warn(
+                f"resuming with num_workers={self.config.num_workers} "
+                f"(checkpoint: {self.extra['num_workers']}): "
+                "the data stream continues, but not batch-for-batch as the original run"
+            )
+        console.info(f"train: resumed from {ck_path} at step {self.step}")
+
+    def _loader(self) -> torch.utils.data.DataLoader:
+        config = self.config
+        excl = holdout_names(config)
+        sources = [
+            make_source(s, self.sample_opt, self.synth_opt, config.seed, exclude=excl) for s in config.data
+        ]
+        stream = TrainStream(
+            sources,
+            self.sample_opt,
+            config.batch_size,
+            config.seed,
+            start=self.step,
+            reuse=config.synth_reuse,
+            weights=config.data_weights,
+        )
+        return torch.utils.data.DataLoader(
+            stream,
+            batch_size=None,
+            num_workers=config.num_workers,
+            pin_memory=self.device.type == "cuda",
+            prefetch_factor=2 if config.num_workers > 0 else None,
+            persistent_workers=False,
+            # forked workers deadlock on locks held by open3d's / torch's threads in the parent
+            multiprocessing_context="spawn" if config.num_workers > 0 else None,
+        )
+
+    # -- the loop ----------------------------------------------------------------------------------
+    def loop(self) -> None:
+        config = self.config
+        if self.step >= config.steps:
+            return
+        it = iter(self._loader())
+        with console.progress() as prog:
+            task = prog.add_task("train", total=config.steps, completed=self.step)
+            t_prev = time.perf_counter()
+            while self.step < config.steps:
+                t0 = time.perf_counter()
+                batch = _to(next(it), self.device)
+                t1 = time.perf_counter()
+                if not self.step_once(batch):
+                    continue
+                now = time.perf_counter()
+                self.window["data_s"].append(t1 - t0)
+                self.window["step_s"].append(now - t_prev)
+                t_prev = now
+                prog.update(task, advance=1, description=f"train loss {self.final_loss:.3f}")
+                if self.step % config.log_every == 0 or self.step == config.steps:
+                    self._log_window(now)
+                if config.val_every > 0 and self.step % config.val_every == 0:
+                    self.run_validation()
+                if config.checkpoint_every > 0 and self.step % config.checkpoint_every == 0:
+                    self.checkpoint()
+
+    def step_once(self, batch: dict[str, torch.Tensor]) -> bool:
+        """One optimisation step on ``batch``; False when the loss was not finite (update skipped)."""
+        config = self.config
+        self.lr = lr_at(config, self.step)
+        for g in self.opt.param_groups:
+            g["lr"] = self.lr
+        use_amp = config.amp and self.device.type == "cuda"
+        with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=use_amp):
+            logits = forward(self.model, batch, crop=config.crop_neighbors)
+        loss = label_loss(logits, batch["label"])
+        if not torch.isfinite(loss):
+            console.warn(f"train: non-finite loss at step {self.step}; update skipped")
+            self.step += 1
+            return False
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        max_norm = config.grad_clip if config.grad_clip > 0 else float("inf")
+        gn = float(torch.nn.utils.clip_grad_norm_(self.params, max_norm))
+        self.opt.step()
+        self.step += 1
+        with torch.no_grad():
+            pred = logits.argmax(1)
+            lab = batch["label"]
+            ok = lab >= 0
+            self.window["acc"].append(float((pred == lab)[ok].float().mean()))
+            self.window["within2"].append(float(((pred - lab).abs() <= 2)[ok].float().mean()))
+        self.final_loss = loss.item()
+        self.window["loss"].append(self.final_loss)
+        self.window["grad_norm"].append(gn)
+        return True
+
+    def _log_window(self, now: float) -> None:
+        config = self.config
+        row = {k: float(np.mean(v)) for k, v in self.window.items() if v}
+        row.update(
+            step=self.step,
+            time_s=round(now - self.t_start, 2),
+            lr=self.lr,
+            samples_per_s=config.batch_size / max(row.get("step_s", 1e-9), 1e-9),
+        )
+        self.log.write(row)
+        if not console.console.is_terminal and self.step % (5 * config.log_every) == 0:
+            console.info(
+                f"train: step {self.step}/{config.steps} loss {row['loss']:.4f} acc {row['acc']:.3f} "
+                f"lr {self.lr:.2e} {row['step_s']:.2f} s/step (data {row['data_s']:.2f} s)"
+            )
+        self.window = {k: [] for k in self.window}
+
+    # -- validation and checkpoints ----------------------------------------------------------------
+    def run_validation(self) -> None:
+        """Score the fixed validation batches (and the held-out sequence); export ``best.pt`` when the
+        deciding score improved (held-out abs_rel when there is real held-out data)."""
+        if not self.validation and not self.holdout:
+            return
+        config = self.config
+        last_val = validate(self.model, self.validation, self.device)
+        if self.holdout:
+            hv = validate(self.model, self.holdout, self.device)
+            last_val.update({f"hold_{k[4:]}": v for k, v in hv.items() if k[4:] in ("geo", "abs_rel", "a1")})
+            if getattr(self.model, "config", None) is not None and self.model.config.arch == "residual":
+                if self.classical_score is None:  # fixed samples: the classical score never changes
+                    self.classical_score = validate_refined(self.model, self.holdout, self.device, True)
+                rv = validate_refined(self.model, self.holdout, self.device)
+                last_val.update({f"hold_crf_{k}": v for k, v in rv.items()})
+                last_val.update({f"hold_classical_{k}": v for k, v in self.classical_score.items()})
+        self.last_val = last_val
+        self.log.write(
+            {"step": self.step, "time_s": round(time.perf_counter() - self.t_start, 2), **last_val}
+        )
+        key = "val_abs_rel" if math.isfinite(last_val.get("val_abs_rel", float("nan"))) else "val_loss"
+        if math.isfinite(last_val.get("hold_abs_rel", float("nan"))):
+            key = "hold_abs_rel"  # real held-out data decides the best weights when there is some
+        if math.isfinite(last_val.get("hold_crf_abs_rel", float("nan"))):
+            key = "hold_crf_abs_rel"  # a residual model: the product's score after the CRF decides
+        if self.best is None or last_val[key] < self.best.get(key, float("inf")):
+            self.best = {**last_val, "step": self.step}
+            export_weights(
+                self.model,
+                self.best_path,
+                {"train_config": config.to_dict(), "step": self.step, "validation": last_val},
+            )
+        console.info(
+            f"train: step {self.step} validation loss {last_val['val_loss']:.4f} "
+            f"acc {last_val['val_acc']:.3f} "
+            f"geo {last_val['val_geo']:.4f} abs_rel {last_val['val_abs_rel']:.4f}"
+            + (f"; held-out {config.holdout} abs_rel {last_val['hold_abs_rel']:.4f}" if self.holdout else "")
+            + (
+                f"; after the CRF {last_val['hold_crf_abs_rel']:.4f} (classical "
+                f"{last_val['hold_classical_abs_rel']:.4f}), a1 {last_val['hold_crf_a1']:.3f} "
+                f"(classical {last_val['hold_classical_a1']:.3f})"
+                if "hold_crf_abs_rel" in last_val
+                else ""
+            )
+        )
+
+    def checkpointed_now(self) -> bool:
+        return self.last_ckpt is not None and self.last_ckpt.name.endswith(f"{self.step:08d}.pt")
+
+    def checkpoint(self) -> None:
+        config = self.config
+        self.last_ckpt = save_checkpoint(
+            self.out,
+            self.model,
+            self.opt,
+            self.step,
+            config,
+            {
+                "num_workers": config.num_workers,
+                "best_validation": self.best,
+                "last_validation": self.last_val,
+                "elapsed_s": self.extra.get("elapsed_s", 0.0) + time.perf_counter() - self.t_start,
+            },
+        )
+        write_json(
+            self.out / "summary.json",
+            {
+                "step": self.step,
+                "steps": config.steps,
+                "checkpoint": str(self.last_ckpt),
+                "validation": self.last_val,
+                "best": self.best,
+            },
+        )
+
+    def finish(self, export: Path | None) -> TrainResult:
+        """Last validation and checkpoint, the final weights, ``OUT/summary.json``."""
+        config = self.config
+        if (self.validation or self.holdout) and (
+            config.val_every <= 0 or self.step % config.val_every != 0 or not self.last_val
+        ):
+            self.run_validation()
+        if not self.checkpointed_now():
+            self.checkpoint()
+        self.log.close()
+        weights = export_weights(
+            self.model,
+            Path(export) if export else self.out / "final.pt",
+            {"train_config": config.to_dict(), "step": self.step, "validation": self.last_val},
+        )
+        res = TrainResult(
+            out=str(self.out),
+            steps=self.step,
+            resumed_from=int(self.ck["step"]) if self.ck is not None else None,
+            final_loss=self.final_loss,
+            validation=self.last_val,
+            best_validation=self.best,
+            weights=str(weights),
+            best_weights=str(self.best_path) if self.best_path.exists() else None,
+            checkpoint=str(self.last_ckpt) if self.last_ckpt else None,
+            seconds=time.perf_counter() - self.t_start,
+        )
+        write_json(self.out / "summary.json", asdict(res))
+        return res
+
+
+def holdout_names(config: TrainConfig) -> tuple[str, ...]:
+    """The held-out posed-rgbd sequences (``holdout`` is one folder name or several, comma-separated)."""
+    return tuple(n.strip() for n in (config.holdout or "").split(",") if n.strip())
+
+
+def _holdout_batches(config: TrainConfig, sample_opt: SampleOptions) -> list[dict[str, torch.Tensor]]:
+    """Validation batches cut from each held-out posed-rgbd sequence (``holdout_samples`` per sequence)."""
+    out: list[dict[str, torch.Tensor]] = []
+    for name in holdout_names(config):
+        out += _holdout_sequence(config, sample_opt, name)
+    return out
+
+
+def _holdout_sequence(
+    config: TrainConfig, sample_opt: SampleOptions, name: str
+) -> list[dict[str, torch.Tensor]]:
+    for spec in config.data:
+        kind, _, rest = spec.partition(":")
+        if kind != "posed-rgbd" or not rest:
+            continue
+        root = Path(rest)
+        if (root / "K.txt").is_file() and root.name == name:
+            raise InputError(f"holdout {name}: it is the only sequence of {spec}; nothing left to train on")
+        if (root / name / "K.txt").is_file():
+            console.info(f"train: validating on the held-out sequence {root / name}")
+            return holdout_batches(
+                root, name, sample_opt, config.holdout_samples, config.val_patch, config.seed
+            )
+    raise InputError(f"holdout {name!r}: no posed-rgbd data source holds a sequence folder of that name")
+
+
+@torch.no_grad()
+def validate_refined(
+    model: nn.Module, batches: list[dict[str, torch.Tensor]], device: torch.device, classical: bool = False
+) -> dict[str, float]:
+    """The product's score of a residual model: each sample's grid log-probabilities through the guided
+    aggregation and the CRF exactly as ``deepmvs depth`` runs them (default options), then abs_rel / a1
+    against the GT depth. ``classical``: the same with a zero correction (``--method classical``)."""
+    from ..core.settings import DepthOptions
+    from ..evaluation.metrics import depth_metrics
+    from ..mvs.refine.crf import aggregate_and_refine
+
+    was_training = model.training
+    model.eval()
+    opts = DepthOptions()
+    rel: list[float] = []
+    a1: list[float] = []
+    for b in batches:
+        b = _to(b, device)
+        scores = model.evidence(b["ref"], b["nbrs"], b["homographies"])
+        logits = scores / model.classical_temperature if classical else model.grid_logits(b["ref"], scores)
+        for i in range(logits.shape[0]):
+            lp = torch.log_softmax(logits[i].float().cpu(), dim=0)
+            rgb = ((b["ref"][i].cpu().permute(1, 2, 0).numpy() + 0.5) * 255).clip(0, 255).astype(np.uint8)
+            res, _ = aggregate_and_refine(lp, np.ascontiguousarray(rgb), float(b["max_disparity"][i]), opts)
+            gt = b["disparity"][i].cpu().numpy()
+            vm = b["valid"][i].cpu().numpy() & (gt > 0)
+            with np.errstate(divide="ignore"):
+                pd = np.where(res.disparity > 0, 1.0 / np.maximum(res.disparity, 1e-12), 0.0)
+                gd = np.where(vm, 1.0 / np.maximum(gt, 1e-12), 0.0)
+            m = depth_metrics(pd, gd)
+            if m.get("n", 0):
+                rel.append(m["abs_rel"])
+                a1.append(m["a1"])
+    if was_training:
+        model.train()
+    return {
+        "abs_rel": float(np.mean(rel)) if rel else float("nan"),
+        "a1": float(np.mean(a1)) if a1 else float("nan"),
+    }
+
+
+_DATA_FIELDS = {f.name for f in fields(SampleOptions)} | {"seed", "batch_size", "data", "synth_reuse"}
+
+
+def _warn_config_changes(old: TrainConfig, new: TrainConfig) -> None:
+    a, b = old.to_dict(), new.to_dict()
+    changed = sorted(k for k in a if a[k] != b.get(k))
+    if changed:
+        console.info(f"train: settings changed since the checkpoint: {', '.join(changed)}")
+    data_changed = [k for k in changed if k in _DATA_FIELDS or k.startswith("synth_")]
+    if data_changed:
+        console.warn(
+            f"resuming with different data settings ({', '.join(data_changed)}): not a replay of the run"
+        )

@@ -1,0 +1,1 @@
+"""Cost aggregation (guided filter, SGM) and the DenseCRF + sub-plane refinement."""

@@ -1,0 +1,1 @@
+"""Structure from motion (pycolmap, its log) and neighbour / range selection (views.json)."""

@@ -1,0 +1,131 @@
+"""The residual preset: classical evidence + a zero-initialised, plane-shared learned correction."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from deepmvs_cli.core.errors import InputError
+from deepmvs_cli.core.settings import DepthOptions, SelectOptions
+from deepmvs_cli.core.workspace import Workspace
+from deepmvs_cli.learning.network import build_model
+from deepmvs_cli.learning.residual import ResidualNet, sweep_from_batch
+from deepmvs_cli.learning.weights import save_weights
+from deepmvs_cli.mvs.matchers import get_matcher
+from deepmvs_cli.mvs.stages import run_depth
+from deepmvs_cli.sfm.select import run_select
+
+
+def _batch(B: int = 1, N: int = 2, D: int = 12, h: int = 48, w: int = 64, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    ref = torch.rand(B, 3, h, w, generator=g) - 0.5
+    nbrs = torch.rand(B, N, 3, h + 16, w + 16, generator=g) - 0.5
+    hom = torch.eye(3).repeat(B, N, D, 1, 1)
+    hom[..., 0, 2] = torch.linspace(2.0, 10.0, D).view(1, 1, D) + torch.arange(N).view(1, N, 1)
+    hom[..., 1, 2] = 6.0
+    return ref, nbrs, hom
+
+
+def test_untrained_correction_is_exactly_zero_and_logits_are_classical():
+    torch.manual_seed(0)
+    net = build_model("residual").eval()
+    assert isinstance(net, ResidualNet)
+    ref, nbrs, hom = _batch()
+    with torch.no_grad():
+        scores = net.evidence(ref, nbrs, hom)
+        corr = net.correction(ref, scores)
+    assert corr.shape == scores.shape and bool((corr == 0).all())
+    classical = get_matcher("classical")
+    want = classical.grid_scores(sweep_from_batch(ref[0], nbrs[0], hom[0])) / classical.temperature
+    assert torch.equal(net.grid_logits(ref, scores)[0], want)
+
+
+def test_the_correction_shares_weights_along_planes_and_ignores_neighbour_order():
+    torch.manual_seed(0)
+    net = build_model("residual").eval()
+    for p in net.out.parameters():  # a trained-like, non-zero last layer
+        torch.nn.init.normal_(p, std=0.1)
+    ref, nbrs, hom = _batch(N=3)
+    with torch.no_grad():
+        a = net(ref, nbrs, hom)
+        b = net(ref, nbrs[:, [2, 0, 1]], hom[:, [2, 0, 1]])  # the same set in another order
+        assert torch.allclose(a, b, atol=1e-5)
+        # any D: the same network answers 12 or 40 planes (no per-plane-index weights anywhere)
+        _, _, hom40 = _batch(N=3, D=40)
+        assert net(ref, nbrs, hom40).shape[1] == 40
+        # the same evidence shifted by k (even: one stride-2 level) planes gives the correction shifted by
+        # k planes, away from the borders, the plane-0 infinity indicator and the rolled-in planes (the
+        # receptive field is +-11 planes): every plane is treated alike
+        scores = net.evidence(ref, nbrs, hom40)
+        k = 4
+        c0, c1 = net.correction(ref, scores), net.correction(ref, torch.roll(scores, k, dims=1))
+    inner = slice(16, 28)
+    assert torch.allclose(c1[:, inner], torch.roll(c0, k, dims=1)[:, inner], atol=1e-4)
+    assert not torch.allclose(c0[:, inner], torch.roll(c0, k, dims=1)[:, inner], atol=1e-2)  # not flat
+    for name, p in net.named_parameters():
+        assert 40 not in p.shape and 12 not in p.shape, name  # no weight is sized by the plane count
+
+
+def test_residual_trains_and_only_the_correction_moves():
+    torch.manual_seed(0)
+    net = build_model("residual").train()
+    ref, nbrs, hom = _batch(B=2, D=8)
+    label = torch.full((2, 48, 64), 3)  # a learnable answer: plane 3 everywhere
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], 1e-2)
+    losses = []
+    for _ in range(6):
+        loss = torch.nn.functional.cross_entropy(net(ref, nbrs, hom), label)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < losses[0]
+    assert float(net.out.weight.detach().abs().sum()) > 0  # the zero layer learned something
+
+
+def _depth_maps(ws: Workspace, opts: DepthOptions) -> dict[str, np.ndarray]:
+    run_depth(ws, ["a.png"], False, opts)
+    with np.load(ws.depth_path("a.png")) as z:
+        return {k: z[k] for k in z.files if k != "meta"} | {"meta": json.loads(str(z["meta"]))}
+
+
+def test_an_untrained_residual_model_gives_the_classical_maps_bit_for_bit(posed_ws, tmp_path):
+    torch.manual_seed(0)
+    weights = save_weights(build_model("residual"), tmp_path / "residual.pt", {"data": "untrained"})
+    run_select(posed_ws, SelectOptions())
+    other = Workspace(tmp_path / "ws2")
+    shutil.copytree(posed_ws.root, other.root)
+    base = dict(num_disparities=24, image_height=0, num_neighbors=2)
+    cls = _depth_maps(posed_ws, DepthOptions(method="classical", **base))
+    res = _depth_maps(other, DepthOptions(method="deepmvs", model=str(weights), **base))
+    arrays = [k for k in cls if k != "meta"]
+    assert "disparity" in arrays and "confidence" in arrays
+    for k in arrays:
+        nan = cls[k].dtype.kind == "f"
+        assert np.array_equal(cls[k], res[k], equal_nan=nan), k
+    assert res["meta"]["method"] == "deepmvs"
+
+
+def test_a_train_checkpoint_loads_as_weights(tmp_path):
+    from deepmvs_cli.learning.config import PRESETS
+    from deepmvs_cli.learning.train import save_checkpoint
+    from deepmvs_cli.learning.weights import load_weights
+
+    torch.manual_seed(0)
+    net = build_model("residual")
+    torch.nn.init.normal_(net.out.weight, std=0.1)
+    opt = torch.optim.Adam(net.parameters())
+    ck = save_checkpoint(tmp_path / "run", net, opt, 7, PRESETS["residual"], {})
+    loaded, meta = load_weights(ck)
+    assert meta["step"] == 7 and meta["source"] == "train checkpoint"
+    for k, v in net.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v), k
+    m = get_matcher("deepmvs", model=str(ck))
+    assert m.config.arch == "residual" and hasattr(m, "grid_log_probs")
+    (tmp_path / "junk.pt").write_bytes(b"not a torch file")
+    with pytest.raises(InputError):
+        load_weights(tmp_path / "junk.pt")

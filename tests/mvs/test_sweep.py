@@ -1,0 +1,124 @@
+import numpy as np
+import torch
+
+from deepmvs_cli.core.camera import Camera
+from deepmvs_cli.mvs.matchers.classical import ClassicalMatcher
+from deepmvs_cli.mvs.sweep import (
+    build_sweep,
+    decode_volume,
+    disparity_to_label,
+    encode_volume,
+    plane_disparities,
+    sweep_homographies,
+    warp_planes,
+)
+from helpers import pinhole, render_plane, rot_y, texture
+
+
+def _pair():
+    K = pinhole()
+    ref = Camera(K, np.c_[np.eye(3), np.zeros(3)], 160, 120)
+    R = rot_y(0.05)
+    nbr = Camera(K, np.c_[R, [-0.3, 0.05, 0.02]], 160, 120)
+    return ref, nbr
+
+
+def test_plane_disparities_use_d_minus_one_step():
+    d = plane_disparities(2.0, 100)
+    assert d[0] == 0 and np.isclose(d[-1], 2.0) and np.isclose(d[1], 2.0 / 99)
+    assert disparity_to_label(np.array([0.0, 2.0, 1.0, 5.0]), 2.0, 100).tolist() == [0, 99, 50, 99]
+
+
+def test_homography_matches_direct_projection():
+    ref, nbr = _pair()
+    rng = np.random.default_rng(0)
+    uv = rng.uniform([0, 0], [159, 119], size=(50, 2))
+    disps = np.array([0.0, 0.1, 0.5, 1.3])
+    Hs = sweep_homographies(ref, nbr, disps)
+    for d, H in zip(disps, Hs, strict=True):
+        q = np.c_[uv, np.ones(len(uv))] @ H.T
+        q = q[:, :2] / q[:, 2:]
+        if d == 0:  # a point at infinity: direction only
+            dirs = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(ref.K).T
+            p = (dirs @ nbr.relative_to(ref)[0].T) @ nbr.K.T
+            direct = p[:, :2] / p[:, 2:]
+        else:
+            X = (np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(ref.K).T) / d  # ref camera = world here
+            direct, _ = nbr.project(X)
+        np.testing.assert_allclose(q, direct, atol=1e-8)
+
+
+def test_warp_outside_is_zero_and_masked():
+    ref, nbr = _pair()
+    img = torch.full((3, 120, 160), 0.25)
+    H = torch.from_numpy(sweep_homographies(ref, nbr, np.array([0.0, 1.0])))
+    H[1, :2, 2] += 1000.0  # shift everything outside the neighbour
+    out, valid = warp_planes(img, H, (120, 160))
+    assert valid[0].float().mean() > 0.8
+    assert not valid[1].any() and torch.all(out[1] == 0)
+    assert torch.allclose(out[0][valid[0].expand(3, -1, -1)], torch.tensor(0.25))
+
+
+def test_behind_camera_is_invalid():
+    ref, _ = _pair()
+    behind = Camera(ref.K, np.c_[rot_y(np.pi), np.zeros(3)], 160, 120)  # looks backwards
+    H = torch.from_numpy(sweep_homographies(ref, behind, np.array([0.5])))
+    _, valid = warp_planes(torch.ones(3, 120, 160) * 0.1, H, (120, 160))
+    assert not valid.any()
+
+
+def test_uint8_storage_roundtrip_keeps_outside_exact():
+    vol = torch.rand(4, 3, 8, 8) - 0.5
+    valid = torch.rand(4, 1, 8, 8) > 0.3
+    vol = vol * valid
+    v2, m2 = decode_volume(encode_volume(vol, valid))
+    assert torch.equal(m2, valid)
+    assert torch.all(v2[~valid.expand_as(v2)] == 0)
+    assert (v2 - vol).abs().max() <= 0.5 / 254 + 1e-6
+
+
+def test_sweep_of_textured_plane_picks_its_plane():
+    rng = np.random.default_rng(1)
+    tex = texture(rng)
+    ref, nbr = _pair()
+    nbr2 = Camera(ref.K, np.c_[rot_y(-0.04), [0.25, -0.1, 0.0]], 160, 120)
+    depth = 2.5
+    imgs = [render_plane(c, depth, tex) for c in (ref, nbr, nbr2)]
+    D, max_disp = 64, 1.0
+    sweep = build_sweep(imgs[0], ref, imgs[1:], [nbr, nbr2], max_disp, D, image_height=None)
+    lp = ClassicalMatcher()(sweep)
+    assert lp.shape == (D, 120, 160)
+    np.testing.assert_allclose(lp.exp().sum(0).numpy(), 1.0, atol=1e-4)
+    label = lp.argmax(0)
+    true = round(1 / depth / max_disp * (D - 1))
+    inner = label[10:-10, 10:-10]
+    assert (inner - true).abs().le(1).float().mean() > 0.95
+
+
+def test_classical_is_order_invariant():
+    rng = np.random.default_rng(2)
+    tex = texture(rng)
+    ref, nbr = _pair()
+    nbr2 = Camera(ref.K, np.c_[rot_y(-0.04), [0.25, -0.1, 0.0]], 160, 120)
+    nbr3 = Camera(ref.K, np.c_[rot_y(0.02), [0.0, 0.3, 0.0]], 160, 120)
+    cams = [nbr, nbr2, nbr3]
+    imgs = [render_plane(c, 3.0, tex) for c in [ref, *cams]]
+    a = ClassicalMatcher()(build_sweep(imgs[0], ref, imgs[1:], cams, 1.0, 32, None))
+    order = [2, 0, 1]
+    b = ClassicalMatcher()(
+        build_sweep(imgs[0], ref, [imgs[1 + i] for i in order], [cams[i] for i in order], 1.0, 32, None)
+    )
+    assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_image_height_shrinks_but_never_enlarges():
+    rng = np.random.default_rng(4)
+    ref, nbr = _pair()  # 160 x 120
+    imgs = [render_plane(c, 2.0, texture(rng)) for c in (ref, nbr)]
+    big = build_sweep(imgs[0], ref, imgs[1:], [nbr], 1.0, 8, image_height=540)
+    assert big.hw == (120, 160) and big.ref_camera.height == 120  # not enlarged to 720 x 540
+    small = build_sweep(imgs[0], ref, imgs[1:], [nbr], 1.0, 8, image_height=60)
+    assert small.hw == (60, 80) and small.nbr_cameras[0].height == 60
+    K = small.ref_camera.K  # array-index pixel centres: c' + 0.5 = (c + 0.5) / 2
+    np.testing.assert_allclose([K[0, 0], K[1, 1]], [ref.K[0, 0] / 2, ref.K[1, 1] / 2], rtol=1e-6)
+    np.testing.assert_allclose(K[:2, 2] + 0.5, (ref.K[:2, 2] + 0.5) / 2, rtol=1e-6)
