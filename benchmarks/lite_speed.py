@@ -28,7 +28,8 @@ import torch.nn.functional as F
 
 from deepmvs_cli.core.camera import Camera
 from deepmvs_cli.learning import weights as W
-from deepmvs_cli.learning.network import build_model, crop_neighbors, translation_matrix
+from deepmvs_cli.learning.grids import crop_neighbors, translation_matrix
+from deepmvs_cli.learning.network import build_model
 from deepmvs_cli.mvs.matchers.learned import DeepMVSMatcher
 from deepmvs_cli.mvs.sweep import build_sweep
 

@@ -333,7 +333,7 @@ def test_a_two_map_cache_rereads_maps_and_changes_nothing(tmp_path, monkeypatch)
 
 
 def test_map_cache_is_least_recently_used_within_its_bytes(tmp_path):
-    from deepmvs_cli.fusion.fuse import MapCache
+    from deepmvs_cli.fusion.cache import MapCache
 
     ws, maps = _row_workspace(tmp_path, views_json=False, n=4)
     cache = MapCache(ws, {m.image_id: m.name for m in maps}, 0.0, 2.5 * 160 * 120 * 5)
@@ -381,7 +381,7 @@ def test_slab_normals_match_the_whole_clouds(tmp_path, monkeypatch):
 def test_streamed_ply_has_open3ds_bytes(tmp_path):
     import open3d as o3d
 
-    from deepmvs_cli.fusion.fuse import PLY_DTYPE, _color_bytes, _write_streamed
+    from deepmvs_cli.fusion.spill import PLY_DTYPE, _color_bytes, write_streamed
 
     rng = np.random.default_rng(0)
     P, N = rng.normal(size=(5000, 3)), rng.normal(size=(5000, 3))
@@ -401,14 +401,15 @@ def test_streamed_ply_has_open3ds_bytes(tmp_path):
         rec[k], rec["n" + k] = P[:, a], N[:, a]
     for a, k in enumerate(("red", "green", "blue")):
         rec[k] = _color_bytes(C)[:, a]
-    _write_streamed(str(tmp_path / "ours.ply"), len(P), iter([rec[:1234], rec[1234:]]))
+    write_streamed(str(tmp_path / "ours.ply"), len(P), iter([rec[:1234], rec[1234:]]))
     theirs, ours = (tmp_path / "o3d.ply").read_bytes(), (tmp_path / "ours.ply").read_bytes()
     strip = lambda b: b"".join(ln for ln in b.splitlines(True) if not ln.startswith(b"comment"))  # noqa: E731
     assert strip(ours) == strip(theirs)
 
 
 def test_without_views_json_a_view_is_checked_against_the_nearest_cameras(tmp_path):
-    from deepmvs_cli.fusion.fuse import MapEntry, _neighbor_ids
+    from deepmvs_cli.fusion.cache import MapEntry
+    from deepmvs_cli.fusion.fuse import _neighbor_ids
 
     entries = [MapEntry(10 + k, f"v{k}", np.array([float(k), 0, 0])) for k in range(6)]
     ws = Workspace(tmp_path)

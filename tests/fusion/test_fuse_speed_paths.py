@@ -14,8 +14,11 @@ import deepmvs_cli.fusion.fuse as fuse
 from deepmvs_cli.core.camera import Camera
 from deepmvs_cli.core.settings import FuseOptions
 from deepmvs_cli.core.workspace import Workspace
+from deepmvs_cli.fusion import checks, normals
 from deepmvs_cli.fusion.fuse import fuse_maps
+from deepmvs_cli.fusion.spill import Spill, _color_bytes, ply_records
 from deepmvs_cli.io.depthmap import DepthMap
+from deepmvs_cli.mvs import consistency
 from helpers import pinhole, rot_y
 
 
@@ -40,9 +43,9 @@ def test_nearest_takes_the_rounded_pixel_and_zero_outside(monkeypatch):
         inside = (u >= 0) & (u < 160) & (v >= 0) & (v < 120)
     want = np.zeros(len(x), np.float32)
     want[inside] = img[v[inside].astype(int), u[inside].astype(int)]
-    assert np.array_equal(fuse._nearest(img, x, y), want)  # cv2.remap
-    monkeypatch.setattr(fuse, "_REMAP_MAX", 0)
-    assert np.array_equal(fuse._nearest(img, x, y), want)  # numpy (maps or point lists too large for remap)
+    assert np.array_equal(consistency._nearest(img, x, y), want)  # cv2.remap
+    monkeypatch.setattr(consistency, "_REMAP_MAX", 0)
+    assert np.array_equal(consistency._nearest(img, x, y), want)  # numpy (too large for remap)
 
 
 def test_pixel_matrix_projects_like_the_cameras():
@@ -52,7 +55,7 @@ def test_pixel_matrix_projects_like_the_cameras():
     z = rng.uniform(2, 8, 1000)
     X = frm.unproject(uv, z)
     want, z_to = to.project(X)
-    h = fuse._pixel_matrix(to, frm) @ np.c_[uv, 1 / z, np.ones(len(z))].T
+    h = consistency._pixel_matrix(to, frm) @ np.c_[uv, 1 / z, np.ones(len(z))].T
     assert np.allclose(h[:2] / h[2], want.T, rtol=0, atol=1e-9)
     assert np.allclose(h[2], z_to / z, rtol=1e-12)
 
@@ -64,20 +67,20 @@ def test_float32_checks_decide_as_the_float64_ones(max_depth_error):
     dm, total, differ = maps[2], 0, 0
     valid = dm.disparity > 0
     Xw, uv = fuse.backproject(dm, valid)
-    pts = fuse._pixels(dm, np.flatnonzero(valid))
+    pts = consistency.map_pixels(dm, np.flatnonzero(valid))
     ed = np.float32(max_depth_error) * pts[2]
     for other in maps[:2] + maps[3:]:
         ok = (other.disparity > 0) & (other.confidence >= 0.2)
         agree, Xo, rows, cols, through = _reference_check(Xw, uv, dm.camera, other, ok, opts)
-        nb = fuse._Neighbour.of(dm.camera, other, ok)
-        idx, uj, vj, dj, mine_through = fuse._agreeing(pts, ed, nb, opts)
+        nb = consistency.NeighbourMap.of(dm.camera, other, ok)
+        idx, uj, vj, dj, mine_through = consistency.agreeing_points(pts, ed, nb, opts)
         mine = np.zeros(len(Xw), bool)
         mine[idx] = True
         total += int(agree.sum()) + int(through.sum())
         differ += int(np.count_nonzero(mine != agree)) + int(np.count_nonzero(mine_through != through))
         both = agree[idx]
         assert np.array_equal(rows[idx[both]], vj[both]) and np.array_equal(cols[idx[both]], uj[both])
-        X = fuse._world(nb.rays, nb.center, uj[both], vj[both], dj[both]).T
+        X = consistency.world_points(nb.rays, nb.center, uj[both], vj[both], dj[both]).T
         assert np.allclose(X, Xo[idx[both]], rtol=1e-12, atol=1e-12)
     # measured: none of 51,351 / 54,908 / 59,858 decisions (agreeing and seen through) differ
     assert total > 40_000 and differ <= 1e-4 * total
@@ -86,7 +89,7 @@ def test_float32_checks_decide_as_the_float64_ones(max_depth_error):
 @pytest.mark.parametrize("free_space", [False, True])
 def test_threads_and_spans_do_not_change_the_bytes(tmp_path, monkeypatch, free_space):
     ws, maps = _row_workspace(tmp_path, views_json=True)
-    monkeypatch.setattr(fuse, "SPAN", 1000)  # many spans a view: they run out of order on the threads
+    monkeypatch.setattr(checks, "SPAN", 1000)  # many spans a view: they run out of order on the threads
     opts = FuseOptions(min_views=1, min_confidence=0.2, free_space=free_space)
     runs = [fuse_maps(ws, maps, dataclasses.replace(opts, threads=t))[:3] for t in (1, 3, 2)]
     for P, C, O in runs[1:]:
@@ -137,7 +140,7 @@ def test_depth_disagreement_in_float32_is_the_float64_one_within_1e6():
     maps = _row_maps(5, seed=2)
     maps[1].disparity[:10] = 0.0  # no depth
     maps[3].disparity[50:60, 40:50] = np.nan
-    got = fuse.depth_disagreement(maps[2], maps[:2] + maps[3:])
+    got = consistency.depth_disagreement(maps[2], maps[:2] + maps[3:])
     want = _depth_disagreement_float64(maps[2], maps[:2] + maps[3:])
     assert got.shape == want.shape and got.dtype == np.float64
     same_inf = np.isinf(got) == np.isinf(want)
@@ -153,7 +156,7 @@ def test_smallest_eigenvectors_are_eighs():
     A = rng.normal(size=(2000, 3, 3))
     S = A @ A.transpose(0, 2, 1) + np.diag([0.0, 0.5, 2.0])
     cov = [S[:, 0, 0], S[:, 1, 1], S[:, 2, 2], S[:, 0, 1], S[:, 0, 2], S[:, 1, 2]]
-    n = np.stack(fuse._smallest_eigenvectors(cov), -1)
+    n = np.stack(normals._smallest_eigenvectors(cov), -1)
     w, V = np.linalg.eigh(S)
     separated = (w[:, 1] - w[:, 0]) > 1e-3 * w[:, 2]
     assert separated.mean() > 0.95
@@ -161,7 +164,7 @@ def test_smallest_eigenvectors_are_eighs():
     assert np.all(dots[separated] > 1 - 1e-9)
     assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
     flat = [np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)]  # no direction
-    assert np.all(np.stack(fuse._smallest_eigenvectors(flat)) == 0)
+    assert np.all(np.stack(normals._smallest_eigenvectors(flat)) == 0)
 
 
 def test_view_normals_of_a_corner_are_those_of_the_whole_map():
@@ -173,24 +176,24 @@ def test_view_normals_of_a_corner_are_those_of_the_whole_map():
     H, W = valid.shape
     rows, cols = np.divmod(every, W)
     corner = (rows >= 70) & (cols >= 100) & (cols < 150)
-    whole = fuse.view_normals(dm, valid, every, 30)
-    part = fuse.view_normals(dm, valid, every[corner], 30)
+    whole = normals.view_normals(dm, valid, every, 30)
+    part = normals.view_normals(dm, valid, every[corner], 30)
     assert np.allclose(part, whole[corner], rtol=0, atol=1e-9)
-    assert fuse.view_normals(dm, valid, every[:0], 30).shape == (0, 3)
+    assert normals.view_normals(dm, valid, every[:0], 30).shape == (0, 3)
 
 
 def test_the_spill_holds_ply_records(tmp_path):
     """Spilled points are PLY records (position, normal, colour bytes) followed by their view."""
-    spill = fuse._Spill(tmp_path, None)
+    spill = Spill(tmp_path, None)
     try:
         maps = _row_maps(1)
         P = np.arange(12, dtype=np.float64).reshape(4, 3)
         C = np.array([[0, 0.5, 1], [1, 1, 1], [0.2, 0.4, 0.6], [0.999, 0.001, 0.5]])
         spill.add(maps[0], P, C, None)
         (rec,) = list(spill.blocks())
-        ply = fuse._ply_records(rec)
+        ply = ply_records(rec)
         assert np.array_equal(np.stack([ply[k] for k in "xyz"], -1), P)
-        assert np.array_equal(np.stack([ply[k] for k in ("red", "green", "blue")], -1), fuse._color_bytes(C))
+        assert np.array_equal(np.stack([ply[k] for k in ("red", "green", "blue")], -1), _color_bytes(C))
         assert np.all(np.stack([ply[k] for k in ("nx", "ny", "nz")]) == 0)
         assert np.array_equal(rec["view"], [0, 0, 0, 0])
     finally:
@@ -209,7 +212,7 @@ def test_a_map_without_points_fuses_nothing_and_counts_it(tmp_path):
 def test_threads_do_not_change_a_view_normals_ply(tmp_path, monkeypatch):
     """Normals computed in row bands on the threads while the next view is checked: the same bytes."""
     ws, _ = _row_workspace(tmp_path, views_json=True)
-    monkeypatch.setattr(fuse, "NORMAL_ROWS", 16)
+    monkeypatch.setattr(normals, "NORMAL_ROWS", 16)
     plys = []
     for threads in (1, 2, 3):
         out = tmp_path / f"view{threads}.ply"
@@ -224,8 +227,8 @@ def test_threads_do_not_change_a_view_normals_ply(tmp_path, monkeypatch):
 def test_row_bands_cover_the_pixels_in_order():
     dm = _row_maps(1)[0]
     pix = np.flatnonzero(np.random.default_rng(0).random(120 * 160) < 0.3)
-    bands = fuse._row_bands(pix, dm)
+    bands = normals.row_bands(pix, dm)
     assert np.array_equal(np.concatenate([pix[s] for s in bands]), pix)
-    rows = [np.unique(pix[s] // 160 // fuse.NORMAL_ROWS) for s in bands]
-    assert all(len(r) == 1 for r in rows) and len(bands) == -(-120 // fuse.NORMAL_ROWS)
-    assert fuse._row_bands(pix[:0], dm) == []
+    rows = [np.unique(pix[s] // 160 // normals.NORMAL_ROWS) for s in bands]
+    assert all(len(r) == 1 for r in rows) and len(bands) == -(-120 // normals.NORMAL_ROWS)
+    assert normals.row_bands(pix[:0], dm) == []

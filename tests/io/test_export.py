@@ -12,7 +12,8 @@ from deepmvs_cli.core.camera import Camera, K_to_colmap
 from deepmvs_cli.core.settings import ExportOptions, FuseOptions
 from deepmvs_cli.core.workspace import Workspace, write_npz
 from deepmvs_cli.evaluation.samples import PosedSample, write_posed_workspace
-from deepmvs_cli.fusion.fuse import fuse_colmap, run_fuse
+from deepmvs_cli.fusion.colmap_backend import fuse_colmap
+from deepmvs_cli.fusion.fuse import run_fuse
 from deepmvs_cli.io.export import (
     normals_from_depth,
     parse_formats,

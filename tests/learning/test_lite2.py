@@ -11,14 +11,9 @@ from test_network import _batch, _sweep
 
 from deepmvs_cli.core.errors import InputError
 from deepmvs_cli.learning import weights as W
-from deepmvs_cli.learning.network import (
-    MobileNetV2Stem,
-    build_model,
-    luma_grid,
-    plane_zncc,
-    regrid,
-    stride_matrix,
-)
+from deepmvs_cli.learning.backbones import MobileNetV2Stem
+from deepmvs_cli.learning.grids import luma_grid, plane_zncc, regrid, stride_matrix
+from deepmvs_cli.learning.network import build_model
 from deepmvs_cli.mvs.matchers.classical import ClassicalMatcher
 from deepmvs_cli.mvs.matchers.learned import DeepMVSMatcher
 
@@ -148,7 +143,7 @@ def test_lite2_weights_round_trip_and_match(tmp_path):
 
 
 def test_zncc_skip_adds_the_neighbour_mean_score_to_the_logits():
-    from deepmvs_cli.learning.network import upsample_to
+    from deepmvs_cli.learning.grids import upsample_to
 
     torch.manual_seed(0)
     net = build_model("lite2", num_planes=4).eval()

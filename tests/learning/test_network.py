@@ -12,16 +12,9 @@ import torch.nn.functional as F
 from deepmvs_cli.core.camera import Camera
 from deepmvs_cli.core.errors import InputError
 from deepmvs_cli.learning import weights as W
-from deepmvs_cli.learning.network import (
-    PRESETS,
-    ModelConfig,
-    build_model,
-    crop_neighbors,
-    get_config,
-    stride_matrix,
-    translation_matrix,
-    upsample_to,
-)
+from deepmvs_cli.learning.grids import crop_neighbors, stride_matrix, translation_matrix, upsample_to
+from deepmvs_cli.learning.model_config import ModelConfig, get_config
+from deepmvs_cli.learning.network import PRESETS, build_model
 from deepmvs_cli.mvs.matchers import get_matcher
 from deepmvs_cli.mvs.matchers.learned import DeepMVSMatcher, axis_tiles
 from deepmvs_cli.mvs.sweep import build_sweep, warp_planes, warp_stack

@@ -111,8 +111,8 @@ def test_an_untrained_residual_model_gives_the_classical_maps_bit_for_bit(posed_
 
 
 def test_a_train_checkpoint_loads_as_weights(tmp_path):
-    from deepmvs_cli.learning.config import PRESETS
     from deepmvs_cli.learning.train import save_checkpoint
+    from deepmvs_cli.learning.train_config import PRESETS
     from deepmvs_cli.learning.weights import load_weights
 
     torch.manual_seed(0)

@@ -14,7 +14,6 @@ from click.testing import CliRunner
 from torch import nn
 
 from deepmvs_cli.core.camera import Camera, K_to_colmap
-from deepmvs_cli.learning.config import PRESETS, TrainConfig
 from deepmvs_cli.learning.sources import (
     ColmapGTSource,
     DemonSource,
@@ -32,6 +31,7 @@ from deepmvs_cli.learning.sources import (
     visible_neighbors,
 )
 from deepmvs_cli.learning.train import forward, init_from, label_loss, list_checkpoints, lr_at, train
+from deepmvs_cli.learning.train_config import PRESETS, TrainConfig
 from deepmvs_cli.mvs.sweep import disparity_to_label, warp_planes
 from helpers import pinhole, render_plane, rot_y, texture
 

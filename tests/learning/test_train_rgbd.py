@@ -12,7 +12,6 @@ import pytest
 from deepmvs_cli.core.camera import Camera
 from deepmvs_cli.core.errors import InputError
 from deepmvs_cli.core.settings import SelectOptions
-from deepmvs_cli.learning.config import PRESETS, TrainConfig
 from deepmvs_cli.learning.sources import (
     Frame,
     PosedRGBDSource,
@@ -24,6 +23,7 @@ from deepmvs_cli.learning.sources import (
     make_source,
 )
 from deepmvs_cli.learning.train import train
+from deepmvs_cli.learning.train_config import PRESETS, TrainConfig
 
 pytestmark = pytest.mark.train  # `make test-fast` skips the training tests
 

@@ -184,7 +184,7 @@ def test_a_pose_missing_beyond_any_small_correction_is_kept_and_flagged(pair, tm
     from deepmvs_cli.core.settings import DepthOptions, SelectOptions
     from deepmvs_cli.core.workspace import Workspace
     from deepmvs_cli.evaluation.samples import PosedSample, write_posed_workspace
-    from deepmvs_cli.fusion.fuse import MapCache
+    from deepmvs_cli.fusion.cache import MapCache
     from deepmvs_cli.mvs.stages import run_depth
     from deepmvs_cli.sfm.select import run_select
 

@@ -11,7 +11,8 @@ import torch
 from deepmvs_cli.core.errors import InputError
 from deepmvs_cli.core.settings import DepthOptions, SelectOptions
 from deepmvs_cli.core.workspace import Workspace
-from deepmvs_cli.mvs.stages import narrowed_range, run_depth
+from deepmvs_cli.mvs.ranges import narrowed_range
+from deepmvs_cli.mvs.stages import run_depth
 from deepmvs_cli.sfm.select import run_select
 
 
@@ -119,18 +120,18 @@ def test_an_unknown_aggregation_is_an_input_error(posed_ws):
 
 
 def test_a_map_that_cannot_fit_in_memory_is_refused_before_any_work(posed_ws, monkeypatch):
-    from deepmvs_cli.mvs import stages as depth_mod
+    from deepmvs_cli.mvs import memory
 
     run_select(posed_ws, SelectOptions())
     opts = DepthOptions(max_disparity=1.0, num_disparities=48, image_height=0)
-    need = depth_mod.estimated_bytes(120, 160, 48, opts)
-    monkeypatch.setattr(depth_mod, "available_memory", lambda: need // 4)
+    need = memory.estimated_bytes(120, 160, 48, opts)
+    monkeypatch.setattr(memory, "available_memory", lambda: need // 4)
     with pytest.raises(InputError, match=r"--image-height (\d+)") as info:
         run_depth(posed_ws, ["a.png"], False, opts)
     assert not posed_ws.depth_path("a.png").exists()
     suggested = int(info.value.args[0].split("--image-height ")[1].split()[0])
     assert 0 < suggested <= 60  # a quarter of the memory: at most half the height
-    monkeypatch.setattr(depth_mod, "available_memory", lambda: need * 2)
+    monkeypatch.setattr(memory, "available_memory", lambda: need * 2)
     run_depth(posed_ws, ["a.png"], False, opts)
     assert posed_ws.depth_path("a.png").exists()
 
@@ -163,8 +164,8 @@ def test_a_missing_preview_is_restored_when_the_map_is_skipped(posed_ws):
 
 def test_multi_view_consistency_lowers_the_confidence_where_views_disagree(posed_ws):
     from deepmvs_cli.core.workspace import write_npz
-    from deepmvs_cli.fusion.fuse import depth_disagreement
     from deepmvs_cli.io.depthmap import DepthMap
+    from deepmvs_cli.mvs.consistency import depth_disagreement
 
     run_select(posed_ws, SelectOptions())
     opts = DepthOptions(max_disparity=1.0, num_disparities=32, image_height=0)

@@ -45,7 +45,7 @@ def export_cmd(
       deepmvs export -w ws --format mvsnet              (WS/export/mvsnet: cams/, images/, pair.txt)
       deepmvs export -w ws --format colmap --fuse -o colmap_fused.ply --min-views 2
     """
-    from ..fusion.fuse import fuse_colmap
+    from ..fusion.colmap_backend import fuse_colmap
     from ..io.export import parse_formats, run_export
 
     ws = Workspace(workspace)

@@ -10,7 +10,7 @@ from typing import Any
 import click
 
 from ..core.errors import InputError
-from ..learning.config import TrainConfig, parse_sets, resolve_config
+from ..learning.train_config import TrainConfig, parse_sets, resolve_config
 from .base import command
 from .options import overrides, settings_options
 
@@ -19,7 +19,7 @@ def _print_presets() -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from ..learning.config import PRESETS, TrainConfig
+    from ..learning.train_config import PRESETS, TrainConfig
 
     names = list(PRESETS)
     t = Table(title="deepmvs train presets (--preset NAME, change any value with --set KEY=VALUE)")

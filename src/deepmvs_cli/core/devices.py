@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import functools
+from collections.abc import Callable, Iterator
+
 import torch
 
 from .errors import InputError
@@ -26,3 +31,44 @@ def resolve_device(device: str | torch.device) -> torch.device:
             "--device cuda was requested but torch sees no CUDA device; use --device cpu or auto"
         )
     return dev
+
+
+@functools.cache
+def openblas_threads() -> tuple[Callable[[], int], Callable[[int], None]] | None:
+    """(get, set) of the number of threads of the OpenBLAS that numpy loaded, None when not found."""
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as f:
+            libs = sorted({ln.split()[-1] for ln in f if "openblas" in ln and ".so" in ln})
+    except OSError:
+        return None
+    for path in libs:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for suffix in ("64_", ""):
+            for prefix in ("scipy_openblas", "openblas"):
+                get = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
+                put = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+                if get is not None and put is not None:
+                    put.argtypes = [ctypes.c_int]
+                    return get, put
+    return None
+
+
+@contextlib.contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """numpy's OpenBLAS on one thread inside. Fusion's products are (M, 3) x (3, 3): BLAS threads only
+    contend with the view threads (a 300k-point back-projection measured 0.25 s against 0.07 s on one
+    thread, 2 busy cores). The values are the same: threads split the rows, each row computed alike."""
+    found = openblas_threads()
+    if found is None:
+        yield
+        return
+    get, put = found
+    old = int(get())
+    put(1)
+    try:
+        yield
+    finally:
+        put(old)

@@ -28,7 +28,7 @@ from torch import Tensor, nn
 
 from ..mvs.matchers.classical import ClassicalMatcher
 from ..mvs.sweep import PlaneSweep
-from .network import MobileNetV2Stem
+from .backbones import MobileNetV2Stem
 
 
 def classical_matcher() -> ClassicalMatcher:

@@ -39,8 +39,8 @@ from ..core import console
 from ..core.devices import resolve_device
 from ..core.errors import InputError
 from ..core.workspace import atomic_path, write_json
-from .config import PRESETS, TrainConfig  # noqa: F401 - re-exported
 from .sources import SampleOptions, TrainStream, holdout_batches, make_source, validation_batches
+from .train_config import TrainConfig
 
 LOG_COLUMNS = (
     "step",
@@ -131,7 +131,7 @@ def forward(model: nn.Module, batch: dict[str, torch.Tensor], crop: bool = False
         return torch.cat(outs)
     nbrs, hom = batch["nbrs"], batch["homographies"]
     if crop and cfg is not None and getattr(cfg, "arch", "") == "lite":
-        from .network import crop_neighbors
+        from .grids import crop_neighbors
 
         nbrs, hom, _ = crop_neighbors(nbrs, hom, tuple(batch["ref"].shape[-2:]), margin=16, align=4)
     return model(batch["ref"], nbrs, hom)

@@ -39,16 +39,9 @@ import torch
 from torch import Tensor
 
 from ..core.errors import InputError
-from .network import (
-    MOBILENET_V2_FILE_NAME,
-    PRESETS,
-    VGG_FILE_NAME,
-    DeepMVSNet,
-    ModelConfig,
-    VGG19Features,
-    build_model,
-    get_config,
-)
+from .backbones import VGG19Features
+from .model_config import MOBILENET_V2_FILE_NAME, VGG_FILE_NAME, ModelConfig, get_config
+from .network import PRESETS, DeepMVSNet, build_model
 
 FORMAT = "deepmvs-cli/weights"
 VERSION = 1

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -36,8 +37,9 @@ import cv2
 import numpy as np
 import torch
 
+from ..core import console
 from ..core.camera import Camera
-from ..core.workspace import atomic_path
+from ..core.workspace import Workspace, atomic_path
 
 #: The given pose "misses" the matches above this median Sampson distance (px) ...
 GIVEN_MISS_PX = 0.5
@@ -328,3 +330,75 @@ def check_pair(
         t_new = R_est @ ref_cam.t + length * t_est
         corrected = Camera(nbr_cam.K, np.c_[R_new, t_new], nbr_cam.width, nbr_cam.height)
     return PoseCheck(int(inl.sum()), given, fitted, rot, direction, corrected)
+
+
+def poses_from_mapping(ws: Workspace) -> bool:
+    """Whether ``deepmvs sfm`` estimated this workspace's poses from its images (incremental mapping
+    with bundle adjustment, no ``--known-poses``): they fit the images by construction, so the pose
+    check is skipped. Given poses (``--known-poses``, a written posed workspace) are checked."""
+    try:
+        log = json.loads(ws.log_path("sfm").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(log, dict) and not (log.get("options") or {}).get("known_poses")
+
+
+def _check_record(chk) -> dict[str, Any]:  # noqa: ANN001 - a posecheck.PoseCheck
+    return {
+        "given_px": round(chk.given_px, 3),
+        "fitted_px": round(chk.fitted_px, 3),
+        "inliers": chk.inliers,
+        "rotation_change_deg": round(chk.rotation_change, 3),
+        "direction_change_deg": round(chk.direction_change, 2),
+    }
+
+
+def checked_cameras(
+    ref,  # noqa: ANN001 - a sparse.View
+    ref_rgb: np.ndarray,
+    nviews: list,
+    nbr_rgbs: list,
+    corrected: dict[str, Any],
+    cache_dir: Path | None = None,
+) -> list[Camera]:
+    """The neighbours' cameras for the sweep: the given ones, or where :mod:`posecheck` finds a
+    given relative pose that misses the images, the corrected one (logged, and recorded in
+    ``corrected``: neighbour name -> its check and the ``cam_from_world`` swept with, which the map's
+    meta keeps so the consistency pass compares the views the way they were swept). A given pose that
+    misses while no bounded correction fits is kept, warned about and recorded with ``"corrected":
+    false`` (no pose)."""
+    from .posecheck import GIVEN_MISS_PX, MIN_INLIERS, check_pair, has_baseline
+
+    cams = []
+    for v, rgb in zip(nviews, nbr_rgbs, strict=True):
+        chk = check_pair(ref_rgb, ref.camera, rgb, v.camera, cache_dir)
+        if chk is not None and chk.corrected is not None:
+            console.warn(
+                f"depth: {ref.name}: the given pose of neighbour {v.name} misses the images by "
+                f"{chk.given_px:.2f} px (median Sampson distance, {chk.inliers} SIFT inliers); sweeping with "
+                f"the re-estimated relative pose ({chk.fitted_px:.2f} px; rotation {chk.rotation_change:.2f} "
+                f"deg, direction {chk.direction_change:.1f} deg changed, given scale; "
+                "--no-pose-check keeps it)"
+            )
+            cams.append(chk.corrected)
+            corrected[v.name] = {"corrected": True, "cam_from_world": chk.corrected.cam_from_world.tolist()}
+            corrected[v.name].update(_check_record(chk))
+        elif chk is not None and chk.given_px > GIVEN_MISS_PX:
+            console.warn(
+                f"depth: {ref.name}: the given pose of neighbour {v.name} misses the images by "
+                f"{chk.given_px:.2f} px (median Sampson distance, {chk.inliers} SIFT inliers) and no small "
+                f"correction fits them (the best moves rotation {chk.rotation_change:.2f} deg, direction "
+                f"{chk.direction_change:.1f} deg, to {chk.fitted_px:.2f} px); sweeping with the given pose: "
+                "the map may be off as a whole (or the matches are wrong: repeated texture)"
+            )
+            corrected[v.name] = {"corrected": False, **_check_record(chk)}
+            cams.append(v.camera)
+        else:
+            if chk is None and has_baseline(ref.camera, v.camera):  # apart, yet not checkable
+                console.warn(
+                    f"depth: {ref.name}: the given pose of neighbour {v.name} could not be checked against "
+                    f"the images (fewer than {MIN_INLIERS} SIFT matches fit one relative pose); an error "
+                    "in it would go unnoticed"
+                )
+            cams.append(v.camera)
+    return cams

@@ -14,11 +14,8 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -29,33 +26,18 @@ from ..core.camera import Camera
 from ..core.devices import resolve_device
 from ..core.errors import DeepMVSError, InputError, PipelineError, WorkspaceError
 from ..core.images import workspace_rgb
-from ..core.settings import AGGREGATIONS, DepthOptions, SelectOptions
+from ..core.settings import AGGREGATIONS, DepthOptions
 from ..core.workspace import Workspace, locked, write_npz
 from ..io.colmap_model import SparseModel, read_model
-from ..io.depthmap import (
-    CONFIDENCE,
-    CONFIDENCE_PHOTOMETRIC,
-    DISAGREEMENT,
-    META,
-    DepthMap,
-    meta_of,
-    read_arrays,
-    restore_preview,
-    write_arrays,
-    write_depth,
-)
-from ..sfm.select import (
-    ViewEntry,
-    load_views,
-    max_disparity_from_baseline,
-    max_disparity_from_depths,
-    parse_shard,
-    resolve_refs,
-    shard_entries,
-)
+from ..io.depthmap import restore_preview, write_depth
+from ..sfm.select import ViewEntry, load_views, parse_shard, resolve_refs, shard_entries
+from .consistency import update_consistency
 from .matchers import get_matcher
+from .memory import check_memory
+from .posecheck import checked_cameras, poses_from_mapping
 from .prior import apply_prior
-from .refine.crf import aggregate_and_refine, contiguous_chunks
+from .ranges import narrowed_range, view_max_disparity
+from .refine.crf import aggregate_and_refine
 from .status import consistency_pending
 from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, normalize_image
 
@@ -64,191 +46,6 @@ SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
 
 def _image_for(ws: Workspace, name: str, camera: Camera) -> np.ndarray:
     return workspace_rgb(ws, name, camera)
-
-
-#: A view without a sparse-point range takes one from at least this many triangulated SIFT matches
-#: (select's minimum of sparse points), as select's rule takes it from points.
-MIN_MATCHED_POINTS = SelectOptions().min_points
-
-
-def _max_disparity(
-    entry: ViewEntry | dict[str, Any],
-    options: DepthOptions,
-    ref: Camera,
-    nbrs: list[Camera],
-    matched: Callable[[], np.ndarray] | None = None,
-) -> float:
-    """The sweep's maximum disparity: ``--max-disparity``, else views.json's (the sparse-point rule),
-    else (no points) the same rule on the depths of the images' own SIFT matches triangulated with
-    the neighbours (``matched``: a function giving them), else the baseline rule of
-    :func:`select_views.max_disparity_from_baseline`; the last two with a warning."""
-    entry = ViewEntry.of(entry)
-    if options.max_disparity is not None:
-        if not (math.isfinite(options.max_disparity) and options.max_disparity > 0):
-            raise InputError(f"--max-disparity must be a finite positive number, got {options.max_disparity}")
-        return float(options.max_disparity)
-    if entry.max_disparity is None and matched is not None:
-        z = matched()
-        sel = SelectOptions()
-        enough = len(z) >= MIN_MATCHED_POINTS
-        top = max_disparity_from_depths(z, sel.quantile, sel.stretch) if enough else None
-        if top is not None and math.isfinite(top) and top > 0:
-            console.warn(
-                f"image {entry.name} (id {entry.id}) sees too few sparse points for its disparity range; "
-                f"using {top:.4g} from {len(z)} of its SIFT matches with the neighbours, triangulated at "
-                f"their poses (nothing nearer than {1 / top:.4g} model units); pass --max-disparity to set it"
-            )
-            return top
-    if entry.max_disparity is None:
-        fallback = max_disparity_from_baseline(ref, nbrs)
-        if fallback is None:
-            raise InputError(
-                f"image {entry.name} (id {entry.id}) sees too few sparse points to estimate its "
-                "disparity range and shares its camera centre with its neighbours; pass --max-disparity "
-                "(inverse depth in model units)"
-            )
-        console.warn(
-            f"image {entry.name} (id {entry.id}) sees too few sparse points for its disparity range; "
-            f"using {fallback:.4g} from the neighbours' baseline (nothing nearer than "
-            f"{1 / fallback:.4g} model units); pass --max-disparity to set it, "
-            "or --two-pass-range to narrow it"
-        )
-        return fallback
-    v = entry.max_disparity
-    try:
-        ok = math.isfinite(float(v)) and float(v) > 0 and not isinstance(v, bool)
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise InputError(
-            f"views.json: image {entry.name} has max_disparity {v!r}, not a finite positive number; "
-            "rerun `deepmvs select` or pass --max-disparity"
-        )
-    return float(v)
-
-
-def available_memory() -> int | None:
-    """Bytes of memory available to a new allocation (Linux MemAvailable), None where unknown."""
-    try:
-        with open("/proc/meminfo", encoding="ascii") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        return None
-    return None
-
-
-def estimated_bytes(height: int, width: int, num_planes: int, options: DepthOptions) -> int:
-    """A rough peak of one reference's dense stages: float32 (D, H, W) volumes held at once (the
-    matcher's top-k and log-probabilities, the CRF's unary and marginals, the aggregation's scans)."""
-    volumes = 8 + (6 if options.aggregate == "sgm" else 2 if options.aggregate == "guided" else 0)
-    return 4 * volumes * num_planes * height * width
-
-
-def check_memory(name: str, hw: tuple[int, int], options: DepthOptions) -> None:
-    """Refuse (one clear line, before any work) a map that cannot fit in the available memory."""
-    avail = available_memory()
-    if avail is None or not options.memory_guard:
-        return
-    H, W = hw
-    need = estimated_bytes(H, W, options.num_disparities, options)
-    if need <= 0.9 * avail:
-        return
-    fit = int(H * math.sqrt(0.9 * avail / need)) // 8 * 8
-    raise InputError(
-        f"{name}: a {W} x {H} map with {options.num_disparities} planes needs about {need / 2**30:.1f} GiB, "
-        f"more than the {avail / 2**30:.1f} GiB available; use --image-height {max(fit, 8)} "
-        "(or fewer --num-disparities)"
-    )
-
-
-def narrowed_range(log_probs: torch.Tensor, max_disparity: float, options: DepthOptions) -> float | None:
-    """The second-pass max disparity of :attr:`DepthOptions.two_pass_range`, or None to keep the range.
-
-    From the argmax of the first pass: ``margin x`` the ``quantile`` of its non-zero disparities (zero =
-    sky / infinity is no evidence of the near end), kept only when below 0.8 x the first range.
-    """
-    D = log_probs.shape[0]
-    labels = log_probs.argmax(0).cpu().numpy()
-    pos = labels[labels > 0]
-    if pos.size < 0.05 * labels.size:
-        return None
-    top = float(np.quantile(pos, options.two_pass_quantile)) + 1.0  # the next plane up
-    new = min(max_disparity, options.two_pass_margin * top * max_disparity / (D - 1))
-    return new if new < 0.8 * max_disparity else None
-
-
-def poses_from_mapping(ws: Workspace) -> bool:
-    """Whether ``deepmvs sfm`` estimated this workspace's poses from its images (incremental mapping
-    with bundle adjustment, no ``--known-poses``): they fit the images by construction, so the pose
-    check is skipped. Given poses (``--known-poses``, a written posed workspace) are checked."""
-    try:
-        log = json.loads(ws.log_path("sfm").read_text())
-    except (OSError, ValueError):
-        return False
-    return isinstance(log, dict) and not (log.get("options") or {}).get("known_poses")
-
-
-def _check_record(chk) -> dict[str, Any]:  # noqa: ANN001 - a posecheck.PoseCheck
-    return {
-        "given_px": round(chk.given_px, 3),
-        "fitted_px": round(chk.fitted_px, 3),
-        "inliers": chk.inliers,
-        "rotation_change_deg": round(chk.rotation_change, 3),
-        "direction_change_deg": round(chk.direction_change, 2),
-    }
-
-
-def _checked_cameras(
-    ref,  # noqa: ANN001 - a sparse.View
-    ref_rgb: np.ndarray,
-    nviews: list,
-    nbr_rgbs: list,
-    corrected: dict[str, Any],
-    cache_dir: Path | None = None,
-) -> list[Camera]:
-    """The neighbours' cameras for the sweep: the given ones, or where :mod:`posecheck` finds a
-    given relative pose that misses the images, the corrected one (logged, and recorded in
-    ``corrected``: neighbour name -> its check and the ``cam_from_world`` swept with, which the map's
-    meta keeps so the consistency pass compares the views the way they were swept). A given pose that
-    misses while no bounded correction fits is kept, warned about and recorded with ``"corrected":
-    false`` (no pose)."""
-    from .posecheck import GIVEN_MISS_PX, MIN_INLIERS, check_pair, has_baseline
-
-    cams = []
-    for v, rgb in zip(nviews, nbr_rgbs, strict=True):
-        chk = check_pair(ref_rgb, ref.camera, rgb, v.camera, cache_dir)
-        if chk is not None and chk.corrected is not None:
-            console.warn(
-                f"depth: {ref.name}: the given pose of neighbour {v.name} misses the images by "
-                f"{chk.given_px:.2f} px (median Sampson distance, {chk.inliers} SIFT inliers); sweeping with "
-                f"the re-estimated relative pose ({chk.fitted_px:.2f} px; rotation {chk.rotation_change:.2f} "
-                f"deg, direction {chk.direction_change:.1f} deg changed, given scale; "
-                "--no-pose-check keeps it)"
-            )
-            cams.append(chk.corrected)
-            corrected[v.name] = {"corrected": True, "cam_from_world": chk.corrected.cam_from_world.tolist()}
-            corrected[v.name].update(_check_record(chk))
-        elif chk is not None and chk.given_px > GIVEN_MISS_PX:
-            console.warn(
-                f"depth: {ref.name}: the given pose of neighbour {v.name} misses the images by "
-                f"{chk.given_px:.2f} px (median Sampson distance, {chk.inliers} SIFT inliers) and no small "
-                f"correction fits them (the best moves rotation {chk.rotation_change:.2f} deg, direction "
-                f"{chk.direction_change:.1f} deg, to {chk.fitted_px:.2f} px); sweeping with the given pose: "
-                "the map may be off as a whole (or the matches are wrong: repeated texture)"
-            )
-            corrected[v.name] = {"corrected": False, **_check_record(chk)}
-            cams.append(v.camera)
-        else:
-            if chk is None and has_baseline(ref.camera, v.camera):  # apart, yet not checkable
-                console.warn(
-                    f"depth: {ref.name}: the given pose of neighbour {v.name} could not be checked against "
-                    f"the images (fewer than {MIN_INLIERS} SIFT matches fit one relative pose); an error "
-                    "in it would go unnoticed"
-                )
-            cams.append(v.camera)
-    return cams
 
 
 def prepare_sweep(
@@ -275,7 +72,7 @@ def prepare_sweep(
     cams = [v.camera for v in nviews]
     if options.pose_check and not poses_from_mapping(ws):
         fixed = {} if pose_check is None else pose_check
-        cams = _checked_cameras(ref, ref_rgb, nviews, nbr_rgbs, fixed, ws.pose_check_features_dir)
+        cams = checked_cameras(ref, ref_rgb, nviews, nbr_rgbs, fixed, ws.pose_check_features_dir)
 
     def matched() -> np.ndarray:
         from .posecheck import matched_depths
@@ -290,92 +87,11 @@ def prepare_sweep(
         ref.camera,
         nbr_rgbs,
         cams,
-        _max_disparity(entry, options, ref.camera, cams, matched),
+        view_max_disparity(entry, options, ref.camera, cams, matched),
         options.num_disparities,
         options.image_height,
         resolve_device(options.device),
     )
-
-
-CONSISTENCY_SCALE = 0.05  # relative depth disagreement at which the confidence falls to 1/e
-CONSISTENCY_CHUNK = 25  # views per Ray task of the consistency pass (each task reads a map once)
-
-
-def consistency_plan(ws: Workspace, names: list[str], num_neighbors: int) -> list[tuple[str, list[str]]]:
-    """The maps whose confidence :func:`update_consistency` rewrites for ``names``: each (view, its
-    first ``num_neighbors`` neighbours that have maps), for the views of ``names`` and the views that
-    have one of them as a neighbour; maps without any neighbour map are left out. Sorted by name."""
-    views = load_views(ws)
-    nbrs = {e.name: e.neighbor_names(num_neighbors) for e in views}
-    touched = set(names) | {n for n, nb in nbrs.items() if set(nb) & set(names)}
-    plan = []
-    for name in sorted(touched):
-        others = [n for n in nbrs.get(name, []) if ws.depth_path(n).exists()]
-        if ws.depth_path(name).exists() and others:
-            plan.append((name, others))
-    return plan
-
-
-def apply_consistency(ws: Workspace, plan: list[tuple[str, list[str]]]) -> list[str]:
-    """Fold the consistency into the maps of ``plan`` (:func:`consistency_plan`), each map read once
-    however many of the views have it as a neighbour. Each view's update depends only on the
-    disparities (which it never changes), so parts of a plan may run in parallel (the Ray path).
-    Returns the names updated."""
-    from ..fusion.fuse import at_swept_pose, depth_disagreement
-    from .posecheck import swept_poses
-
-    maps: dict[str, DepthMap] = {}
-
-    def load(n: str) -> DepthMap:
-        if n not in maps:
-            maps[n] = DepthMap.load(ws.depth_path(n))
-        return maps[n]
-
-    done = []
-    for name, others in plan:
-        path = ws.depth_path(name)
-        arrays = read_arrays(path)
-        fixed = swept_poses(meta_of(arrays).get("pose_check", {}))
-        # a neighbour swept with a corrected pose is compared at that pose (its map's camera is the given one)
-        rel = depth_disagreement(load(name), [at_swept_pose(load(n), fixed) for n in others])
-        photo = arrays.get(CONFIDENCE_PHOTOMETRIC, arrays[CONFIDENCE]).astype(np.float32)
-        arrays[CONFIDENCE_PHOTOMETRIC] = photo
-        arrays[CONFIDENCE] = (photo * np.exp(-rel / CONSISTENCY_SCALE)).astype(np.float32)
-        arrays[DISAGREEMENT] = rel.astype(np.float32)
-        meta = meta_of(arrays)
-        meta["consistency_with"] = others
-        arrays[META] = np.str_(json.dumps(meta))
-        write_arrays(path, arrays)
-        done.append(name)
-    return done
-
-
-def update_consistency(
-    ws: Workspace, names: list[str], num_neighbors: int, options: DepthOptions | None = None
-) -> list[str]:
-    """Fold multi-view consistency into the confidence of the maps of ``names`` and of the maps that
-    have one of them as a neighbour: confidence = photometric confidence x exp(-disagreement / 0.05),
-    the disagreement being :func:`fuse.depth_disagreement` against the view's first
-    ``num_neighbors`` neighbours that have maps. The photometric confidence is kept as
-    ``confidence_photometric`` (so this is idempotent) and the disagreement as ``disagreement``.
-    Maps without any neighbour map keep their confidence. Returns the names updated. With
-    ``options.ray`` the views are split into contiguous chunks run as Ray tasks (the same result).
-
-    On the DeMoN dev samples this halves the gap to an honest confidence: the most confident half of
-    the pixels has 0.66x the abs_rel of all pixels, against 0.86x for the CRF marginal alone.
-    """
-    plan = consistency_plan(ws, names, num_neighbors)
-    if options is None or not options.ray or len(plan) < 2:
-        return apply_consistency(ws, plan)
-    from .distributed import map_on_ray
-
-    n = min(len(plan), max(2, math.ceil(len(plan) / CONSISTENCY_CHUNK)))
-    chunks = [plan[r.start : r.stop] for r in contiguous_chunks(len(plan), n)]
-    fn = functools.partial(apply_consistency, ws)
-    done: list[str] = []
-    for part in map_on_ray(fn, chunks, options.ray, options.ray_cpus, 0.0, "consistency"):
-        done += part
-    return sorted(done)
 
 
 @dataclass

@@ -37,7 +37,9 @@ import torch
 
 from ...core.devices import resolve_device
 from ...core.errors import InputError
-from ...learning.network import PRESETS, VGG_INPUTS, DeepMVSNet, translation_matrix
+from ...learning.grids import translation_matrix
+from ...learning.model_config import VGG_INPUTS
+from ...learning.network import PRESETS, DeepMVSNet
 from ...learning.weights import load_vgg19, load_weights
 from ..sweep import PlaneSweep, warp_stack
 from .classical import ClassicalMatcher, upsample_planes
