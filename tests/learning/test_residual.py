@@ -111,7 +111,7 @@ def test_an_untrained_residual_model_gives_the_classical_maps_bit_for_bit(posed_
 
 
 def test_a_train_checkpoint_loads_as_weights(tmp_path):
-    from deepmvs_cli.learning.train import save_checkpoint
+    from deepmvs_cli.learning.checkpoints import save_checkpoint
     from deepmvs_cli.learning.train_config import PRESETS
     from deepmvs_cli.learning.weights import load_weights
 

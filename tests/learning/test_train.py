@@ -14,24 +14,21 @@ from click.testing import CliRunner
 from torch import nn
 
 from deepmvs_cli.core.camera import Camera, K_to_colmap
-from deepmvs_cli.learning.sources import (
-    ColmapGTSource,
-    DemonSource,
+from deepmvs_cli.learning.checkpoints import init_from, list_checkpoints
+from deepmvs_cli.learning.sampling import (
     Frame,
     FrameSequence,
-    MVSSynthSource,
     SampleOptions,
-    SynthOptions,
-    SynthSource,
-    TrainStream,
     depth_to_disparity,
     draw_sample,
-    synth_sequence,
-    validation_batches,
     visible_neighbors,
 )
-from deepmvs_cli.learning.train import forward, init_from, label_loss, list_checkpoints, lr_at, train
+from deepmvs_cli.learning.sources import ColmapGTSource, DemonSource, MVSSynthSource
+from deepmvs_cli.learning.streams import TrainStream, validation_batches
+from deepmvs_cli.learning.synth_source import SynthOptions, SynthSource, synth_sequence
+from deepmvs_cli.learning.train import lr_at, train
 from deepmvs_cli.learning.train_config import PRESETS, TrainConfig
+from deepmvs_cli.learning.validation import forward, label_loss
 from deepmvs_cli.mvs.sweep import disparity_to_label, warp_planes
 from helpers import pinhole, render_plane, rot_y, texture
 

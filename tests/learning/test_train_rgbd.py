@@ -12,16 +12,9 @@ import pytest
 from deepmvs_cli.core.camera import Camera
 from deepmvs_cli.core.errors import InputError
 from deepmvs_cli.core.settings import SelectOptions
-from deepmvs_cli.learning.sources import (
-    Frame,
-    PosedRGBDSource,
-    SampleOptions,
-    TrainStream,
-    fit_camera,
-    fit_frame,
-    holdout_batches,
-    make_source,
-)
+from deepmvs_cli.learning.sampling import Frame, SampleOptions, fit_camera, fit_frame
+from deepmvs_cli.learning.sources import PosedRGBDSource, make_source
+from deepmvs_cli.learning.streams import TrainStream, holdout_batches
 from deepmvs_cli.learning.train import train
 from deepmvs_cli.learning.train_config import PRESETS, TrainConfig
 

@@ -21,8 +21,6 @@ the batches the uninterrupted run would have seen (with the same ``num_workers``
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import random
 import time
@@ -32,41 +30,35 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from ..core import console
 from ..core.devices import resolve_device
 from ..core.errors import InputError
-from ..core.workspace import atomic_path, write_json
-from .sources import SampleOptions, TrainStream, holdout_batches, make_source, validation_batches
-from .train_config import TrainConfig
-
-LOG_COLUMNS = (
-    "step",
-    "time_s",
-    "lr",
-    "loss",
-    "acc",
-    "within2",
-    "grad_norm",
-    "step_s",
-    "data_s",
-    "samples_per_s",
-    "val_loss",
-    "val_acc",
-    "val_geo",
-    "val_abs_rel",
-    "val_a1",
-    "hold_geo",
-    "hold_abs_rel",
-    "hold_a1",
-    "hold_crf_abs_rel",
-    "hold_crf_a1",
-    "hold_classical_abs_rel",
-    "hold_classical_a1",
+from ..core.workspace import write_json
+from .checkpoints import (
+    _set_rng_state,
+    checkpoint_dir,
+    export_weights,
+    init_from,
+    list_checkpoints,
+    load_checkpoint,
+    save_checkpoint,
 )
-_CKPT_FORMAT = 1
+from .sampling import SampleOptions
+from .sources import make_source
+from .streams import TrainStream, validation_batches
+from .train_config import TrainConfig
+from .train_log import TrainLog
+from .validation import (
+    config_holdout_batches,
+    forward,
+    holdout_names,
+    label_loss,
+    to_device,
+    validate,
+    validate_refined,
+)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -107,275 +99,6 @@ def build_network(config: TrainConfig) -> nn.Module:
         except Exception as exc:  # noqa: BLE001 - a missing file must not stop stage-2 training silently
             console.warn(f"VGG-19 ImageNet weights not loaded ({exc}); the VGG branch sees random features")
     return model
-
-
-def forward(model: nn.Module, batch: dict[str, torch.Tensor], crop: bool = False) -> torch.Tensor:
-    """(B, D, h, w) logits of a batch. Networks with a VGG branch get the whole reference and the crop
-    offset, one sample at a time (the offset is per call); others get the crops only. ``crop`` (lite):
-    neighbours cropped to what the patch can sample (:func:`deepmvs_cli.learning.network.crop_neighbors`; the
-    same samples, a fraction of the feature work on large frames)."""
-    cfg = getattr(model, "config", None)
-    if cfg is not None and getattr(cfg, "uses_vgg", False):
-        outs = []
-        for i in range(batch["ref"].shape[0]):
-            top, left = (int(x) for x in batch["crop_offset"][i])
-            outs.append(
-                model(
-                    batch["ref"][i : i + 1],
-                    batch["nbrs"][i : i + 1],
-                    batch["homographies"][i : i + 1],
-                    ref_full=batch["ref_full"][i : i + 1],
-                    crop_offset=(top, left),
-                )
-            )
-        return torch.cat(outs)
-    nbrs, hom = batch["nbrs"], batch["homographies"]
-    if crop and cfg is not None and getattr(cfg, "arch", "") == "lite":
-        from .grids import crop_neighbors
-
-        nbrs, hom, _ = crop_neighbors(nbrs, hom, tuple(batch["ref"].shape[-2:]), margin=16, align=4)
-    return model(batch["ref"], nbrs, hom)
-
-
-def label_loss(logits: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy over the planes; label -1 ignored."""
-    return F.cross_entropy(logits.float(), label, ignore_index=-1)
-
-
-def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
-    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-
-
-@torch.no_grad()
-def validate(
-    model: nn.Module, batches: list[dict[str, torch.Tensor]], device: torch.device
-) -> dict[str, float]:
-    """Validation of the argmax prediction: loss, label accuracy, geometric error (mean |disp - disp_gt|
-    over valid GT, sky included) and the depth metrics abs_rel / a1 (GT at infinity excluded)."""
-    from ..evaluation.metrics import depth_metrics
-
-    was_training = model.training
-    model.eval()
-    acc: dict[str, list[float]] = {
-        "val_loss": [],
-        "val_acc": [],
-        "val_geo": [],
-        "val_abs_rel": [],
-        "val_a1": [],
-    }
-    for b in batches:
-        b = _to(b, device)
-        logits = forward(model, b)
-        acc["val_loss"].append(float(label_loss(logits, b["label"])))
-        D = logits.shape[1]
-        pred = logits.argmax(1)
-        v = b["valid"]
-        acc["val_acc"].append(float((pred == b["label"])[v].float().mean()))
-        disp = (pred.float() * (b["max_disparity"].view(-1, 1, 1) / (D - 1))).cpu().numpy()
-        gt = b["disparity"].cpu().numpy()
-        vm = v.cpu().numpy()
-        acc["val_geo"].append(float(np.abs(disp - gt)[vm].mean()))
-        for i in range(disp.shape[0]):
-            with np.errstate(divide="ignore"):
-                pd = np.where(disp[i] > 0, 1.0 / np.maximum(disp[i], 1e-12), 0.0)
-                gd = np.where(vm[i] & (gt[i] > 0), 1.0 / np.maximum(gt[i], 1e-12), 0.0)
-            m = depth_metrics(pd, gd)
-            if m.get("n", 0):
-                acc["val_abs_rel"].append(m["abs_rel"])
-                acc["val_a1"].append(m["a1"])
-    if was_training:
-        model.train()
-    return {k: float(np.mean(x)) if x else float("nan") for k, x in acc.items()}
-
-
-def _state_dict_of(path: Path) -> dict[str, torch.Tensor]:
-    """Parameters from a weights file (weights.save_weights), a training checkpoint or a state_dict."""
-    try:
-        from .weights import load_weights
-
-        m, _ = load_weights(path)
-        return m.state_dict()
-    except Exception:  # noqa: BLE001 - not a weights file: try the other formats
-        pass
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001
-        raise InputError(f"--init {path}: not a weights file, checkpoint or state_dict ({exc})") from exc
-    if isinstance(obj, dict):
-        for k in ("model", "state_dict"):
-            if isinstance(obj.get(k), dict):
-                return obj[k]
-        if all(isinstance(v, torch.Tensor) for v in obj.values()):
-            return obj
-    raise InputError(f"--init {path}: no parameters found")
-
-
-def init_from(model: nn.Module, path: Path) -> tuple[list[str], list[str]]:
-    """Copy the parameters of ``path`` whose names and shapes match (stage 1 -> stage 2).
-    Returns (loaded names, model names left at their initialisation)."""
-    src = _state_dict_of(Path(path))
-    own = model.state_dict()
-    loaded = [k for k, v in src.items() if k in own and tuple(own[k].shape) == tuple(v.shape)]
-    own.update({k: src[k] for k in loaded})
-    model.load_state_dict(own)
-    return loaded, sorted(set(own) - set(loaded))
-
-
-def export_weights(model: nn.Module, path: Path, meta: dict[str, Any]) -> Path:
-    """Write inference weights with :func:`deepmvs_cli.learning.weights.save_weights` (a weights_only torch
-    file carrying the network config); a model without a ModelConfig gets a plain state_dict file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    model_cpu_state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    if hasattr(model, "config") and hasattr(model.config, "to_dict"):
-        try:
-            from .weights import save_weights
-        except ImportError:
-            save_weights = None
-        if save_weights is not None:
-            save_weights(model, path, meta)
-            return path
-        payload = {"config": model.config.to_dict(), "state_dict": model_cpu_state, "meta": _jsonable(meta)}
-    else:
-        payload = {"state_dict": model_cpu_state, "meta": _jsonable(meta)}
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
-    return path
-
-
-def _jsonable(obj: Any) -> Any:
-    return json.loads(json.dumps(obj, default=str))
-
-
-# --- checkpoints -----------------------------------------------------------------------------------
-def checkpoint_dir(out: Path) -> Path:
-    return Path(out) / "checkpoints"
-
-
-def list_checkpoints(out: Path) -> list[Path]:
-    d = checkpoint_dir(out)
-    if not d.is_dir():
-        return []
-    return sorted((p for p in d.glob("step_*.pt") if p.stem[5:].isdigit()), key=lambda p: int(p.stem[5:]))
-
-
-def _rng_state() -> dict[str, Any]:
-    st = np.random.get_state()
-    out: dict[str, Any] = {
-        "torch": torch.get_rng_state(),
-        "numpy": [st[0], torch.from_numpy(np.asarray(st[1], np.int64)), int(st[2]), int(st[3]), float(st[4])],
-        "python": random.getstate(),
-    }
-    if torch.cuda.is_available():
-        out["cuda"] = torch.cuda.get_rng_state_all()
-    return out
-
-
-def _set_rng_state(st: dict[str, Any]) -> None:
-    torch.set_rng_state(st["torch"])
-    n = st["numpy"]
-    np.random.set_state((n[0], n[1].numpy().astype(np.uint32), n[2], n[3], n[4]))
-    py = st["python"]
-    random.setstate((py[0], tuple(py[1]), py[2]))
-    if "cuda" in st and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(st["cuda"])
-
-
-def save_checkpoint(
-    out: Path,
-    model: nn.Module,
-    opt: torch.optim.Optimizer,
-    step: int,
-    config: TrainConfig,
-    extra: dict[str, Any],
-) -> Path:
-    path = checkpoint_dir(out) / f"step_{step:08d}.pt"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {
-        "format": _CKPT_FORMAT,
-        "step": int(step),
-        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-        "model_config": model.config.to_dict() if hasattr(model, "config") else None,
-        "optimizer": opt.state_dict(),
-        "config": config.to_dict(),
-        "rng": _rng_state(),
-        "extra": _jsonable(extra),
-    }
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
-    for old in list_checkpoints(out)[: -max(1, config.keep_checkpoints)]:
-        old.unlink(missing_ok=True)
-    return path
-
-
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001
-        raise InputError(f"cannot read checkpoint {path}: {exc}") from exc
-    if not isinstance(ck, dict) or ck.get("format") != _CKPT_FORMAT:
-        raise InputError(f"{path} is not a deepmvs training checkpoint")
-    return ck
-
-
-# --- logs ------------------------------------------------------------------------------------------
-class TrainLog:
-    """``log.csv`` (fixed columns) and ``log.jsonl`` in the output folder; on resume, rows after the
-    checkpoint's step are dropped so the logs match the restored state."""
-
-    def __init__(self, out: Path, resume_step: int | None) -> None:
-        self.csv_path = Path(out) / "log.csv"
-        self.jsonl_path = Path(out) / "log.jsonl"
-        if resume_step is None:
-            for p in (self.csv_path, self.jsonl_path):
-                p.unlink(missing_ok=True)
-        else:
-            self._truncate(resume_step)
-        new = not self.csv_path.exists()
-        self._csv = open(self.csv_path, "a", newline="")  # noqa: SIM115 - kept open for the run
-        self._writer = csv.DictWriter(self._csv, fieldnames=LOG_COLUMNS, extrasaction="ignore")
-        if new:
-            self._writer.writeheader()
-        self._json = open(self.jsonl_path, "a")  # noqa: SIM115
-
-    def _truncate(self, step: int) -> None:
-        if self.csv_path.exists():
-            with open(self.csv_path, newline="") as f:
-                rows = [
-                    r for r in csv.DictReader(f) if r.get("step", "").isdigit() and int(r["step"]) <= step
-                ]
-            with atomic_path(self.csv_path) as tmp, open(tmp, "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=LOG_COLUMNS, extrasaction="ignore")
-                w.writeheader()
-                w.writerows(rows)
-        if self.jsonl_path.exists():
-            keep = []
-            for line in self.jsonl_path.read_text().splitlines():
-                try:
-                    if int(json.loads(line)["step"]) <= step:
-                        keep.append(line)
-                except (ValueError, KeyError, TypeError):
-                    continue
-            with atomic_path(self.jsonl_path) as tmp:
-                tmp.write_text("".join(k + "\n" for k in keep))
-
-    def write(self, row: dict[str, Any]) -> None:
-        self._writer.writerow({k: _fmt(row.get(k)) for k in LOG_COLUMNS})
-        self._csv.flush()
-        self._json.write(json.dumps({k: v for k, v in row.items() if v is not None}) + "\n")
-        self._json.flush()
-
-    def close(self) -> None:
-        self._csv.close()
-        self._json.close()
-
-
-def _fmt(v: Any) -> Any:
-    if v is None:
-        return ""
-    if isinstance(v, float):
-        return f"{v:.6g}"
-    return v
 
 
 # --------------------------------------------------------------------------------------------------
@@ -497,7 +220,7 @@ class _Run:
                 run.sample_opt, run.synth_opt, config.val_scenes, config.val_patch
             )
         run.validation = validation or []
-        run.holdout = _holdout_batches(config, run.sample_opt) if config.holdout else []
+        run.holdout = config_holdout_batches(config, run.sample_opt) if config.holdout else []
         run.log = TrainLog(out, run.step if run.ck is not None else None)
         run.best = run.extra.get("best_validation")
         run.last_val = run.extra.get("last_validation") or {}
@@ -583,7 +306,7 @@ class _Run:
             t_prev = time.perf_counter()
             while self.step < config.steps:
                 t0 = time.perf_counter()
-                batch = _to(next(it), self.device)
+                batch = to_device(next(it), self.device)
                 t1 = time.perf_counter()
                 if not self.step_once(batch):
                     continue
@@ -752,78 +475,6 @@ class _Run:
         )
         write_json(self.out / "summary.json", asdict(res))
         return res
-
-
-def holdout_names(config: TrainConfig) -> tuple[str, ...]:
-    """The held-out posed-rgbd sequences (``holdout`` is one folder name or several, comma-separated)."""
-    return tuple(n.strip() for n in (config.holdout or "").split(",") if n.strip())
-
-
-def _holdout_batches(config: TrainConfig, sample_opt: SampleOptions) -> list[dict[str, torch.Tensor]]:
-    """Validation batches cut from each held-out posed-rgbd sequence (``holdout_samples`` per sequence)."""
-    out: list[dict[str, torch.Tensor]] = []
-    for name in holdout_names(config):
-        out += _holdout_sequence(config, sample_opt, name)
-    return out
-
-
-def _holdout_sequence(
-    config: TrainConfig, sample_opt: SampleOptions, name: str
-) -> list[dict[str, torch.Tensor]]:
-    for spec in config.data:
-        kind, _, rest = spec.partition(":")
-        if kind != "posed-rgbd" or not rest:
-            continue
-        root = Path(rest)
-        if (root / "K.txt").is_file() and root.name == name:
-            raise InputError(f"holdout {name}: it is the only sequence of {spec}; nothing left to train on")
-        if (root / name / "K.txt").is_file():
-            console.info(f"train: validating on the held-out sequence {root / name}")
-            return holdout_batches(
-                root, name, sample_opt, config.holdout_samples, config.val_patch, config.seed
-            )
-    raise InputError(f"holdout {name!r}: no posed-rgbd data source holds a sequence folder of that name")
-
-
-@torch.no_grad()
-def validate_refined(
-    model: nn.Module, batches: list[dict[str, torch.Tensor]], device: torch.device, classical: bool = False
-) -> dict[str, float]:
-    """The product's score of a residual model: each sample's grid log-probabilities through the guided
-    aggregation and the CRF exactly as ``deepmvs depth`` runs them (default options), then abs_rel / a1
-    against the GT depth. ``classical``: the same with a zero correction (``--method classical``)."""
-    from ..core.settings import DepthOptions
-    from ..evaluation.metrics import depth_metrics
-    from ..mvs.refine.crf import aggregate_and_refine
-
-    was_training = model.training
-    model.eval()
-    opts = DepthOptions()
-    rel: list[float] = []
-    a1: list[float] = []
-    for b in batches:
-        b = _to(b, device)
-        scores = model.evidence(b["ref"], b["nbrs"], b["homographies"])
-        logits = scores / model.classical_temperature if classical else model.grid_logits(b["ref"], scores)
-        for i in range(logits.shape[0]):
-            lp = torch.log_softmax(logits[i].float().cpu(), dim=0)
-            rgb = ((b["ref"][i].cpu().permute(1, 2, 0).numpy() + 0.5) * 255).clip(0, 255).astype(np.uint8)
-            res, _ = aggregate_and_refine(lp, np.ascontiguousarray(rgb), float(b["max_disparity"][i]), opts)
-            gt = b["disparity"][i].cpu().numpy()
-            vm = b["valid"][i].cpu().numpy() & (gt > 0)
-            with np.errstate(divide="ignore"):
-                pd = np.where(res.disparity > 0, 1.0 / np.maximum(res.disparity, 1e-12), 0.0)
-                gd = np.where(vm, 1.0 / np.maximum(gt, 1e-12), 0.0)
-            m = depth_metrics(pd, gd)
-            if m.get("n", 0):
-                rel.append(m["abs_rel"])
-                a1.append(m["a1"])
-    if was_training:
-        model.train()
-    return {
-        "abs_rel": float(np.mean(rel)) if rel else float("nan"),
-        "a1": float(np.mean(a1)) if a1 else float("nan"),
-    }
 
 
 _DATA_FIELDS = {f.name for f in fields(SampleOptions)} | {"seed", "batch_size", "data", "synth_reuse"}

@@ -19,7 +19,8 @@ from ..core.errors import InputError
 from ..core.settings import DEVICES, cli_field
 
 if TYPE_CHECKING:
-    from .sources import SampleOptions, SynthOptions
+    from .sampling import SampleOptions
+    from .synth_source import SynthOptions
 
 
 @dataclass(frozen=True)
@@ -115,13 +116,13 @@ class TrainConfig:
     keep_checkpoints: int = 3
 
     def sample_options(self) -> SampleOptions:
-        from .sources import SampleOptions
+        from .sampling import SampleOptions
 
         names = {f.name for f in fields(SampleOptions)}
         return SampleOptions(**{k: v for k, v in asdict(self).items() if k in names})
 
     def synth_options(self) -> SynthOptions:
-        from .sources import SynthOptions
+        from .synth_source import SynthOptions
 
         names = {f.name for f in fields(SynthOptions)}
         kw = {k[6:]: v for k, v in asdict(self).items() if k.startswith("synth_") and k[6:] in names}

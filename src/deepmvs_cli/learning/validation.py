@@ -1,0 +1,168 @@
+"""The network on a batch (forward, label loss) and validation: the validation stream, the held-out
+sequences, and the maps after the CRF next to the classical matcher's."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..core import console
+from ..core.errors import InputError
+from .sampling import SampleOptions
+from .streams import holdout_batches
+from .train_config import TrainConfig
+
+
+def forward(model: nn.Module, batch: dict[str, torch.Tensor], crop: bool = False) -> torch.Tensor:
+    """(B, D, h, w) logits of a batch. Networks with a VGG branch get the whole reference and the crop
+    offset, one sample at a time (the offset is per call); others get the crops only. ``crop`` (lite):
+    neighbours cropped to what the patch can sample (:func:`deepmvs_cli.learning.network.crop_neighbors`; the
+    same samples, a fraction of the feature work on large frames)."""
+    cfg = getattr(model, "config", None)
+    if cfg is not None and getattr(cfg, "uses_vgg", False):
+        outs = []
+        for i in range(batch["ref"].shape[0]):
+            top, left = (int(x) for x in batch["crop_offset"][i])
+            outs.append(
+                model(
+                    batch["ref"][i : i + 1],
+                    batch["nbrs"][i : i + 1],
+                    batch["homographies"][i : i + 1],
+                    ref_full=batch["ref_full"][i : i + 1],
+                    crop_offset=(top, left),
+                )
+            )
+        return torch.cat(outs)
+    nbrs, hom = batch["nbrs"], batch["homographies"]
+    if crop and cfg is not None and getattr(cfg, "arch", "") == "lite":
+        from .grids import crop_neighbors
+
+        nbrs, hom, _ = crop_neighbors(nbrs, hom, tuple(batch["ref"].shape[-2:]), margin=16, align=4)
+    return model(batch["ref"], nbrs, hom)
+
+
+def label_loss(logits: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy over the planes; label -1 ignored."""
+    return F.cross_entropy(logits.float(), label, ignore_index=-1)
+
+
+def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+@torch.no_grad()
+def validate(
+    model: nn.Module, batches: list[dict[str, torch.Tensor]], device: torch.device
+) -> dict[str, float]:
+    """Validation of the argmax prediction: loss, label accuracy, geometric error (mean |disp - disp_gt|
+    over valid GT, sky included) and the depth metrics abs_rel / a1 (GT at infinity excluded)."""
+    from ..evaluation.metrics import depth_metrics
+
+    was_training = model.training
+    model.eval()
+    acc: dict[str, list[float]] = {
+        "val_loss": [],
+        "val_acc": [],
+        "val_geo": [],
+        "val_abs_rel": [],
+        "val_a1": [],
+    }
+    for b in batches:
+        b = to_device(b, device)
+        logits = forward(model, b)
+        acc["val_loss"].append(float(label_loss(logits, b["label"])))
+        D = logits.shape[1]
+        pred = logits.argmax(1)
+        v = b["valid"]
+        acc["val_acc"].append(float((pred == b["label"])[v].float().mean()))
+        disp = (pred.float() * (b["max_disparity"].view(-1, 1, 1) / (D - 1))).cpu().numpy()
+        gt = b["disparity"].cpu().numpy()
+        vm = v.cpu().numpy()
+        acc["val_geo"].append(float(np.abs(disp - gt)[vm].mean()))
+        for i in range(disp.shape[0]):
+            with np.errstate(divide="ignore"):
+                pd = np.where(disp[i] > 0, 1.0 / np.maximum(disp[i], 1e-12), 0.0)
+                gd = np.where(vm[i] & (gt[i] > 0), 1.0 / np.maximum(gt[i], 1e-12), 0.0)
+            m = depth_metrics(pd, gd)
+            if m.get("n", 0):
+                acc["val_abs_rel"].append(m["abs_rel"])
+                acc["val_a1"].append(m["a1"])
+    if was_training:
+        model.train()
+    return {k: float(np.mean(x)) if x else float("nan") for k, x in acc.items()}
+
+
+def holdout_names(config: TrainConfig) -> tuple[str, ...]:
+    """The held-out posed-rgbd sequences (``holdout`` is one folder name or several, comma-separated)."""
+    return tuple(n.strip() for n in (config.holdout or "").split(",") if n.strip())
+
+
+def config_holdout_batches(config: TrainConfig, sample_opt: SampleOptions) -> list[dict[str, torch.Tensor]]:
+    """Validation batches cut from each held-out posed-rgbd sequence (``holdout_samples`` per sequence)."""
+    out: list[dict[str, torch.Tensor]] = []
+    for name in holdout_names(config):
+        out += _holdout_sequence(config, sample_opt, name)
+    return out
+
+
+def _holdout_sequence(
+    config: TrainConfig, sample_opt: SampleOptions, name: str
+) -> list[dict[str, torch.Tensor]]:
+    for spec in config.data:
+        kind, _, rest = spec.partition(":")
+        if kind != "posed-rgbd" or not rest:
+            continue
+        root = Path(rest)
+        if (root / "K.txt").is_file() and root.name == name:
+            raise InputError(f"holdout {name}: it is the only sequence of {spec}; nothing left to train on")
+        if (root / name / "K.txt").is_file():
+            console.info(f"train: validating on the held-out sequence {root / name}")
+            return holdout_batches(
+                root, name, sample_opt, config.holdout_samples, config.val_patch, config.seed
+            )
+    raise InputError(f"holdout {name!r}: no posed-rgbd data source holds a sequence folder of that name")
+
+
+@torch.no_grad()
+def validate_refined(
+    model: nn.Module, batches: list[dict[str, torch.Tensor]], device: torch.device, classical: bool = False
+) -> dict[str, float]:
+    """The product's score of a residual model: each sample's grid log-probabilities through the guided
+    aggregation and the CRF exactly as ``deepmvs depth`` runs them (default options), then abs_rel / a1
+    against the GT depth. ``classical``: the same with a zero correction (``--method classical``)."""
+    from ..core.settings import DepthOptions
+    from ..evaluation.metrics import depth_metrics
+    from ..mvs.refine.crf import aggregate_and_refine
+
+    was_training = model.training
+    model.eval()
+    opts = DepthOptions()
+    rel: list[float] = []
+    a1: list[float] = []
+    for b in batches:
+        b = to_device(b, device)
+        scores = model.evidence(b["ref"], b["nbrs"], b["homographies"])
+        logits = scores / model.classical_temperature if classical else model.grid_logits(b["ref"], scores)
+        for i in range(logits.shape[0]):
+            lp = torch.log_softmax(logits[i].float().cpu(), dim=0)
+            rgb = ((b["ref"][i].cpu().permute(1, 2, 0).numpy() + 0.5) * 255).clip(0, 255).astype(np.uint8)
+            res, _ = aggregate_and_refine(lp, np.ascontiguousarray(rgb), float(b["max_disparity"][i]), opts)
+            gt = b["disparity"][i].cpu().numpy()
+            vm = b["valid"][i].cpu().numpy() & (gt > 0)
+            with np.errstate(divide="ignore"):
+                pd = np.where(res.disparity > 0, 1.0 / np.maximum(res.disparity, 1e-12), 0.0)
+                gd = np.where(vm, 1.0 / np.maximum(gt, 1e-12), 0.0)
+            m = depth_metrics(pd, gd)
+            if m.get("n", 0):
+                rel.append(m["abs_rel"])
+                a1.append(m["a1"])
+    if was_training:
+        model.train()
+    return {
+        "abs_rel": float(np.mean(rel)) if rel else float("nan"),
+        "a1": float(np.mean(a1)) if a1 else float("nan"),
+    }
