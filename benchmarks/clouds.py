@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from deepmvs_cli.core.workspace import Workspace
-from deepmvs_cli.sfm.select import load_views
+from deepmvs_cli.io.views import load_views
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bundler_examples"
 

@@ -41,11 +41,12 @@ from deepmvs_cli.core.workspace import Workspace
 from deepmvs_cli.evaluation.synthetic import make_scene, write_scene
 from deepmvs_cli.io.colmap_model import read_model
 from deepmvs_cli.io.depthmap import write_depth
+from deepmvs_cli.io.views import load_views
 from deepmvs_cli.mvs.matchers.classical import ClassicalMatcher
 from deepmvs_cli.mvs.refine.crf import aggregate_and_refine
 from deepmvs_cli.mvs.stages import prepare_sweep, run_depth
 from deepmvs_cli.sfm.reconstruction import run_sfm
-from deepmvs_cli.sfm.select import load_views, run_select
+from deepmvs_cli.sfm.select import run_select
 
 # cProfile rows (C functions called from Python) -> matcher pieces
 PIECES = {

@@ -38,11 +38,11 @@ from deepmvs_cli.core.workspace import Workspace
 from deepmvs_cli.evaluation.runs import image_metrics
 from deepmvs_cli.evaluation.samples import PosedSample, triangulate_posed_workspace
 from deepmvs_cli.io.colmap_model import read_model
+from deepmvs_cli.io.views import load_views
 from deepmvs_cli.mvs.matchers import get_matcher
 from deepmvs_cli.mvs.prior import apply_prior_arrays, calibrated_weight, view_points
 from deepmvs_cli.mvs.refine.crf import aggregate_and_refine
 from deepmvs_cli.mvs.stages import _infer, prepare_sweep
-from deepmvs_cli.sfm.select import load_views
 
 TRAIN = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "train"
 # indoor sequences and the number of pairs drawn from each. Left out: KITTI (outdoor LiDAR, mostly

@@ -429,11 +429,11 @@ def test_a_colmap_failure_on_a_full_disk_says_so(tmp_path, monkeypatch):
     log.parent.mkdir()
     monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 2**20, 2**20))
     full = r"the disk holding .* is full \(1 MiB free\).*std::bad_alloc"
-    with pytest.raises(PipelineError, match=full), sfm._colmap_call("feature extraction", log):
+    with pytest.raises(PipelineError, match=full), sfm.colmap_call("feature extraction", log):
         raise RuntimeError("std::bad_alloc")
     monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**12, 0, 10**12))
     plain = r"feature extraction failed: std::bad_alloc \(COLMAP log"
-    with pytest.raises(PipelineError, match=plain), sfm._colmap_call("feature extraction", log):
+    with pytest.raises(PipelineError, match=plain), sfm.colmap_call("feature extraction", log):
         raise RuntimeError("std::bad_alloc")
 
 

@@ -16,9 +16,10 @@ from deepmvs_cli.cli.main import cli
 from deepmvs_cli.core.errors import InputError
 from deepmvs_cli.core.settings import DepthOptions, SelectOptions
 from deepmvs_cli.core.workspace import Workspace
+from deepmvs_cli.io.views import parse_shard, shard_entries
 from deepmvs_cli.mvs.stages import run_depth
 from deepmvs_cli.mvs.status import workspace_status
-from deepmvs_cli.sfm.select import parse_shard, run_select, shard_entries
+from deepmvs_cli.sfm.select import run_select
 
 OPTS = DepthOptions(max_disparity=1.0, num_disparities=24, image_height=0)
 

@@ -149,7 +149,7 @@ def _two_photos_and_cameras(tmp_path: Path, num_cameras: int):
 
 
 def test_known_poses_with_a_zero_quaternion_are_refused(tmp_path):
-    from deepmvs_cli.sfm.reconstruction import raw_quaternions
+    from deepmvs_cli.sfm.known_poses import raw_quaternions
 
     img, K, cams = _two_photos_and_cameras(tmp_path, 2)
     write_model(tmp_path / "bin", ["a.png", "b.png"], cams)

@@ -29,6 +29,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from .errors import WorkspaceError
 
 if TYPE_CHECKING:  # numpy is imported where it is used: the CLI imports this module for --help
@@ -362,8 +364,6 @@ class Workspace:
             )
 
     def has_model(self) -> bool:
-        from ..io.colmap_model import is_colmap_model
-
         return is_colmap_model(self.sparse_dir)
 
     def require_model(self) -> None:
@@ -488,3 +488,9 @@ class Workspace:
         if not self.logs_dir.is_dir():
             return []
         return sorted(p.stem for p in self.logs_dir.glob("*.json") if not p.name.startswith(TMP_MARK))
+
+
+def is_colmap_model(path: Path) -> bool:
+    """The one test of a COLMAP model folder: a folder with ``images.bin`` or ``images.txt``."""
+    path = Path(path)
+    return path.is_dir() and any((path / f"images.{e}").is_file() for e in ("bin", "txt"))

@@ -382,8 +382,9 @@ def evaluate_workspace(
     """
     from ..core.images import workspace_rgb
     from ..io.colmap_model import read_model
+    from ..io.views import load_views
     from ..mvs.stages import run_depth
-    from ..sfm.select import load_views, run_select
+    from ..sfm.select import run_select
     from .samples import GT_FILE_NAMES, gt_path, read_gt_depth
 
     ws.require_model()

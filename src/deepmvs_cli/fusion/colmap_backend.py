@@ -17,7 +17,7 @@ from ..core.workspace import Workspace, atomic_path
 from ..io.colmap_model import add_camera_copy
 from ..io.depthmap import load_depth_maps
 from ..io.ply import check_complete
-from ..sfm.select import load_views_if_any, neighbor_names
+from ..io.views import load_views_if_any, neighbor_names
 
 
 # ------------------------------------------------------------------------------------------------
@@ -172,7 +172,7 @@ def fuse_colmap(
     fo.num_threads = int(num_threads)
     log = ws.colmap_log_path("fuse_colmap")
     log.parent.mkdir(parents=True, exist_ok=True)
-    from ..sfm.reconstruction import colmap_output_to
+    from ..sfm.colmap_log import colmap_output_to
 
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(out, suffix=".ply") as tmp:

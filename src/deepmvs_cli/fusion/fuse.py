@@ -50,7 +50,7 @@ from ..core.settings import FuseOptions
 from ..core.workspace import Workspace, locked
 from ..io.depthmap import DepthMap
 from ..io.ply import write_verified
-from ..sfm.select import load_views
+from ..io.views import load_views
 from .cache import MapCache, MapEntry, scan_depth_maps
 from .checks import check_view, unpacked
 from .colmap_backend import fuse_colmap

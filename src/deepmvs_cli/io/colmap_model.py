@@ -14,6 +14,7 @@ import numpy as np
 
 from ..core.camera import Camera, K_to_colmap
 from ..core.errors import InputError
+from ..core.workspace import is_colmap_model
 
 
 @dataclass
@@ -63,12 +64,6 @@ class SparseModel:
 
 
 MODEL_FILES = "cameras/images/points3D .bin or .txt"
-
-
-def is_colmap_model(path: Path) -> bool:
-    """The one test of a COLMAP model folder: a folder with ``images.bin`` or ``images.txt``."""
-    path = Path(path)
-    return path.is_dir() and any((path / f"images.{e}").is_file() for e in ("bin", "txt"))
 
 
 def require_colmap_model(path: Path, what: str = "") -> Path:

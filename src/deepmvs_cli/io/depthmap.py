@@ -138,7 +138,7 @@ def write_depth(ws: Workspace, entry: Any, camera: Camera, result: Any, meta: di
     """Write ``depth/<name>.npz`` of the views.json ``entry`` (a :class:`select_views.ViewEntry`, or
     its raw dict) and its ``.png`` preview (each atomically). ``result`` has ``disparity``,
     ``disparity_label`` and ``confidence`` (H x W)."""
-    from ..sfm.select import ViewEntry
+    from .views import ViewEntry
 
     entry = ViewEntry.of(entry)
     name = entry.name

@@ -52,7 +52,7 @@ from ..core.workspace import Workspace, atomic_path, write_json
 from .depthmap import DepthMap, load_depth_maps
 
 if TYPE_CHECKING:
-    from ..sfm.select import ViewEntry
+    from .views import ViewEntry
 
 FORMATS = ("colmap", "pfm", "png16", "npy", "mvsnet")
 PLAIN_FORMATS = ("pfm", "png16", "npy")
@@ -303,8 +303,8 @@ def export_colmap(
 ) -> list[str]:
     """Write COLMAP dense depth/normal maps at the images' size and the ``fusion.cfg`` /
     ``patch-match.cfg`` files. Returns the exported image names."""
-    from ..sfm.select import load_views_if_any, neighbor_names
     from .colmap_model import read_model
+    from .views import load_views_if_any, neighbor_names
 
     ws.require_model()
     model = read_model(ws.sparse_dir)
@@ -491,7 +491,7 @@ def export_mvsnet(ws: Workspace, options: ExportOptions = ExportOptions()) -> li
 
     ws.require_views()
     model = read_model(ws.sparse_dir)
-    from ..sfm.select import Views, load_views_if_any
+    from .views import Views, load_views_if_any
 
     doc = load_views_if_any(ws) or Views()
     stretch = float(doc.options.get("stretch", 1.333333))

@@ -35,7 +35,7 @@ import numpy as np
 
 from ..core.camera import Camera, K_from_colmap, K_to_colmap
 from ..core.errors import InputError
-from .colmap_model import is_colmap_model
+from ..core.workspace import is_colmap_model
 
 POSE_FORMATS = ("colmap", "mvsnet", "transforms")
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")

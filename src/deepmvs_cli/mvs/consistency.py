@@ -25,7 +25,7 @@ from ..io.depthmap import (
     read_arrays,
     write_arrays,
 )
-from ..sfm.select import load_views
+from ..io.views import load_views
 from .refine.crf import contiguous_chunks
 
 # ------------------------------------------------------------------------------------------------

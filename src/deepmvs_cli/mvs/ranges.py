@@ -14,7 +14,8 @@ from ..core import console
 from ..core.camera import Camera
 from ..core.errors import InputError
 from ..core.settings import DepthOptions, SelectOptions
-from ..sfm.select import ViewEntry, max_disparity_from_baseline, max_disparity_from_depths
+from ..io.views import ViewEntry
+from ..sfm.select import max_disparity_from_baseline, max_disparity_from_depths
 
 #: A view without a sparse-point range takes one from at least this many triangulated SIFT matches
 #: (select's minimum of sparse points), as select's rule takes it from points.

@@ -30,7 +30,7 @@ from ..core.settings import AGGREGATIONS, DepthOptions
 from ..core.workspace import Workspace, locked, write_npz
 from ..io.colmap_model import SparseModel, read_model
 from ..io.depthmap import restore_preview, write_depth
-from ..sfm.select import ViewEntry, load_views, parse_shard, resolve_refs, shard_entries
+from ..io.views import ViewEntry, load_views, parse_shard, resolve_refs, shard_entries
 from .consistency import update_consistency
 from .matchers import get_matcher
 from .memory import check_memory

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 from ..core.errors import WorkspaceError
 from ..core.workspace import Workspace
-from ..sfm.select import load_views, parse_shard, shard_entries
+from ..io.views import load_views, parse_shard, shard_entries
 
 
 @dataclass

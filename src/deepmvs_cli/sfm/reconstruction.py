@@ -18,29 +18,34 @@ to drive the progress bars of the stages that have no pycolmap callback.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import dataclasses
 import math
 import os
-import re
 import shutil
-import sys
 import tempfile
-import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from struct import error as struct_error
 from typing import Any
 
 from ..core import console as con
+from ..core.console import name_list, plural
 from ..core.errors import InputError, PipelineError
 from ..core.settings import SFM_MATCHERS as MATCHERS
 from ..core.settings import SfmOptions
 from ..core.workspace import Workspace, locked
-from ..io.colmap_model import add_camera_copy
+from .colmap_log import (
+    LogProgress,
+    block_progress,
+    colmap_call,
+    colmap_output_to,
+    done_progress,
+    indexed_progress,
+    muted_fds,
+)
+from .known_poses import database_image_names, load_known_poses, write_database_layout
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 #: Minimum triangulation angle (degrees) with known poses: small-baseline pairs (video frames, DeMoN-style
@@ -124,167 +129,9 @@ def _image_size(path: Path) -> tuple[int, int] | None:
 def check_images(images_dir: Path, names: Sequence[str], num_threads: int = -1) -> dict[str, tuple[int, int]]:
     """Decode every image; returns ``{name: (width, height)}`` of the readable ones (decoder noise muted)."""
     workers = (os.cpu_count() or 1) if num_threads < 1 else num_threads
-    with _muted_fds(), ThreadPoolExecutor(max_workers=max(1, min(workers, 16))) as pool:
+    with muted_fds(), ThreadPoolExecutor(max_workers=max(1, min(workers, 16))) as pool:
         sizes = list(pool.map(lambda n: _image_size(Path(images_dir) / n), names))
     return {n: s for n, s in zip(names, sizes, strict=True) if s is not None}
-
-
-def _plural(n: int, word: str) -> str:
-    return f"{n} {word}{'' if n == 1 else 's'}"
-
-
-def _name_list(names: Sequence[str], limit: int = 8) -> str:
-    shown = ", ".join(names[:limit])
-    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
-
-
-# ------------------------------------------------------------------------------------------------
-# COLMAP output -> log file, progress from the log
-# ------------------------------------------------------------------------------------------------
-def _fflush_all() -> None:
-    with contextlib.suppress(Exception):
-        ctypes.CDLL(None).fflush(None)
-
-
-@contextlib.contextmanager
-def _muted_fds() -> Iterator[None]:
-    """Send fds 1 and 2 to /dev/null (C-level decoder warnings), for blocks that print nothing we need."""
-    with _fds_to(os.devnull, mode=os.O_WRONLY):
-        yield
-
-
-def _stderr_is_fd2() -> bool:
-    try:
-        return sys.stderr is not None and sys.stderr.fileno() == 2
-    except (AttributeError, OSError, ValueError):
-        return False
-
-
-@contextlib.contextmanager
-def _fds_to(path: str | os.PathLike[str], mode: int) -> Iterator[None]:
-    """Point fds 1 and 2 at ``path``; the rich console keeps writing to the terminal's stderr."""
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(Exception):
-            stream.flush()
-    _fflush_all()
-    target = os.open(path, mode, 0o644)
-    saved = {fd: os.dup(fd) for fd in (1, 2)}
-    redirect_console = _stderr_is_fd2()
-    term = None
-    prev_file = getattr(con.console, "_file", None)
-    try:
-        if redirect_console:
-            term = open(os.dup(saved[2]), "w", buffering=1, encoding="utf-8", errors="replace")  # noqa: SIM115
-            con.console.file = term
-        for fd in (1, 2):
-            os.dup2(target, fd)
-        yield
-    finally:
-        _fflush_all()
-        for fd in (1, 2):
-            os.dup2(saved[fd], fd)
-            os.close(saved[fd])
-        os.close(target)
-        if redirect_console:
-            con.console.file = prev_file  # None restores rich's "whatever sys.stderr is now"
-            if term is not None:
-                term.close()
-
-
-@contextlib.contextmanager
-def colmap_output_to(log_path: Path) -> Iterator[None]:
-    """Route all of COLMAP's output (glog, std::cout/cerr) to ``log_path`` (truncated) for the block."""
-    import pycolmap
-
-    log_path = Path(log_path)
-    log_path.parent.mkdir(parents=True, exist_ok=True)
-    glog = pycolmap.logging
-    flags = ("logtostderr", "alsologtostderr", "colorlogtostderr", "stderrthreshold", "minloglevel")
-    saved = {}
-    for name in flags:
-        with contextlib.suppress(Exception):
-            saved[name] = getattr(glog, name)
-    try:
-        glog.logtostderr = True  # glog writes only to stderr (= the log file), never to files of its own
-        glog.colorlogtostderr = False
-        glog.minloglevel = 0
-        with _fds_to(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC):
-            yield
-    finally:
-        for name, value in saved.items():
-            with contextlib.suppress(Exception):
-                setattr(glog, name, value)
-
-
-class _LogProgress:
-    """Tails the COLMAP log and turns known lines into progress updates of the current stage."""
-
-    def __init__(self, log_path: Path, progress: Any) -> None:
-        self._path = Path(log_path)
-        self._progress = progress
-        self._lock = threading.Lock()
-        self._stage: tuple[int, re.Pattern[str], Callable[[re.Match[str]], tuple[float, float | None]]] | None
-        self._stage = None
-        self._count = 0
-        self._pos = 0
-        self._partial = ""
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="colmap-log-progress", daemon=True)
-
-    def __enter__(self) -> _LogProgress:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
-
-    def watch(
-        self, task_id: int, pattern: str, parse: Callable[[re.Match[str]], tuple[float, float | None]]
-    ) -> None:
-        with self._lock:
-            self._stage = (task_id, re.compile(pattern), parse)
-            self._count = 0
-
-    def unwatch(self) -> None:
-        self.poll()
-        with self._lock:
-            self._stage = None
-
-    def count(self) -> int:
-        with self._lock:
-            self._count += 1
-            return self._count
-
-    def _run(self) -> None:
-        while not self._stop.wait(0.1):
-            self.poll()
-        self.poll()
-
-    def poll(self) -> None:
-        with self._lock:
-            try:
-                with open(self._path, encoding="utf-8", errors="replace") as f:
-                    f.seek(self._pos)
-                    chunk = f.read()
-                    self._pos = f.tell()
-            except OSError:
-                return
-            text = self._partial + chunk
-            lines = text.split("\n")
-            self._partial = lines.pop()
-            stage = self._stage
-        if stage is None:
-            return
-        task_id, pattern, parse = stage
-        for line in lines:
-            m = pattern.search(line)
-            if m:
-                completed, total = parse(m)
-                if total is not None:
-                    self._progress.update(task_id, completed=completed, total=total)
-                else:
-                    self._progress.update(task_id, completed=completed)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -320,179 +167,6 @@ def _existing_model_summary(ws: Workspace) -> tuple[int, int, float]:
         return rec.num_reg_images(), rec.num_points3D(), float(rec.compute_mean_reprojection_error())
     except Exception:  # an unreadable model is reported by the steps that read it
         return 0, 0, float("nan")
-
-
-LOW_DISK_BYTES = 64 * 2**20  # below this much free space a COLMAP failure is reported as a full disk
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[-1].strip() if text else type(exc).__name__
-
-
-@contextlib.contextmanager
-def _colmap_call(what: str, log_path: Path) -> Iterator[None]:
-    """Turn pycolmap's exceptions into a one-line :class:`PipelineError` that points at the log."""
-    try:
-        yield
-    except (InputError, PipelineError):
-        raise
-    except Exception as exc:
-        # COLMAP reports a full disk as "std::bad_alloc", "No registered database factory" and the
-        # like: say what happened when the workspace's file system is (nearly) full
-        try:
-            free = shutil.disk_usage(Path(log_path).parent).free
-        except OSError:
-            free = None
-        if free is not None and free < LOW_DISK_BYTES:
-            raise PipelineError(
-                f"{what} failed: the disk holding {Path(log_path).parent} is full ({free / 2**20:.0f} MiB "
-                f"free); free space or choose another -w, then rerun (COLMAP said: {_first_line(exc)})"
-            ) from exc
-        raise PipelineError(f"{what} failed: {_first_line(exc)} (COLMAP log: {log_path})") from exc
-
-
-# ------------------------------------------------------------------------------------------------
-# Known poses
-# ------------------------------------------------------------------------------------------------
-def raw_quaternions(path: Path) -> dict[str, tuple[float, float, float, float]]:
-    """The stored (unnormalised) rotation quaternion of each image of a COLMAP model folder.
-
-    Read by hand because pycolmap normalises quaternions on load, so a zero (or NaN) quaternion would
-    silently become a rotation; COLMAP's images.txt / images.bin layouts are documented and stable.
-    """
-    import struct
-
-    path = Path(path)
-    out: dict[str, tuple[float, float, float, float]] = {}
-    if (path / "images.txt").is_file():
-        # two lines per image (the second, its 2D points, may be empty): keep empty lines for pairing
-        lines = (path / "images.txt").read_text(errors="replace").splitlines()
-        data = [ln for ln in lines if not ln.lstrip().startswith("#")]
-        for ln in data[0::2]:
-            f = ln.split()
-            if len(f) >= 10:
-                try:
-                    out[" ".join(f[9:])] = tuple(float(x) for x in f[1:5])  # type: ignore[assignment]
-                except ValueError:
-                    continue
-        return out
-    raw = (path / "images.bin").read_bytes()
-    (n,), o = struct.unpack_from("<Q", raw, 0), 8
-    for _ in range(n):
-        q = struct.unpack_from("<4d", raw, o + 4)
-        o += 4 + 56 + 4  # image_id, qvec + tvec, camera_id
-        end = raw.index(b"\0", o)
-        name = raw[o:end].decode("utf-8", "replace")
-        o = end + 1
-        (npts,) = struct.unpack_from("<Q", raw, o)
-        o += 8 + 24 * npts
-        out[name] = q
-    return out
-
-
-def _load_known_poses(path: Path, names: Sequence[str], sizes: dict[str, tuple[int, int]], images_dir: Path):
-    """Read the trusted model; returns a clean reconstruction (posed images, trivial rigs, no points).
-
-    Raises:
-        InputError: not a model, no posed images, images missing from ``images_dir``, or size mismatches.
-    """
-    import pycolmap
-
-    from ..io.colmap_model import require_colmap_model
-
-    path = require_colmap_model(path, "known poses ")
-    try:
-        model = pycolmap.Reconstruction(str(path))
-    except Exception as exc:
-        raise InputError(f"cannot read the known-poses model {path}: {_first_line(exc)}") from exc
-    posed = sorted((im for im in model.images.values() if im.has_pose), key=lambda im: im.name)
-    if len(posed) < 2:
-        raise InputError(f"known-poses model {path} has {len(posed)} posed images; it needs at least 2")
-    import numpy as np
-
-    try:
-        quats = raw_quaternions(path)
-    except (OSError, ValueError, struct_error) as exc:
-        raise InputError(f"cannot read the known-poses model {path}: {_first_line(exc)}") from exc
-    bad = [n for n, q in quats.items() if not (np.all(np.isfinite(q)) and np.linalg.norm(q) > 1e-6)]
-    if bad:
-        raise InputError(
-            f"known-poses model {path}: {_plural(len(bad), 'image')} with a zero or non-finite rotation "
-            f"quaternion ({_name_list(bad)}); write QW QX QY QZ of a unit quaternion (identity: 1 0 0 0)"
-        )
-    listed = set(names)
-    missing = [im.name for im in posed if im.name not in listed]
-    if missing:
-        raise InputError(
-            f"{_plural(len(missing), 'image')} of the known-poses model {path} not found in {images_dir}: "
-            f"{_name_list(missing)} (image names in the model must be paths relative to the image folder)"
-        )
-    rec = pycolmap.Reconstruction()
-    for im in posed:
-        if im.name not in sizes:  # unreadable: warned about and skipped by the caller
-            continue
-        cam = model.camera(im.camera_id)
-        if (cam.width, cam.height) != sizes[im.name]:
-            w, h = sizes[im.name]
-            raise InputError(
-                f"known-poses camera {im.camera_id} ({path}) is {cam.width}x{cam.height} but {im.name} is "
-                f"{w}x{h}: the model must describe the images at the size they have on disk"
-            )
-        add_camera_copy(rec, cam)
-        new = pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=im.image_id)
-        rec.add_image_with_trivial_frame(new, im.cam_from_world())
-    if rec.num_reg_images() < 2:
-        raise InputError(f"fewer than 2 images of the known-poses model {path} are readable in {images_dir}")
-    return rec
-
-
-def _write_database_layout(rec: Any, database_path: Path) -> None:
-    """Add the reconstruction's rigs, cameras, frames and images to a new database with the same ids.
-
-    Feature extraction then reuses these entries (it matches images by name), so the database ids equal
-    the model's ids, which ``triangulate_points`` requires.
-    """
-    import pycolmap
-
-    db = pycolmap.Database.open(str(database_path))
-    try:
-        for rig in rec.rigs.values():
-            db.write_rig(rig, use_rig_id=True)
-        for cam in rec.cameras.values():
-            db.write_camera(cam, use_camera_id=True)
-        for frame in rec.frames.values():
-            db.write_frame(frame, use_frame_id=True)
-        for im in rec.images.values():
-            db.write_image(im, use_image_id=True)
-    finally:
-        db.close()
-
-
-def _database_image_names(database_path: Path) -> set[str]:
-    import pycolmap
-
-    db = pycolmap.Database.open(str(database_path))
-    try:
-        return {im.name for im in db.read_all_images() if db.exists_keypoints(im.image_id)}
-    finally:
-        db.close()
-
-
-# ------------------------------------------------------------------------------------------------
-# The step
-# ------------------------------------------------------------------------------------------------
-def _block(m: re.Match[str]) -> tuple[float, float | None]:
-    i, n, j, k = (int(g) for g in m.groups())
-    return (i - 1) * k + (j - 1), n * k
-
-
-def _indexed(m: re.Match[str]) -> tuple[float, float | None]:
-    return int(m.group(1)) - 1, int(m.group(2))
-
-
-def _done(m: re.Match[str]) -> tuple[float, float | None]:
-    return int(m.group(1)), int(m.group(2))
 
 
 def check_input_folder(images_dir: Path, ws: Workspace) -> None:
@@ -536,13 +210,13 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
         n_reg, n_pts, err = _existing_model_summary(ws)
         if n_reg >= 2:
             con.info(
-                f"sfm: {ws.sparse_dir} already holds a model ({_plural(n_reg, 'image')}, {n_pts} points); "
+                f"sfm: {ws.sparse_dir} already holds a model ({plural(n_reg, 'image')}, {n_pts} points); "
                 "skipping (overwrite to recompute)"
             )
             return SfmResult(len(names), n_reg, n_pts, [], err, {"total": time.perf_counter() - t_start})
         # a truncated or empty model (a full disk, a killed copy) is not a finished step: redo it
         con.warn(
-            f"sfm: {ws.sparse_dir} holds no usable model ({_plural(n_reg, 'registered image')}); "
+            f"sfm: {ws.sparse_dir} holds no usable model ({plural(n_reg, 'registered image')}); "
             "recomputing it"
         )
         options = dataclasses.replace(options, overwrite=True)
@@ -554,11 +228,11 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
     if len(sizes) < 2:
         if not skipped:  # every image reads: there are just too few
             raise InputError(
-                f"{images_dir} holds {_plural(len(names), 'image')}; SfM needs at least 2 overlapping photos"
+                f"{images_dir} holds {plural(len(names), 'image')}; SfM needs at least 2 overlapping photos"
             )
-        what = f"only {len(sizes)} of {_plural(len(names), 'image')}" if sizes else "none of the images"
+        what = f"only {len(sizes)} of {plural(len(names), 'image')}" if sizes else "none of the images"
         raise InputError(
-            f"{what} in {images_dir} can be read; unreadable or corrupt: {_name_list(skipped)} "
+            f"{what} in {images_dir} can be read; unreadable or corrupt: {name_list(skipped)} "
             "(replace them with valid jpg/png/tif files; SfM needs at least 2 overlapping photos)"
         )
     for name in skipped:
@@ -569,11 +243,11 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
         from ..io.pose_import import known_poses_to_model
 
         model_dir = known_poses_to_model(Path(options.known_poses), ws.imported_poses_dir, images_dir)
-        known = _load_known_poses(model_dir, names, sizes, images_dir)
+        known = load_known_poses(model_dir, names, sizes, images_dir)
         use = sorted(known.images[i].name for i in known.reg_image_ids())
         if len(use) < len(sizes):
             con.info(
-                f"sfm: known poses cover {_plural(len(use), 'image')}; "
+                f"sfm: known poses cover {plural(len(use), 'image')}; "
                 f"ignoring the other {len(sizes) - len(use)} in {images_dir}"
             )
     else:
@@ -602,7 +276,7 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
         t0 = time.perf_counter()
         und = work / "undistorted"
         staged_sparse = work / "sparse"
-        with _colmap_call("reading the undistorted model", log_path):
+        with colmap_call("reading the undistorted model", log_path):
             rec = pycolmap.Reconstruction(str(und / "sparse"))
             staged_sparse.mkdir()
             rec.write_binary(str(staged_sparse))  # binary, whatever the undistorter wrote
@@ -697,14 +371,14 @@ def _run_colmap(
         )
     camera_mode = pycolmap.CameraMode.SINGLE if options.single_camera else pycolmap.CameraMode.AUTO
 
-    with colmap_output_to(log_path), con.progress() as bar, _LogProgress(log_path, bar) as logp:
+    with colmap_output_to(log_path), con.progress() as bar, LogProgress(log_path, bar) as logp:
         # -- features ------------------------------------------------------------------------------
         t0 = time.perf_counter()
         task = bar.add_task("extracting features", total=n)
-        logp.watch(task, r"Processed file \[(\d+)/(\d+)\]", _done)
-        with _colmap_call("feature extraction", log_path):
+        logp.watch(task, r"Processed file \[(\d+)/(\d+)\]", done_progress)
+        with colmap_call("feature extraction", log_path):
             if known is not None:
-                _write_database_layout(known, db_path)
+                write_database_layout(known, db_path)
             pycolmap.extract_features(
                 db_path,
                 images_dir,
@@ -714,7 +388,7 @@ def _run_colmap(
                 extraction_options=extraction,
                 device=pycolmap.Device.cpu,
             )
-            extracted = _database_image_names(db_path)
+            extracted = database_image_names(db_path)
         logp.unwatch()
         bar.update(task, completed=n)
         timings["extract"] = time.perf_counter() - t0
@@ -730,11 +404,11 @@ def _run_colmap(
         # -- matching ------------------------------------------------------------------------------
         t0 = time.perf_counter()
         task = bar.add_task(f"matching ({options.matcher})", total=None)
-        with _colmap_call("feature matching", log_path):
+        with colmap_call("feature matching", log_path):
             if options.matcher == "sequential":
                 seq = pycolmap.SequentialPairingOptions()
                 seq.overlap = int(options.overlap)
-                logp.watch(task, r"Processing image \[(\d+)/(\d+)\]", _indexed)
+                logp.watch(task, r"Processing image \[(\d+)/(\d+)\]", indexed_progress)
                 pycolmap.match_sequential(
                     db_path, matching_options=matching, pairing_options=seq, device=pycolmap.Device.cpu
                 )
@@ -763,7 +437,7 @@ def _run_colmap(
             else:
                 pairing = pycolmap.ExhaustivePairingOptions()
                 pairing.block_size = max(10, min(50, math.ceil(len(extracted) / 4)))  # finer progress
-                logp.watch(task, r"Processing block \[(\d+)/(\d+), (\d+)/(\d+)\]", _block)
+                logp.watch(task, r"Processing block \[(\d+)/(\d+), (\d+)/(\d+)\]", block_progress)
                 pycolmap.match_exhaustive(
                     db_path, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
                 )
@@ -776,7 +450,7 @@ def _run_colmap(
         if known is not None:
             task = bar.add_task("triangulating (known poses)", total=known.num_reg_images())
             logp.watch(task, r"Triangulating image #\d+", lambda m: (logp.count(), None))
-            with _colmap_call("triangulation with known poses", log_path):
+            with colmap_call("triangulation with known poses", log_path):
                 rec = pycolmap.triangulate_points(
                     known,
                     db_path,
@@ -801,7 +475,7 @@ def _run_colmap(
                 registered[0] += 1
                 bar.update(task, completed=min(registered[0], len(extracted)))
 
-            with _colmap_call("incremental mapping", log_path):
+            with colmap_call("incremental mapping", log_path):
                 models = pycolmap.incremental_mapping(
                     db_path,
                     images_dir,
@@ -826,16 +500,16 @@ def _run_colmap(
                     f"SfM split the photos into {len(models)} models; keeping the largest "
                     f"({n_reg} of {len(extracted)} images)"
                 )
-        with _colmap_call("writing the sparse model", log_path):
+        with colmap_call("writing the sparse model", log_path):
             rec.write_binary(str(raw))
 
         # -- undistortion --------------------------------------------------------------------------
         t0 = time.perf_counter()
         task = bar.add_task("undistorting", total=rec.num_reg_images())
-        logp.watch(task, r"Undistorting image \[(\d+)/(\d+)\]", _indexed)
+        logp.watch(task, r"Undistorting image \[(\d+)/(\d+)\]", indexed_progress)
         undistort = pycolmap.UndistortCameraOptions()
         undistort.max_image_size = int(options.max_image_size)
-        with _colmap_call("image undistortion", log_path):
+        with colmap_call("image undistortion", log_path):
             pycolmap.undistort_images(
                 work / "undistorted",
                 raw,
