@@ -29,8 +29,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from .errors import WorkspaceError
 
 if TYPE_CHECKING:  # numpy is imported where it is used: the CLI imports this module for --help
