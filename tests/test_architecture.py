@@ -1,4 +1,5 @@
-"""The module graph: no import circle, nothing imports the CLI, ``--help`` imports no torch."""
+"""The module graph: no import circle, subpackages import only downwards (``LAYERS``), learning only from
+the learned matcher and the CLI, nothing imports the CLI, ``--help`` imports no torch."""
 
 from __future__ import annotations
 
@@ -102,3 +103,53 @@ def test_help_imports_neither_torch_nor_numpy():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+# The subpackages from the bottom up: a module may import its own subpackage and those before it.
+# (``deepmvs_cli`` itself holds only ``__version__``; ``pipeline`` is ``deepmvs run`` / ``demo``.)
+LAYERS = ("core", "io", "sfm", "mvs", "fusion", "evaluation", "learning", "pipeline", "cli")
+# learning (the networks, training) sits above evaluation (training validates with its metrics and
+# synthetic scenes); below it, only the learned matcher reaches up to it, for its network.
+LEARNING_USERS = ("deepmvs_cli.mvs.matchers.learned", "deepmvs_cli.cli")
+
+
+def _layer(mod: str) -> int | None:
+    parts = mod.split(".")
+    if len(parts) < 2 or parts[1] == "__main__":
+        return None  # the package root and ``python -m deepmvs_cli``
+    return LAYERS.index(parts[1])
+
+
+def test_every_module_is_in_a_layer():
+    for mod in _graph(top_level_only=False):
+        parts = mod.split(".")
+        assert len(parts) < 2 or parts[1] in (*LAYERS, "__main__"), mod
+
+
+def test_subpackages_import_only_downwards():
+    upward = []
+    for mod, deps in _graph(top_level_only=False).items():
+        here = _layer(mod)
+        for dep in deps:
+            there = _layer(dep)
+            if here is None or there is None or there <= here:
+                continue
+            if dep.startswith("deepmvs_cli.learning.") and mod.startswith(LEARNING_USERS):
+                continue
+            upward.append(f"{mod} -> {dep}")
+    assert upward == []
+
+
+def test_learning_is_imported_only_by_the_learned_matcher_and_the_cli():
+    for mod, deps in _graph(top_level_only=False).items():
+        if mod.startswith(("deepmvs_cli.learning", *LEARNING_USERS)):
+            continue
+        assert not any(d.startswith("deepmvs_cli.learning") for d in deps), mod
+
+
+def test_at_most_eight_modules_beside_the_subpackages_and_none_over_700_lines():
+    assert len(list(PKG.glob("*.py"))) <= 8
+    long = {
+        str(p.relative_to(PKG)): n for p in PKG.rglob("*.py") if (n := len(p.read_text().splitlines())) > 700
+    }
+    assert long == {}

@@ -14,18 +14,9 @@ from click.testing import CliRunner
 from deepmvs_cli.cli.main import cli
 from deepmvs_cli.core.camera import Camera
 from deepmvs_cli.core.workspace import Workspace, write_npz
-from deepmvs_cli.evaluation.preview import (
-    Geometry,
-    RenderOptions,
-    ViewRequest,
-    camera_for,
-    contact_sheet,
-    load_geometry,
-    orbit_camera,
-    orbit_frame,
-    point_spacing,
-    render,
-)
+from deepmvs_cli.evaluation.contact_sheet import contact_sheet
+from deepmvs_cli.evaluation.preview import ViewRequest, camera_for, load_geometry, orbit_camera, orbit_frame
+from deepmvs_cli.evaluation.render import Geometry, RenderOptions, point_spacing, render
 from helpers import pinhole
 
 

@@ -17,13 +17,8 @@ from test_preview import build_tiny_workspace
 from deepmvs_cli.cli.main import cli
 from deepmvs_cli.core.errors import InputError
 from deepmvs_cli.core.workspace import Workspace, write_npz
-from deepmvs_cli.evaluation.report import (
-    THRESHOLDS,
-    ReportOptions,
-    build_report,
-    depth_completeness,
-    plot_curves,
-)
+from deepmvs_cli.evaluation.report import ReportOptions, build_report
+from deepmvs_cli.evaluation.report_stats import THRESHOLDS, depth_completeness, plot_curves
 
 CHROMIUM = Path("/usr/bin/chromium")
 

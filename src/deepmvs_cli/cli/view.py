@@ -105,14 +105,9 @@ def preview_cmd(
       deepmvs preview gt_mesh.ply -o mesh.png --width 1600
       deepmvs preview --sheet -w ws -o sheet.png --max-views 8
     """
-    from ..evaluation.preview import (
-        RenderOptions,
-        ViewRequest,
-        contact_sheet,
-        parse_color,
-        render_file,
-        write_png,
-    )
+    from ..evaluation.contact_sheet import contact_sheet
+    from ..evaluation.preview import ViewRequest, parse_color, render_file, write_png
+    from ..evaluation.render import RenderOptions
 
     ws = Workspace(workspace) if workspace is not None else None
     if sheet:
