@@ -1,21 +1,20 @@
 """How honest is the confidence? Sparsification on ../shared/data/demon_test_dev (given poses).
 
 Usage: .venv/bin/python benchmarks/confidence.py [--aggregate guided|sgm|none]
-       [--prior [--prior-options JSON]] [--train]
+       [--train]
 Every view of each sample gets a depth map (so each has its neighbour's map for the multi-view
 consistency check); view 0 is scored. Prints, per sample and on average, abs_rel of the most confident
 50 % of pixels and of all pixels, for the stored confidence (photometric x consistency) and for the
 photometric confidence alone (the CRF marginal). Height 480, max disparity 2, GT in [0.5, 10] m.
 
 ``--train``: the tuning set instead (no evaluation data): the 19 posed RGB-D pairs that
-``benchmarks/tune_prior.py`` draws from ``../shared/data/train`` by its fixed rule, scored the same way.
+``benchmarks/train_pairs.py`` draws from ``../shared/data/train`` by its fixed rule, scored the same way.
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
-import json
 import sys
 import tempfile
 from pathlib import Path
@@ -23,12 +22,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from deepmvs_cli.core.settings import DepthOptions, PriorOptions, SelectOptions
+from deepmvs_cli.core.settings import DepthOptions, SelectOptions
 from deepmvs_cli.core.workspace import Workspace
 from deepmvs_cli.evaluation.metrics import scored_pixels, sparsification_of_errors
 from deepmvs_cli.evaluation.samples import (
     load_demon_sample,
-    triangulate_posed_workspace,
     write_posed_workspace,
 )
 from deepmvs_cli.io.depthmap import read_arrays
@@ -45,14 +43,12 @@ def _up(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--aggregate", default="guided", choices=["none", "sgm", "guided"])
-    ap.add_argument("--prior", action="store_true", help="sfm --known-poses points, then depth --prior")
-    ap.add_argument("--prior-options", default="{}", help="PriorOptions fields as JSON")
-    ap.add_argument("--train", action="store_true", help="the train pairs of tune_prior.py instead")
+    ap.add_argument("--train", action="store_true", help="the train pairs of train_pairs.py instead")
     ap.add_argument("--keep", type=Path, help="keep the workspaces under this folder")
     args = ap.parse_args()
     if args.train:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
-        import tune_prior as tp
+        import train_pairs as tp
 
         if not tp.TRAIN.is_dir():
             sys.exit(f"skipped: {tp.TRAIN} not found")
@@ -70,8 +66,6 @@ def main() -> None:
         max_disparity=2.0,
         aggregate=args.aggregate,
         overwrite=True,
-        prior=args.prior,
-        prior_options=PriorOptions(**json.loads(args.prior_options)),
     )
     rows = []
     pooled: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -81,11 +75,8 @@ def main() -> None:
         for name, load in samples:
             s = load()
             ws = Workspace(root / name)
-            if args.prior:
-                triangulate_posed_workspace(ws, s)
-            else:
-                write_posed_workspace(ws, s, overwrite=True)
-                run_select(ws, SelectOptions())
+            write_posed_workspace(ws, s, overwrite=True)
+            run_select(ws, SelectOptions())
             run_depth(ws, [], True, opts)
             gt = s.depths[0]
             z = read_arrays(ws.depth_path(s.names[0]), ("disparity", "confidence", "confidence_photometric"))

@@ -1,21 +1,20 @@
 """abs_rel etc. on ../shared/data/demon_test_dev with the given poses (view 0 = reference).
 
 Usage: .venv/bin/python benchmarks/demon_dev.py [--method classical] [--image-height 480] [--no-crf]
-       [--aggregate none|sgm|guided] [--prior [--prior-options JSON]] [--no-pose-check]
+       [--aggregate none|sgm|guided] [--no-pose-check]
 Prints one row per sample and the per-group means (GT masked to [0.5, 10] m, max disparity 2).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from deepmvs_cli.core.settings import DepthOptions, PriorOptions
+from deepmvs_cli.core.settings import DepthOptions
 from deepmvs_cli.core.workspace import Workspace
 from deepmvs_cli.evaluation.runs import evaluate_posed_sample
 
@@ -29,8 +28,6 @@ def main() -> None:
     ap.add_argument("--no-crf", action="store_true")
     ap.add_argument("--no-subplane", action="store_true")
     ap.add_argument("--aggregate", default="guided", choices=["none", "sgm", "guided"])
-    ap.add_argument("--prior", action="store_true", help="sfm --known-poses points, then depth --prior")
-    ap.add_argument("--prior-options", default="{}", help="PriorOptions fields as JSON")
     ap.add_argument("--no-pose-check", action="store_true", help="sweep with the given poses as they are")
     args = ap.parse_args()
     if not DATA.is_dir():
@@ -42,9 +39,7 @@ def main() -> None:
         subplane=not args.no_subplane,
         aggregate=args.aggregate,
         device="auto",
-        prior=args.prior,
         pose_check=not args.no_pose_check,
-        prior_options=PriorOptions(**json.loads(args.prior_options)),
     )
     rows = []
     print(

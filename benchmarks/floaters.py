@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -35,11 +36,28 @@ import numpy as np
 
 from deepmvs_cli.core.camera import Camera
 from deepmvs_cli.core.images import read_rgb
-from deepmvs_cli.core.settings import DepthOptions, FuseOptions
+from deepmvs_cli.core.settings import DepthOptions, FuseOptions, SfmOptions
 from deepmvs_cli.core.workspace import Workspace
-from deepmvs_cli.evaluation.samples import PosedSample, triangulate_posed_workspace
+from deepmvs_cli.evaluation.samples import PosedSample, write_posed_workspace
 from deepmvs_cli.fusion.fuse import run_fuse
 from deepmvs_cli.mvs.stages import run_depth
+from deepmvs_cli.sfm.reconstruction import run_sfm
+from deepmvs_cli.sfm.select import run_select
+
+
+def triangulate_posed_workspace(ws: Workspace, sample: PosedSample) -> int:
+    """A posed sample (``PosedSample``) -> ``ws`` as ``sfm --known-poses`` makes it (images,
+    sparse points triangulated with the poses held fixed, views.json); returns the number of points.
+    How this benchmark gives a posed pair its sparse points, as a user would."""
+    with tempfile.TemporaryDirectory(prefix="deepmvs-posed-") as tmp:
+        posed = Workspace(Path(tmp) / "posed")
+        write_posed_workspace(posed, sample, overwrite=True)
+        res = run_sfm(posed.images_dir, ws, SfmOptions(known_poses=posed.sparse_dir, overwrite=True))
+        for name in sample.names:  # PINHOLE undistortion is the identity: keep the images' bytes
+            shutil.copyfile(posed.image_path(name), ws.image_path(name))
+    run_select(ws)
+    return int(res.num_points3D)
+
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 FLOAT_TOL = 0.05
@@ -59,7 +77,7 @@ TRAIN_CLIPS = [
 
 def train_clip(name: str, first: int, step: int, count: int) -> PosedSample:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import tune_prior as tp
+    import train_pairs as tp
 
     rgb, depth, K, poses = tp.load_sequence(tp.TRAIN / name)
     idx = list(range(first, min(len(rgb), first + step * count), step))
@@ -69,7 +87,7 @@ def train_clip(name: str, first: int, step: int, count: int) -> PosedSample:
         [f"{k:04d}.png" for k in idx],
         images,
         cams,
-        [tp._depth_m(depth[k]) for k in idx],
+        [tp.depth_m(depth[k]) for k in idx],
         [rgb[k] for k in idx],
     )
 

@@ -15,7 +15,7 @@ to the match at s = 1 and at the best s in [0.2, 5]. A pose that fits its own GT
 pixel at s = 1.
 
 ``--train``: the tuning set instead (no evaluation data): the 19 posed RGB-D pairs that
-``benchmarks/tune_prior.py`` draws from ``../shared/data/train`` by its fixed rule, each scored as a
+``benchmarks/train_pairs.py`` draws from ``../shared/data/train`` by its fixed rule, each scored as a
 DeMoN-style pair (max disparity 2, height 480, GT in [0.5, 10] m) with ``--no-pose-check`` and with
 the check: abs_rel per pair and the mean.
 """
@@ -38,7 +38,7 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demon_t
 
 def train() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import tune_prior as tp
+    import train_pairs as tp
 
     from deepmvs_cli.core.settings import DepthOptions
     from deepmvs_cli.core.workspace import Workspace

@@ -92,7 +92,7 @@ def test_lite2_volume_carries_the_zncc_channel_and_trains():
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in net.parameters())
     with torch.no_grad():
         assert torch.allclose(net.eval()(ref, nb[:, [1, 0]], hs[:, [1, 0]]), logits, atol=1e-4)
-    nz = build_model("lite2-no-zncc", num_planes=4)
+    nz = build_model("lite2", num_planes=4, zncc=False, zncc_skip=False)
     assert nz.enc_1[0].in_channels == 4 * 4 and net.enc_1[0].in_channels == 5 * 4
 
 

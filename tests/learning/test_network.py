@@ -13,8 +13,8 @@ from deepmvs_cli.core.camera import Camera
 from deepmvs_cli.core.errors import InputError
 from deepmvs_cli.learning import weights as W
 from deepmvs_cli.learning.grids import crop_neighbors, stride_matrix, translation_matrix, upsample_to
-from deepmvs_cli.learning.model_config import ModelConfig, get_config
-from deepmvs_cli.learning.network import PRESETS, build_model
+from deepmvs_cli.learning.model_config import MODEL_PRESETS, ModelConfig, get_config
+from deepmvs_cli.learning.network import build_model
 from deepmvs_cli.mvs.matchers import get_matcher
 from deepmvs_cli.mvs.matchers.learned import DeepMVSMatcher, axis_tiles
 from deepmvs_cli.mvs.sweep import build_sweep, warp_planes, warp_stack
@@ -91,8 +91,8 @@ def test_model_config_round_trip_and_unknown_keys():
         ModelConfig.from_dict({**cfg.to_dict(), "bogus": 1})
     with pytest.raises(ValueError):
         ModelConfig(name="x", arch="nope")
-    assert set(PRESETS) >= {"paper", "paper-stage1", "lite"}
-    assert PRESETS["paper"].size_multiple == 16 and PRESETS["lite"].size_multiple == 1
+    assert set(MODEL_PRESETS) >= {"paper", "paper-stage1", "lite"}
+    assert MODEL_PRESETS["paper"].size_multiple == 16 and MODEL_PRESETS["lite"].size_multiple == 1
 
 
 def test_warp_stack_equals_sweep_warp():

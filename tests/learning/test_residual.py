@@ -112,14 +112,14 @@ def test_an_untrained_residual_model_gives_the_classical_maps_bit_for_bit(posed_
 
 def test_a_train_checkpoint_loads_as_weights(tmp_path):
     from deepmvs_cli.learning.checkpoints import save_checkpoint
-    from deepmvs_cli.learning.train_config import PRESETS
+    from deepmvs_cli.learning.train_config import TRAIN_PRESETS
     from deepmvs_cli.learning.weights import load_weights
 
     torch.manual_seed(0)
     net = build_model("residual")
     torch.nn.init.normal_(net.out.weight, std=0.1)
     opt = torch.optim.Adam(net.parameters())
-    ck = save_checkpoint(tmp_path / "run", net, opt, 7, PRESETS["residual"], {})
+    ck = save_checkpoint(tmp_path / "run", net, opt, 7, TRAIN_PRESETS["residual"], {})
     loaded, meta = load_weights(ck)
     assert meta["step"] == 7 and meta["source"] == "train checkpoint"
     for k, v in net.state_dict().items():

@@ -27,7 +27,7 @@ from deepmvs_cli.learning.sources import ColmapGTSource, DemonSource, MVSSynthSo
 from deepmvs_cli.learning.streams import TrainStream, validation_batches
 from deepmvs_cli.learning.synth_source import SynthOptions, SynthSource, synth_sequence
 from deepmvs_cli.learning.train import lr_at, train
-from deepmvs_cli.learning.train_config import PRESETS, TrainConfig
+from deepmvs_cli.learning.train_config import TRAIN_PRESETS, TrainConfig
 from deepmvs_cli.learning.validation import forward, label_loss
 from deepmvs_cli.mvs.sweep import disparity_to_label, warp_planes
 from helpers import pinhole, render_plane, rot_y, texture
@@ -441,10 +441,10 @@ def test_init_copies_matching_names(tmp_path):
 
 
 def test_config_presets_overrides_and_schedule():
-    lite = PRESETS["lite"]
-    assert PRESETS["paper-stage1"].lr == 1e-5 and PRESETS["paper-stage1"].grad_clip == 1.0
-    assert PRESETS["paper-stage2"].lr == 1e-6 and PRESETS["paper-stage2"].grad_clip == 0.1
-    assert PRESETS["paper-stage1"].patch == (64, 64) and PRESETS["paper-stage1"].batch_size == 1
+    lite = TRAIN_PRESETS["lite"]
+    assert TRAIN_PRESETS["paper-stage1"].lr == 1e-5 and TRAIN_PRESETS["paper-stage1"].grad_clip == 1.0
+    assert TRAIN_PRESETS["paper-stage2"].lr == 1e-6 and TRAIN_PRESETS["paper-stage2"].grad_clip == 0.1
+    assert TRAIN_PRESETS["paper-stage1"].patch == (64, 64) and TRAIN_PRESETS["paper-stage1"].batch_size == 1
     c = lite.replace(patch="96x160", lr="1e-3", data="synth,demon:/x", image_size="none", photometric="false")
     assert c.patch == (96, 160) and c.lr == 1e-3 and c.data == ("synth", "demon:/x")
     assert c.image_size is None and c.photometric is False

@@ -16,7 +16,7 @@ from deepmvs_cli.learning.sampling import Frame, SampleOptions, fit_camera, fit_
 from deepmvs_cli.learning.sources import PosedRGBDSource, make_source
 from deepmvs_cli.learning.streams import TrainStream, holdout_batches
 from deepmvs_cli.learning.train import train
-from deepmvs_cli.learning.train_config import PRESETS, TrainConfig
+from deepmvs_cli.learning.train_config import TRAIN_PRESETS, TrainConfig
 
 pytestmark = pytest.mark.train  # `make test-fast` skips the training tests
 
@@ -162,12 +162,8 @@ def test_training_validates_on_the_held_out_sequence(tmp_path, root):
 
 
 def test_lite2_presets_and_their_checks(tmp_path):
-    cfg = PRESETS["lite2"]
+    cfg = TRAIN_PRESETS["lite2"]
     assert cfg.model == "lite2" and cfg.backbone_init == "imagenet" and cfg.holdout
-    assert (
-        PRESETS["lite2-no-zncc"].model == "lite2-no-zncc"
-        and PRESETS["lite2-random"].backbone_init == "random"
-    )
     with pytest.raises(InputError, match="one weight per data source"):
         cfg.validate()  # two weights, one default source: the user must name the data
     cfg.replace(data=("posed-rgbd:x", "synth")).validate()

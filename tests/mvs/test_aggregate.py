@@ -109,7 +109,7 @@ def test_sgm_is_independent_of_a_per_pixel_constant() -> None:
 
 
 def test_guided_filter_device_path_matches_the_opencv_path() -> None:
-    from deepmvs_cli.mvs.refine.aggregate import _guided_torch
+    from deepmvs_cli.mvs.refine.aggregate import guided_filter_torch
 
     rng = np.random.default_rng(5)
     image = rng.integers(0, 256, size=(30, 40, 3), dtype=np.uint8)
@@ -117,5 +117,5 @@ def test_guided_filter_device_path_matches_the_opencv_path() -> None:
     o = GuidedOptions(radius=3, eps=1e-3)
     grey = image.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32) / 255.0
     np.testing.assert_allclose(
-        _guided_torch(cost, grey, o).numpy(), guided_filter_cost(cost, image, o).numpy(), atol=2e-4
+        guided_filter_torch(cost, grey, o).numpy(), guided_filter_cost(cost, image, o).numpy(), atol=2e-4
     )

@@ -6,6 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from crf_reference import dense_crf_reference
 
 from deepmvs_cli.core.camera import Camera
 from deepmvs_cli.core.settings import CRFOptions
@@ -18,8 +19,8 @@ from deepmvs_cli.mvs.matchers.classical import (
     masked_zncc,
     valid_mask,
 )
-from deepmvs_cli.mvs.refine.aggregate import GuidedOptions, _grey, _guided_torch, guided_filter_cost
-from deepmvs_cli.mvs.refine.crf import dense_crf, dense_crf_reference
+from deepmvs_cli.mvs.refine.aggregate import GuidedOptions, _grey, guided_filter_cost, guided_filter_torch
+from deepmvs_cli.mvs.refine.crf import dense_crf
 from deepmvs_cli.mvs.sweep import build_sweep, sweep_homographies, warp_planes
 from helpers import pinhole, render_plane, rot_y, texture
 
@@ -104,7 +105,7 @@ def test_fast_guided_filter_cpu_matches_torch_and_keeps_constants():
     o = GuidedOptions(radius=4, eps=1e-3)
     cpu = guided_filter_cost(coarse, image, o)
     assert cpu.shape == (3, 40, 60)
-    dev = _guided_torch(coarse, _grey(image), o, (20, 30))
+    dev = guided_filter_torch(coarse, _grey(image), o, (20, 30))
     np.testing.assert_allclose(dev.numpy(), cpu.numpy(), atol=5e-4)
     const = guided_filter_cost(torch.full((2, 20, 30), 0.7), image, o)
     np.testing.assert_allclose(const.numpy(), 0.7, atol=1e-5)

@@ -19,14 +19,14 @@ def _print_presets() -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from ..learning.train_config import PRESETS, TrainConfig
+    from ..learning.train_config import TRAIN_PRESETS, TrainConfig
 
-    names = list(PRESETS)
+    names = list(TRAIN_PRESETS)
     t = Table(title="deepmvs train presets (--preset NAME, change any value with --set KEY=VALUE)")
     t.add_column("setting")
     for n in names:
         t.add_column(n)
-    dicts = {n: PRESETS[n].to_dict() for n in names}
+    dicts = {n: TRAIN_PRESETS[n].to_dict() for n in names}
     for key in TrainConfig().to_dict():
         t.add_row(key, *[str(dicts[n][key]) for n in names])
     Console(file=sys.stdout, soft_wrap=False, width=160).print(t)

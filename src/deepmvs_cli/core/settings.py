@@ -141,46 +141,6 @@ class CRFOptions:
 
 
 @dataclass(frozen=True)
-class PriorOptions:
-    """The sparse-point prior over the planes (:mod:`deepmvs_cli.mvs.prior`, ``depth --prior``).
-
-    Attributes:
-        weight: nats of the log-prior added to the matcher's grid log-probabilities (with
-            ``calibrate``: the largest weight tried).
-        sigma_px: spatial reach of a point's vote, in sweep-resolution pixels (Gaussian sigma).
-        sigma_planes: spread of a point's vote over the planes (Gaussian sigma, in planes).
-        global_weight: pseudo-count of the image-wide histogram of all the points in each pixel's mix.
-        half_mass: the prior's weight at a pixel is scaled by m / (m + half_mass), m the vote mass
-            there (about the number of points within ``sigma_px``); 0: no scaling.
-        floor: share of the uniform distribution in the prior (nothing is ruled out).
-        flat_power: the weight is scaled by (1 - p_max)^flat_power, p_max the matcher's best plane's
-            probability (0: the same weight everywhere).
-        edge_sigma: spread the votes edge-aware (a domain-transform recursive filter, Gastal and
-            Oliveira 2011, guided by the reference; colour sigma on 0-255 RGB), so that they stay on
-            their side of image edges; 0: an isotropic Gaussian.
-        error_gate: scale the weight by min(1, e / error_gate), e the local rate at which the box-averaged
-            evidence contradicts the points (``prior.evidence_error``): where the nearby points show
-            the matcher right, the prior keeps out; 0: no gate.
-        calibrate: choose the weight per view, the one (of ``weight`` x 0, 0.1, ..., 1) under which
-            the evidence plus the prior of the other points best predicts each point's plane.
-        min_points: fewer points in view: no prior (a warning).
-    """
-
-    # defaults: the best of the grids on 19 posed pairs of ../shared/data/train (benchmarks/tune_prior.py)
-    weight: float = 10.0
-    sigma_px: float = 40.0
-    sigma_planes: float = 1.0
-    global_weight: float = 0.1
-    half_mass: float = 0.3
-    floor: float = 0.05
-    flat_power: float = 0.0
-    edge_sigma: float = 0.0
-    error_gate: float = 0.2
-    calibrate: bool = True
-    min_points: int = 5
-
-
-@dataclass(frozen=True)
 class DepthOptions:
     """Options of the dense stages (:mod:`deepmvs_cli.mvs.stages`: sweep, infer, refine, depth)."""
 
@@ -288,8 +248,6 @@ class DepthOptions:
     two_pass_margin: float = 1.25
     memory_guard: bool = True  # refuse maps estimated not to fit in the available memory
     consistency: bool = True  # fold multi-view consistency into the confidence where neighbours have maps
-    # a weak prior over the planes from the reference's sparse points (prior.py), added before the
-    # aggregation; off by default: it does not win on every measured set (see prior.py)
     pose_check: bool = cli_field(
         True,
         "--pose-check/--no-pose-check",
@@ -297,14 +255,6 @@ class DepthOptions:
         help="Check each neighbour's given pose against SIFT matches with the reference; where it "
         "clearly misses them (SLAM/RGB-D poses), sweep with the re-estimated relative pose (given scale).",
     )
-    prior: bool = cli_field(
-        False,
-        "--prior/--no-prior",
-        group="range",
-        help="Prior over the planes from the view's sparse points, where the matcher contradicts them "
-        "(sfm --known-poses triangulates posed pairs; off: it does not win on every set).",
-    )
-    prior_options: PriorOptions = field(default_factory=PriorOptions)
 
     def matcher_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``matchers.get_matcher(self.method, ...)``."""

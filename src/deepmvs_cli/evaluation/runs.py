@@ -559,13 +559,10 @@ def score_posed_sample(
     options set one) and score it with :func:`image_metrics` (``seconds`` = the depth step)."""
     from ..mvs.stages import run_depth
     from ..sfm.select import run_select
-    from .samples import triangulate_posed_workspace, write_posed_workspace
+    from .samples import write_posed_workspace
 
-    if depth_options.prior:  # the prior needs sparse points: triangulate them as sfm --known-poses does
-        triangulate_posed_workspace(ws, sample)
-    else:
-        write_posed_workspace(ws, sample, overwrite=True)
-        run_select(ws, SelectOptions())
+    write_posed_workspace(ws, sample, overwrite=True)
+    run_select(ws, SelectOptions())
     if depth_options.max_disparity is None:
         depth_options = dataclasses.replace(depth_options, max_disparity=1.0 / min_depth)
     t0 = time.perf_counter()

@@ -7,7 +7,6 @@ convention; depth is z-depth in model units with 0 = invalid.
 from __future__ import annotations
 
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,24 +119,6 @@ def write_posed_workspace(ws: Workspace, sample: PosedSample, overwrite: bool = 
                 cv2.imwrite(str(out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     with atomic_dir(ws.sparse_dir) as tmp_sparse:
         write_model(tmp_sparse, sample.names, sample.cameras)
-
-
-def triangulate_posed_workspace(ws: Workspace, sample: PosedSample) -> int:
-    """A posed sample (datasets.PosedSample) -> ``ws`` as ``sfm --known-poses`` makes it (images,
-    sparse points triangulated with the poses held fixed, views.json); returns the number of points.
-    The benchmarks' way of giving a posed pair its sparse points, as a user would."""
-    from ..core.settings import SfmOptions
-    from ..sfm.reconstruction import run_sfm
-    from ..sfm.select import run_select
-
-    with tempfile.TemporaryDirectory(prefix="deepmvs-posed-") as tmp:
-        posed = Workspace(Path(tmp) / "posed")
-        write_posed_workspace(posed, sample, overwrite=True)
-        res = run_sfm(posed.images_dir, ws, SfmOptions(known_poses=posed.sparse_dir, overwrite=True))
-        for name in sample.names:  # PINHOLE undistortion is the identity: keep the images' bytes
-            shutil.copyfile(posed.image_path(name), ws.image_path(name))
-    run_select(ws)
-    return int(res.num_points3D)
 
 
 def _quat_to_R(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:

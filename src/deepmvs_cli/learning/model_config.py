@@ -38,7 +38,7 @@ VGG_FILE_NAME = "vgg19-dcbb9e9d.pth"  # torchvision's ImageNet weights, as kept 
 ARCHS = ("paper", "lite", "residual")
 
 
-AGGREGATIONS = ("unet", "plain")
+NETWORK_AGGREGATIONS = ("unet", "plain")
 
 
 VGG_INPUTS = ("imagenet", "raw")
@@ -139,9 +139,9 @@ class ModelConfig:
                 object.__setattr__(self, f.name, tuple(int(x) for x in v))
         if self.arch not in ARCHS:
             raise ValueError(f"ModelConfig.arch must be one of {ARCHS}, got {self.arch!r}")
-        if self.aggregation not in AGGREGATIONS:
+        if self.aggregation not in NETWORK_AGGREGATIONS:
             raise ValueError(
-                f"ModelConfig.aggregation must be one of {AGGREGATIONS}, got {self.aggregation!r}"
+                f"ModelConfig.aggregation must be one of {NETWORK_AGGREGATIONS}, got {self.aggregation!r}"
             )
         if self.backbone not in BACKBONES:
             raise ValueError(f"ModelConfig.backbone must be one of {BACKBONES}, got {self.backbone!r}")
@@ -203,7 +203,7 @@ class ModelConfig:
         return cls(**d)
 
 
-PRESETS: dict[str, ModelConfig] = {
+MODEL_PRESETS: dict[str, ModelConfig] = {
     "paper": ModelConfig(name="paper"),
     "paper-stage1": ModelConfig(name="paper-stage1", aggregation="plain", use_vgg=False),
     "lite": ModelConfig(
@@ -227,10 +227,21 @@ PRESETS: dict[str, ModelConfig] = {
 }
 
 
+# lite2: the lite network on an ImageNet MobileNetV2 stem (fine-tuned) with the classical ZNCC evidence
+# as an extra per-plane input (its ablations, measured and not shipped: docs/experiments.md).
+MODEL_PRESETS["lite2"] = replace(
+    MODEL_PRESETS["lite"], name="lite2", backbone="mobilenet_v2", zncc=True, zncc_skip=True
+)
+# residual: a plane-shared 3D correction added to the classical matcher's logits (learning.residual)
+MODEL_PRESETS["residual"] = ModelConfig(
+    name="residual", arch="residual", use_vgg=False, backbone="mobilenet_v2", vgg_buffer=()
+)
+
+
 def get_config(config: str | ModelConfig, **overrides: Any) -> ModelConfig:
     """A preset by name (or a config), with field overrides (e.g. ``num_planes=16`` for tests)."""
     if isinstance(config, str):
-        if config not in PRESETS:
-            raise ValueError(f"unknown model preset {config!r}; choose one of: {', '.join(PRESETS)}")
-        config = PRESETS[config]
+        if config not in MODEL_PRESETS:
+            raise ValueError(f"unknown model preset {config!r}; choose one of: {', '.join(MODEL_PRESETS)}")
+        config = MODEL_PRESETS[config]
     return replace(config, **overrides) if overrides else config

@@ -41,7 +41,6 @@ Two families (``ModelConfig.arch``):
 from __future__ import annotations
 
 import warnings
-from dataclasses import replace
 from typing import Any
 
 import torch
@@ -51,18 +50,7 @@ from torch import Tensor, nn
 from ..mvs.sweep import warp_stack
 from .backbones import MobileNetV2Stem, VGG19Features
 from .grids import luma_grid, plane_zncc, quarter_grid, regrid, stride_matrix, upsample_to
-from .model_config import IMAGENET_MEAN, IMAGENET_STD, PRESETS, VGG19_CHANNELS, ModelConfig, get_config
-
-# lite2: the lite network on an ImageNet MobileNetV2 stem (fine-tuned) with the classical ZNCC evidence
-# as an extra per-plane input; "lite2-no-zncc" is its ablation without the ZNCC input (the other
-# ablation, the same network from random weights, is a training setting: ``backbone_init="random"``).
-PRESETS["lite2"] = replace(PRESETS["lite"], name="lite2", backbone="mobilenet_v2", zncc=True, zncc_skip=True)
-PRESETS["lite2-no-zncc"] = replace(PRESETS["lite2"], name="lite2-no-zncc", zncc=False, zncc_skip=False)
-PRESETS["lite2-no-skip"] = replace(PRESETS["lite2"], name="lite2-no-skip", zncc_skip=False)
-# residual: a plane-shared 3D correction added to the classical matcher's logits (learning.residual)
-PRESETS["residual"] = ModelConfig(
-    name="residual", arch="residual", use_vgg=False, backbone="mobilenet_v2", vgg_buffer=()
-)
+from .model_config import IMAGENET_MEAN, IMAGENET_STD, VGG19_CHANNELS, ModelConfig, get_config
 
 
 def build_model(config: str | ModelConfig, **overrides: Any) -> DeepMVSNet:

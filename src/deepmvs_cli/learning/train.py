@@ -3,7 +3,8 @@
 Loss: cross-entropy over the D plane labels, pixels without GT ignored (label -1). Adam with
 gradient-norm clipping; stage 1 trains the pretraining network, stage 2 the full network initialised
 from stage 1 where parameter names (and shapes) match. Every value lives in the frozen
-:class:`TrainConfig`; :data:`PRESETS` holds the paper's two stages and a CPU-sized ``lite`` schedule.
+:class:`TrainConfig`; :data:`.train_config.TRAIN_PRESETS` holds the paper's two stages and a CPU-sized
+``lite`` schedule.
 
 Output folder ``OUT``::
 
@@ -79,7 +80,7 @@ def lr_at(config: TrainConfig, step: int) -> float:
 def build_network(config: TrainConfig) -> nn.Module:
     """The network preset ``config.model`` with ``num_planes`` = ``config.num_planes``; VGG-19 ImageNet
     weights loaded for the full network when :mod:`deepmvs_cli.learning.weights` can find them."""
-    from .network import PRESETS as MODEL_PRESETS
+    from .model_config import MODEL_PRESETS
     from .network import build_model
 
     if config.model not in MODEL_PRESETS:

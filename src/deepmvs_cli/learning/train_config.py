@@ -1,4 +1,4 @@
-"""Training settings: :class:`TrainConfig`, the :data:`PRESETS` and how ``deepmvs train`` resolves them.
+"""Training settings: :class:`TrainConfig`, the :data:`TRAIN_PRESETS` and how ``deepmvs train`` resolves them.
 
 Torch-free (the CLI imports it for ``--help``); :mod:`deepmvs_cli.learning.train` runs the training. The
 fields that ``deepmvs train`` exposes as flags carry their declaration (:func:`cli_field`); every
@@ -30,7 +30,7 @@ class TrainConfig:
 
     name: str = "custom"
     # model and initialisation
-    model: str = "lite"  # network preset (deepmvs_cli.learning.network.PRESETS)
+    model: str = "lite"  # network preset (learning.model_config.MODEL_PRESETS)
     init: str | None = None  # weights / checkpoint to initialise from where names match (stage 2)
     # MobileNetV2 stems: "imagenet" (torchvision's checkpoint, see weights.load_mobilenet_v2), "random",
     # or the path of a torchvision MobileNetV2 state_dict
@@ -224,7 +224,7 @@ _PAPER_STAGE1 = TrainConfig(
     num_workers=4,
 )
 
-PRESETS: dict[str, TrainConfig] = {
+TRAIN_PRESETS: dict[str, TrainConfig] = {
     "paper-stage1": _PAPER_STAGE1,
     # Stage 2: full network initialised from stage 1 (--init), Adam 1e-6, clip 0.1, 320k iterations.
     "paper-stage2": replace(_PAPER_STAGE1, name="paper-stage2", model="paper", lr=1e-6, grad_clip=0.1),
@@ -250,18 +250,6 @@ PRESETS: dict[str, TrainConfig] = {
         num_workers=1,
     ),
 }
-# Fine-tuning of ``lite`` (``--init`` its weights) for user-fixed depth ranges: 60 % of the samples take
-# a max disparity 1-10x the nearest point (scene in the low planes, as with ``--min-depth 0.5`` indoors),
-# and a quarter of the objects are untextured (textureless walls and tables at finite depth, not sky).
-PRESETS["lite-wide"] = replace(
-    PRESETS["lite"],
-    name="lite-wide",
-    steps=4000,
-    lr=3e-4,
-    warmup_steps=100,
-    max_disp_wide_prob=0.6,
-    synth_plain_prob=0.25,
-)
 
 
 # lite2: the lite network on an ImageNet MobileNetV2 stem with the classical ZNCC evidence as input,
@@ -270,8 +258,8 @@ PRESETS["lite-wide"] = replace(
 # crops need only half their pixels with GT; frames are fitted to 240 x 320 (a 96 x 128 patch then sees
 # a sizeable part of the scene; a step costs about 3-4 s on 2 CPU cores) and the neighbours are
 # cropped to what a patch samples; the two full-resolution ImageNet blocks stay fixed.
-PRESETS["lite2"] = replace(
-    PRESETS["lite"],
+TRAIN_PRESETS["lite2"] = replace(
+    TRAIN_PRESETS["lite"],
     name="lite2",
     model="lite2",
     data=("synth",),
@@ -291,18 +279,14 @@ PRESETS["lite2"] = replace(
     val_every=200,
     checkpoint_every=50,
 )
-# ablations of lite2 (docs/benchmarks.md): without the ZNCC input; the same network from random weights
-PRESETS["lite2-no-zncc"] = replace(PRESETS["lite2"], name="lite2-no-zncc", model="lite2-no-zncc")
-PRESETS["lite2-random"] = replace(PRESETS["lite2"], name="lite2-random", backbone_init="random")
-PRESETS["lite2-no-skip"] = replace(PRESETS["lite2"], name="lite2-no-skip", model="lite2-no-skip")
 
 
 # residual: a zero-initialised, plane-shared correction on top of the classical evidence (docs/network.md).
 # About 7 samples/s on the 2 CPU cores at 96 x 128 (8x lite2); half the samples synthetic (unlimited
 # scenes), the other half every real sequence but the two held out, whose 20 fixed samples each are
 # scored after the product's guided aggregation and CRF next to the classical pipeline's score.
-PRESETS["residual"] = replace(
-    PRESETS["lite2"],
+TRAIN_PRESETS["residual"] = replace(
+    TRAIN_PRESETS["lite2"],
     name="residual",
     model="residual",
     data_weights=(0.5, 0.5),
@@ -359,9 +343,9 @@ def resolve_config(
         console.info(f"train: settings from {saved}")
     else:
         name = preset or "lite"
-        if name not in PRESETS:
-            raise InputError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
-        config = PRESETS[name]
+        if name not in TRAIN_PRESETS:
+            raise InputError(f"unknown preset {name!r}; choose one of: {', '.join(TRAIN_PRESETS)}")
+        config = TRAIN_PRESETS[name]
     config = config.replace(**(changes or {})).replace(**(sets or {}))
     if config.model == "paper" and not config.init and not resuming:
         console.warn(

@@ -40,8 +40,8 @@ from torch import Tensor
 
 from ..core.errors import InputError
 from .backbones import VGG19Features
-from .model_config import MOBILENET_V2_FILE_NAME, VGG_FILE_NAME, ModelConfig, get_config
-from .network import PRESETS, DeepMVSNet, build_model
+from .model_config import MOBILENET_V2_FILE_NAME, MODEL_PRESETS, VGG_FILE_NAME, ModelConfig, get_config
+from .network import DeepMVSNet, build_model
 
 FORMAT = "deepmvs-cli/weights"
 VERSION = 1
@@ -385,4 +385,4 @@ def load_weights(path: Path | str, device: torch.device | str = "cpu") -> tuple[
 
 
 def preset_names() -> tuple[str, ...]:
-    return tuple(PRESETS)
+    return tuple(MODEL_PRESETS)

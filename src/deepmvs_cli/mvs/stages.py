@@ -35,7 +35,6 @@ from .consistency import update_consistency
 from .matchers import get_matcher
 from .memory import check_memory
 from .posecheck import checked_cameras, poses_from_mapping
-from .prior import apply_prior
 from .ranges import narrowed_range, view_max_disparity
 from .refine.crf import aggregate_and_refine
 from .status import consistency_pending
@@ -243,7 +242,6 @@ def run_depth(
                 del lp
                 sweep = sweep.with_max_disparity(narrow)
                 lp = _infer(matcher, sweep)
-        lp = apply_prior(lp, model, entry, sweep, options, meta_extra)  # --prior: the sparse points' planes
         t2 = time.perf_counter()
         res, steps = aggregate_and_refine(lp, sweep.ref_rgb, sweep.max_disparity, options)
         t4 = time.perf_counter()

@@ -38,8 +38,8 @@ import torch
 from ...core.devices import resolve_device
 from ...core.errors import InputError
 from ...learning.grids import translation_matrix
-from ...learning.model_config import VGG_INPUTS
-from ...learning.network import PRESETS, DeepMVSNet
+from ...learning.model_config import MODEL_PRESETS, VGG_INPUTS
+from ...learning.network import DeepMVSNet
 from ...learning.weights import load_vgg19, load_weights
 from ..sweep import PlaneSweep, warp_stack
 from .classical import ClassicalMatcher, upsample_planes
@@ -135,7 +135,7 @@ class DeepMVSMatcher:
 
     @staticmethod
     def _load(model: str, weights: Path | str | None) -> tuple[DeepMVSNet, dict[str, Any]]:
-        if model in PRESETS:
+        if model in MODEL_PRESETS:
             if weights is None:
                 weights = shipped_weights(model)
                 if weights is None:
@@ -147,7 +147,10 @@ class DeepMVSMatcher:
                         "or train one with `deepmvs train`"
                     )
             net, meta = load_weights(weights)
-            if net.config.arch != PRESETS[model].arch or net.config.aggregation != PRESETS[model].aggregation:
+            if (
+                net.config.arch != MODEL_PRESETS[model].arch
+                or net.config.aggregation != MODEL_PRESETS[model].aggregation
+            ):
                 raise InputError(
                     f"{weights}: these weights are for the {net.config.name!r} model, not {model!r}"
                 )
@@ -155,7 +158,7 @@ class DeepMVSMatcher:
         p = Path(model).expanduser()
         if not p.is_file():
             raise InputError(
-                f"DeepMVS model {model!r} is neither a preset ({', '.join(PRESETS)}) nor an existing "
+                f"DeepMVS model {model!r} is neither a preset ({', '.join(MODEL_PRESETS)}) nor an existing "
                 "weights file"
             )
         if weights is not None:

@@ -164,7 +164,7 @@ def guided_filter_cost(
     if (h, w) == (H, W) and options.subsample > 1:
         h, w = max(1, round(H / options.subsample)), max(1, round(W / options.subsample))
     if cost.device.type != "cpu":
-        return _guided_torch(cost, grey, options, (h, w))
+        return guided_filter_torch(cost, grey, options, (h, w))
     out = np.empty((D, H, W), np.float32)
     coarse = (h, w) != (H, W)
 
@@ -230,7 +230,7 @@ def guided_coefficients(
         list(pool.map(plane, range(D)))
 
 
-def _guided_torch(
+def guided_filter_torch(
     cost: torch.Tensor, grey: np.ndarray, options: GuidedOptions, hw: tuple[int, int] | None = None
 ) -> torch.Tensor:
     """The guided filter of :func:`guided_filter_cost` as whole-volume torch operations (GPU path),

@@ -26,31 +26,6 @@ def label_compatibility(num_labels: int, sigma: float) -> np.ndarray:
     return ((i[:, None] - i[None, :]) ** 2 / (2.0 * sigma**2)).astype(np.float32)
 
 
-def dense_crf_reference(
-    log_probs: torch.Tensor | np.ndarray, image: np.ndarray, options: CRFOptions = CRFOptions()
-) -> np.ndarray:
-    """pydensecrf's own D-label inference, the (D, H, W) float32 marginals Q (the definition that
-    :func:`dense_crf` reproduces; D x D compatibility products per pixel, so much slower)."""
-    import pydensecrf.densecrf as dcrf
-
-    lp = log_probs.detach().cpu().numpy() if isinstance(log_probs, torch.Tensor) else np.asarray(log_probs)
-    D, H, W = lp.shape
-    if image.shape[:2] != (H, W):
-        raise ValueError(f"guide image {image.shape[:2]} does not match the volume {(H, W)}")
-    unary = np.ascontiguousarray(np.clip(-lp, 0.0, 1e4).reshape(D, -1), dtype=np.float32)
-    crf = dcrf.DenseCRF2D(W, H, D)
-    crf.setUnaryEnergy(unary)
-    crf.addPairwiseBilateral(
-        sxy=options.sxy,
-        srgb=options.srgb,
-        rgbim=np.ascontiguousarray(image, dtype=np.uint8),
-        compat=label_compatibility(D, options.compat_sigma),
-        kernel=dcrf.KernelType.FULL_KERNEL,
-        normalization=dcrf.NormalizationType.NORMALIZE_SYMMETRIC,
-    )
-    return np.array(crf.inference(options.iterations), dtype=np.float32).reshape(D, H, W)
-
-
 class _BilateralFilter:
     """pydensecrf's permutohedral bilateral filter (symmetric normalisation) applied to two channels.
 
@@ -203,7 +178,7 @@ def dense_crf_logits(
 ) -> torch.Tensor:
     """DenseCRF mean field; returns the (D, H, W) float32 log-marginals up to a per-pixel constant.
 
-    The model is pydensecrf's (:func:`dense_crf_reference`): unary -log p (clipped to [0, 1e4]), one
+    The model is pydensecrf's (``tests/mvs/crf_reference.py``): unary -log p (clipped to [0, 1e4]), one
     bilateral kernel, compatibility mu(i, j) = (i - j)^2 / (2 sigma^2). Because mu is quadratic, the
     message sum_j mu(i, j) F(Q_j) = (i^2 F(1) - 2 i F(sum_j j Q_j) + F(sum_j j^2 Q_j)) / (2 sigma^2),
     and the last term does not depend on i: each iteration filters one channel (the mean label) instead
