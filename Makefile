@@ -25,7 +25,8 @@ $(STAMP): pyproject.toml Makefile
 demo: $(STAMP)
 	$(BIN)/deepmvs demo
 
-test: $(STAMP)
+# lint first: CI runs `make test`, so a lint error fails it
+test: lint
 	$(BIN)/python -m pytest -q tests
 
 # the quick loop while developing: no end-to-end, real-data or training tests (`make test` runs all)
@@ -34,6 +35,7 @@ test-fast: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff format --check src tests benchmarks
 
 clean-venv:
 	rm -rf $(VENV)

@@ -21,7 +21,7 @@ DEFAULT_METHOD = "classical"
 METHODS = ("classical", "deepmvs")
 DEVICES = ("auto", "cpu", "cuda")
 AGGREGATIONS = ("none", "sgm", "guided")
-SFM_MATCHERS = ("exhaustive", "sequential", "spatial")
+PAIR_STRATEGIES = ("exhaustive", "sequential", "spatial")  # `sfm --matcher`: which image pairs SfM matches
 MATCH_STRIDE = 2  # the classical matcher's grid (matching.ClassicalMatcher.stride)
 CRF_STRIDE = 4  # the DenseCRF iterations' grid (crf.refine; its 80 px wide messages are smooth there)
 
@@ -93,7 +93,7 @@ class SfmOptions:
     matcher: str = cli_field(
         "exhaustive",
         "--matcher",
-        choices=SFM_MATCHERS,
+        choices=PAIR_STRATEGIES,
         help="Pairs to match: every pair (cost grows as N^2), sequential (video frames in name order) or "
         "spatial (nearest camera positions: --known-poses or GPS EXIF); the last two grow as N x --overlap.",
     )

@@ -33,8 +33,7 @@ from typing import Any
 from ..core import console as con
 from ..core.console import name_list, plural
 from ..core.errors import InputError, PipelineError
-from ..core.settings import SFM_MATCHERS as MATCHERS
-from ..core.settings import SfmOptions
+from ..core.settings import PAIR_STRATEGIES, SfmOptions
 from ..core.workspace import Workspace, locked
 from .colmap_log import (
     LogProgress,
@@ -80,8 +79,8 @@ def validate_options(options: SfmOptions) -> SfmOptions:
     Raises:
         InputError: an option has an unusable value.
     """
-    if options.matcher not in MATCHERS:
-        raise InputError(f"unknown matcher {options.matcher!r}: use one of {', '.join(MATCHERS)}")
+    if options.matcher not in PAIR_STRATEGIES:
+        raise InputError(f"unknown matcher {options.matcher!r}: use one of {', '.join(PAIR_STRATEGIES)}")
     models = camera_model_names()
     model = str(options.camera_model).strip().upper()
     if model not in models:
