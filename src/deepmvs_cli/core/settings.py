@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 #: The matcher ``deepmvs depth`` uses unless ``--method`` says otherwise. It becomes the DeepMVS
-#: network once shipped weights beat classical matching on the dev data (docs/benchmarks.md).
+#: network once shipped weights beat classical matching on the dev data (docs/experiments.md).
 DEFAULT_METHOD = "classical"
 METHODS = ("classical", "deepmvs")
 DEVICES = ("auto", "cpu", "cuda")
@@ -186,7 +186,7 @@ class DepthOptions:
     )
     device: str = cli_field("auto", "--device", choices=DEVICES, help="Where the dense stages run.")
     # cost aggregation before the refinement: guided (cost filter, the default: it wins on every
-    # measured set, docs/benchmarks.md), sgm (semi-global, 8 paths) or none
+    # measured set, docs/experiments.md), sgm (semi-global, 8 paths) or none
     aggregate: str = cli_field(
         "guided",
         "--aggregate",

@@ -48,7 +48,7 @@ FIT_RATIO = 0.5
 #: with at least this many RANSAC inliers. Fewer are not enough: on 21 posed RGB-D pairs of the real
 #: training sequences with 15-29 inliers a minimum of 15 takes abs_rel from 0.399 to 0.375, but on 12
 #: such pairs of the rendered TartanAir sequence (exact poses; its few inliers include wrong matches
-#: that "miss" the exact pose by 0.5-6 px) from 0.249 to 0.485 (docs/benchmarks.md, pose check),
+#: that "miss" the exact pose by 0.5-6 px) from 0.249 to 0.485 (docs/experiments.md, pose check),
 MIN_INLIERS = 30
 #: and a change of at most this many degrees of rotation / translation direction.
 MAX_ROTATION_CHANGE = 5.0
