@@ -26,8 +26,8 @@ the same bytes whatever the map cache holds), else in slabs along its longest ax
 so the normals are the whole cloud's up to summation order; the PLY lists the points slab by slab).
 ``view`` (:func:`view_normals`) takes them from each view's own map as it is fused (in row bands, on
 the threads, while the next view is checked); the PLY is then its header and the spill file.
-``auto``: ``cloud`` when the cloud fits, else ``view``. ``--voxel-size`` down-samples the whole cloud
-in memory. :func:`fuse_maps` fuses maps already in memory.
+``auto`` (the default): ``view``. ``--voxel-size`` down-samples the whole cloud in memory and
+estimates its normals there, whatever ``--normals``. :func:`fuse_maps` fuses maps already in memory.
 """
 
 from __future__ import annotations
