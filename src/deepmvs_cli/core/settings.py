@@ -6,7 +6,7 @@ fields and turns the parsed values back into the dataclass. So an option's name,
 help live here only, and the stage functions take the dataclass (no click anywhere in the stages).
 
 This module imports neither torch nor click nor numpy: ``deepmvs --help`` reads it and stays fast.
-The stage modules re-export their dataclass (``from deepmvs_cli.mvs.stages import DepthOptions`` works).
+Every stage imports its dataclass from here, its one home (no re-exports).
 """
 
 from __future__ import annotations

@@ -36,7 +36,6 @@ import numpy as np
 
 from ..core.camera import Camera
 from ..core.errors import InputError
-from ..core.images import try_read_rgb
 from ..core.workspace import Workspace, atomic_path
 from .render import Geometry, RenderOptions, render
 
@@ -366,6 +365,3 @@ def render_file(
         "coverage": round(res.coverage, 4),
         "timings_s": {"load": t_load, **res.timings, "total": time.perf_counter() - t0},
     }
-
-
-read_image_rgb = try_read_rgb  # old name (images.try_read_rgb)

@@ -569,7 +569,6 @@ def run_export(
 
 __all__ = [
     "FORMATS",
-    "ExportOptions",
     "ExportReport",
     "depth_from_map",
     "export_colmap",
