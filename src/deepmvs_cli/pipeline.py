@@ -1,4 +1,4 @@
-"""Whole-pipeline runs: ``deepmvs run`` (resumable) and ``deepmvs demo`` (scored by :mod:`.eval`)."""
+"""Whole-pipeline runs: ``deepmvs run`` (resumable) and ``deepmvs demo`` (scored: :mod:`.evaluation.runs`)."""
 
 from __future__ import annotations
 

@@ -393,7 +393,7 @@ class Workspace:
         )
         return path
 
-    # --- exports, imports and meshes (export.py, poses_io.py, mesh.py) ---------------------------
+    # --- exports, imports and meshes (io/export.py, io/pose_import.py, fusion/mesh.py) ----------------
     # COLMAP's dense workspace is the workspace root itself: images/, sparse/, stereo/.
     @property
     def stereo_dir(self) -> Path:

@@ -135,7 +135,7 @@ def disparity_preview(disparity: np.ndarray, max_disparity: float) -> np.ndarray
 
 
 def write_depth(ws: Workspace, entry: Any, camera: Camera, result: Any, meta: dict[str, Any]) -> None:
-    """Write ``depth/<name>.npz`` of the views.json ``entry`` (a :class:`select_views.ViewEntry`, or
+    """Write ``depth/<name>.npz`` of the views.json ``entry`` (a :class:`.views.ViewEntry`, or
     its raw dict) and its ``.png`` preview (each atomically). ``result`` has ``disparity``,
     ``disparity_label`` and ``confidence`` (H x W)."""
     from .views import ViewEntry

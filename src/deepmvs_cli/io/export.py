@@ -1,4 +1,4 @@
-"""Export the depth maps to other tools' formats (COLMAP's fusion of them is in :mod:`.fuse`).
+"""Export the depth maps to other tools' formats (COLMAP fuses them: :mod:`..fusion.colmap_backend`).
 
 Formats (``deepmvs export -w WS --format ...``):
 

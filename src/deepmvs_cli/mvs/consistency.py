@@ -284,7 +284,7 @@ def update_consistency(
 ) -> list[str]:
     """Fold multi-view consistency into the confidence of the maps of ``names`` and of the maps that
     have one of them as a neighbour: confidence = photometric confidence x exp(-disagreement / 0.05),
-    the disagreement being :func:`fuse.depth_disagreement` against the view's first
+    the disagreement being :func:`depth_disagreement` against the view's first
     ``num_neighbors`` neighbours that have maps. The photometric confidence is kept as
     ``confidence_photometric`` (so this is idempotent) and the disagreement as ``disagreement``.
     Maps without any neighbour map keep their confidence. Returns the names updated. With

@@ -32,7 +32,7 @@ def view_max_disparity(
     """The sweep's maximum disparity: ``--max-disparity``, else views.json's (the sparse-point rule),
     else (no points) the same rule on the depths of the images' own SIFT matches triangulated with
     the neighbours (``matched``: a function giving them), else the baseline rule of
-    :func:`select_views.max_disparity_from_baseline`; the last two with a warning."""
+    :func:`..sfm.select.max_disparity_from_baseline`; the last two with a warning."""
     entry = ViewEntry.of(entry)
     if options.max_disparity is not None:
         if not (math.isfinite(options.max_disparity) and options.max_disparity > 0):

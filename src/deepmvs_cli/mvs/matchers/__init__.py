@@ -1,8 +1,8 @@
 """The matcher registry: ``get_matcher(name, **options)`` -> a matcher for the plane-sweep slot.
 
-Above both matchers in the import graph (:mod:`.matching`, the classical ZNCC one, and
-:mod:`.deep_matcher`, the network, which reuses the ZNCC primitives of :mod:`.matching`), so no
-module imports in a circle; the network code is only imported when asked for.
+Above both matchers in the import graph (:mod:`.classical`, the ZNCC one, and :mod:`.learned`, the
+networks, which reuse the ZNCC primitives of :mod:`.classical`), so no module imports in a circle; the
+network code is only imported when asked for.
 """
 
 from __future__ import annotations
