@@ -1,4 +1,4 @@
-"""Logging and progress, always on stderr (stdout carries data only)."""
+"""Logging and progress, always on stderr (stdout carries data only); message helpers (plural, name lists)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The one device rule: ``--device auto|cpu|cuda`` (or a ``torch.device``) -> a ``torch.device``."""
+"""The one device rule (``--device auto|cpu|cuda`` -> a ``torch.device``) and OpenBLAS thread control."""
 
 from __future__ import annotations
 
