@@ -1,8 +1,8 @@
 """abs_rel etc. on ../shared/data/demon_test_dev with the given poses (view 0 = reference).
 
 Usage: .venv/bin/python benchmarks/demon_dev.py [--method classical|deepmvs [--model PATH]]
-       [--image-height 480] [--no-crf] [--aggregate none|sgm|guided] [--prior [--prior-options JSON]]
-       [--no-pose-check] [--auto-range] [--samples mvs_000,sun3d_001]
+       [--image-height 480] [--no-crf] [--aggregate none|sgm|guided] [--no-pose-check] [--auto-range]
+       [--samples mvs_test_00011,sun3d_test_00004]
 Prints one row per sample and the per-group means (GT masked to [0.5, 10] m; max disparity 2, the
 protocol range, or with --auto-range the product's own range rule: points triangulated as
 ``sfm --known-poses`` does, select's range, no --max-disparity).
@@ -11,17 +11,15 @@ protocol range, or with --auto-range the product's own range rule: points triang
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from deepmvs_cli.depth import DepthOptions
-from deepmvs_cli.eval import evaluate_posed_sample
-from deepmvs_cli.settings import PriorOptions
-from deepmvs_cli.workspace import Workspace
+from deepmvs_cli.core.settings import DepthOptions
+from deepmvs_cli.core.workspace import Workspace
+from deepmvs_cli.evaluation.runs import evaluate_posed_sample
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demon_test_dev"
 
@@ -33,8 +31,6 @@ def main() -> None:
     ap.add_argument("--no-crf", action="store_true")
     ap.add_argument("--no-subplane", action="store_true")
     ap.add_argument("--aggregate", default="guided", choices=["none", "sgm", "guided"])
-    ap.add_argument("--prior", action="store_true", help="sfm --known-poses points, then depth --prior")
-    ap.add_argument("--prior-options", default="{}", help="PriorOptions fields as JSON")
     ap.add_argument("--no-pose-check", action="store_true", help="sweep with the given poses as they are")
     ap.add_argument("--model", default=None, help="--method deepmvs: a preset or a weights/checkpoint file")
     ap.add_argument("--auto-range", action="store_true", help="the product's range rule, not 1 / 0.5 m")
@@ -49,9 +45,7 @@ def main() -> None:
         subplane=not args.no_subplane,
         aggregate=args.aggregate,
         device="auto",
-        prior=args.prior,
         pose_check=not args.no_pose_check,
-        prior_options=PriorOptions(**json.loads(args.prior_options)),
         **({"model": args.model} if args.model else {}),
     )
     rows = []

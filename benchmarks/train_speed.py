@@ -22,9 +22,11 @@ from dataclasses import replace
 
 import torch
 
-from deepmvs_cli.train import build_network, forward, label_loss
-from deepmvs_cli.train_config import PRESETS
-from deepmvs_cli.train_data import TrainStream, make_source
+from deepmvs_cli.learning.sources import make_source
+from deepmvs_cli.learning.streams import TrainStream
+from deepmvs_cli.learning.train import build_network
+from deepmvs_cli.learning.train_config import TRAIN_PRESETS as PRESETS
+from deepmvs_cli.learning.validation import forward, label_loss
 
 
 def _batches(preset: str, data: list[str], patch: tuple[int, int], batch: int, count: int) -> list:

@@ -9,8 +9,8 @@ from typing import Any
 
 import click
 
-from ..errors import InputError
-from ..train_config import TrainConfig, parse_sets, resolve_config
+from ..core.errors import InputError
+from ..learning.train_config import TrainConfig, parse_sets, resolve_config
 from .base import command
 from .options import overrides, settings_options
 
@@ -19,14 +19,14 @@ def _print_presets() -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from ..train_config import PRESETS, TrainConfig
+    from ..learning.train_config import TRAIN_PRESETS, TrainConfig
 
-    names = list(PRESETS)
+    names = list(TRAIN_PRESETS)
     t = Table(title="deepmvs train presets (--preset NAME, change any value with --set KEY=VALUE)")
     t.add_column("setting")
     for n in names:
         t.add_column(n)
-    dicts = {n: PRESETS[n].to_dict() for n in names}
+    dicts = {n: TRAIN_PRESETS[n].to_dict() for n in names}
     for key in TrainConfig().to_dict():
         t.add_row(key, *[str(dicts[n][key]) for n in names])
     Console(file=sys.stdout, soft_wrap=False, width=160).print(t)
@@ -116,12 +116,12 @@ def train(
         changes["init"] = str(init)
     config = resolve_config(out, preset, bool(resume or resume_from), changes, parse_sets(sets))
 
-    from ..train import train as run_train
+    from ..learning.train import train as run_train
 
     res = run_train(config, out, resume=resume_from or resume, export=export)
     payload = dict(vars(res))
     if as_json:
-        from ..eval import clean
+        from ..evaluation.runs import clean
 
         click.echo(json.dumps(clean(payload), indent=2))
     else:
