@@ -14,6 +14,8 @@
 #               package; carry the file where that package is not installed)
 #   TRAIN_S     seconds of training (default 420, so the whole call stays under 10 minutes)
 #   BATCH       batch size on the GPU (default 32; CPU training uses 8)
+#   WORKERS     data loader workers (default 8: the device machine has 16 cores)
+#   SKIP_STAGES 1: no stage timings (a dry run of the mechanics on a CPU: DEVICE=cpu TRAIN_S=60 BATCH=2)
 # The device image has torch and opencv but not pycolmap / open3d / pydensecrf2: the stage timings then
 # report what failed and the training still runs (validation after the CRF needs pydensecrf2; without it
 # the run validates on the argmax only and says so).
@@ -27,14 +29,17 @@ DEST=${1:-${OUT:-runs/gpu}}
 DATA=${DATA:-../shared/data/train}
 TRAIN_S=${TRAIN_S:-420}
 BATCH=${BATCH:-32}
+WORKERS=${WORKERS:-8}
 DEVICE=${DEVICE:-cuda}
 [ -n "${MOBILENET:-}" ] && export DEEPMVS_MOBILENET_V2="$MOBILENET"
 mkdir -p "$DEST"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null || echo "no nvidia-smi"
 $PY -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available())"
 
-echo "== per-stage seconds of deepmvs depth on $DEVICE"
-timeout 120 $PY benchmarks/stages.py --device "$DEVICE" --repeats 2 2>&1 | tail -25 || echo "stages.py failed (see above)"
+if [ "${SKIP_STAGES:-0}" != "1" ]; then
+    echo "== per-stage seconds of deepmvs depth on $DEVICE"
+    timeout 120 $PY benchmarks/stages.py --device "$DEVICE" --repeats 2 2>&1 | tail -25 || echo "stages.py failed"
+fi
 
 echo "== training (residual preset, batch $BATCH, ${TRAIN_S} s)"
 RUN="$DEST/run"
@@ -52,7 +57,7 @@ if ! $PY -c "import pydensecrf.densecrf" 2>/dev/null; then
     ARGS+=(--set val_every=0)
 fi
 timeout --signal=INT "$TRAIN_S" $PY -m deepmvs_cli train -o "$RUN" --preset residual "${ARGS[@]}" --resume \
-    --device "$DEVICE" --batch-size "$BATCH" --workers 8 --set checkpoint_every=100
+    --device "$DEVICE" --batch-size "$BATCH" --workers "$WORKERS" --set checkpoint_every=100
 LAST=$(ls "$RUN"/checkpoints/step_*.pt 2>/dev/null | tail -1)
 if [ -n "$LAST" ]; then
     cp "$LAST" "$DEST/residual.pt"
