@@ -157,3 +157,36 @@ def test_report_says_which_given_poses_the_pose_check_corrected_or_found_off():
     )
     assert "4.03 px, 59 inliers → 0.22 px" in rows["pose of b.png"]
     assert "misses by 3.6 px" in rows["pose of c.png"] and "kept" in rows["pose of c.png"]
+
+
+def test_report_shows_the_cloud_fuse_wrote_wherever_o_put_it(tmp_path, tiny, monkeypatch):
+    """`fuse -o X` (relative, outside the workspace): the fusion log records X's absolute path and
+    the report shows X's point count and renders it; once X is gone, the page says so."""
+    from deepmvs_cli.evaluation.preview import ply_element_counts
+    from deepmvs_cli.evaluation.report_page import fmt_num
+
+    ws_src, _ = tiny
+    ws = Workspace(tmp_path / "ws")
+    for d in (ws_src.images_dir, ws_src.sparse_dir, ws_src.depth_dir):
+        shutil.copytree(d, ws.root / d.relative_to(ws_src.root))
+    shutil.copy(ws_src.views_path, ws.views_path)
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    r = CliRunner().invoke(cli, ["fuse", "-w", str(ws.root), "-o", "cloud.ply", "--min-views", "1"])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "elsewhere" / "cloud.ply"
+    assert out.is_file() and not ws.fused_path.exists()
+    n = ply_element_counts(out)["vertex"]
+    assert n > 100
+    log = ws.log_path("fuse").read_text()
+    assert f'"output": "{out.resolve()}"' in log
+    monkeypatch.chdir(tmp_path)  # the report is read from anywhere
+    res = build_report(ws)
+    page = Path(res.path).read_text()
+    assert res.cloud_rendered and "No fused cloud yet" not in page
+    assert re.search(rf'<div class="v">{re.escape(fmt_num(n))}</div><div class="k">fused points', page), page
+    assert str(out.resolve()) in page
+    assert list(ws.report_dir.rglob("cloud_0.jpg"))
+    out.unlink()
+    page = Path(build_report(ws).path).read_text()
+    assert "which is no longer there" in page and str(out.resolve()) in page

@@ -39,6 +39,7 @@ from .report_page import PageParts, esc, fmt_num, fmt_seconds, page_html, rel_hr
 from .report_stats import (
     PALETTE,
     depth_completeness,
+    fused_cloud,
     model_stats,
     plot_curves,
     read_json_or_none,
@@ -52,7 +53,7 @@ class ReportOptions:
     gt_scale: str = "median"  # "median" or "none"
     max_views: int = 100
     thumb_width: int = 256
-    cloud: bool = True  # render WS/fused.ply
+    cloud: bool = True  # render the cloud the last fusion wrote (its log's output; else WS/fused.ply)
     cloud_width: int = 960
 
 
@@ -201,19 +202,27 @@ def build_report(ws: Workspace, options: ReportOptions = ReportOptions()) -> Rep
 
 
 def _cloud_section(ws: Workspace, options: ReportOptions, save, model_views) -> tuple[str, bool, int | None]:  # noqa: ANN001
-    if not ws.fused_path.is_file():
+    cloud, gone = fused_cloud(ws)
+    if not cloud.is_file():
+        if gone is not None:
+            return (
+                f'<p class="warn">The last fusion wrote <code>{esc(gone)}</code>, which is no longer there: '
+                f"run <code>deepmvs fuse -w {esc(ws.root)}</code> again.</p>",
+                False,
+                None,
+            )
         return (
             f'<p class="muted">No fused cloud yet (<code>{esc(ws.fused_path.name)}</code>): run '
             f"<code>deepmvs fuse -w {esc(ws.root)}</code>.</p>",
             False,
             None,
         )
-    counts = ply_element_counts(ws.fused_path) or {}
+    counts = ply_element_counts(cloud) or {}
     n_points = counts.get("vertex")
     if not options.cloud:
         return '<p class="muted">Cloud rendering skipped (<code>--no-cloud</code>).</p>', False, n_points
     try:
-        geom = load_geometry(ws.fused_path)
+        geom = load_geometry(cloud)
         cams = {v.name: v.camera for v in model_views} or None
         figs = []
         size = frustum_size(geom, list(cams.values())) if cams else 0.0
@@ -233,16 +242,18 @@ def _cloud_section(ws: Workspace, options: ReportOptions, save, model_views) -> 
                 f'<figure><img src="{href}" alt="fused cloud {k}"><figcaption>{esc(cap)}; '
                 f"rendered in {fmt_seconds(res.seconds)}</figcaption></figure>"
             )
-        link = rel_href(ws.fused_path, ws.report_dir)
+        link = rel_href(cloud, ws.report_dir)
+        inside = cloud.resolve().parent == ws.root.resolve()
+        shown_as = cloud.name if inside else str(cloud)
         body = (
             f'<div class="renders">{"".join(figs)}</div><p class="muted">{esc(geom.describe())} in '
-            f'<a href="{link}"><code>{esc(ws.fused_path.name)}</code></a>'
+            f'<a href="{link}"><code>{esc(shown_as)}</code></a>'
             + ("; red frusta are the cameras (thick edge: image top)" if cams else "")
             + ".</p>"
         )
         return body, True, n_points or len(geom.points)
     except DeepMVSError as exc:
-        return f'<p class="warn">Could not render {esc(ws.fused_path)}: {esc(exc)}</p>', False, n_points
+        return f'<p class="warn">Could not render {esc(cloud)}: {esc(exc)}</p>', False, n_points
 
 
 def _view_row(

@@ -48,6 +48,25 @@ def read_json_or_none(path: Path) -> dict[str, Any] | None:
         return None
 
 
+FUSE_LOGS = ("fuse", "fuse_colmap")  # the steps that write a cloud (own backend, --backend colmap)
+
+
+def fused_cloud(ws: Workspace) -> tuple[Path, Path | None]:
+    """The cloud the last fusion wrote: the ``output`` its log records (``logs/fuse.json`` or
+    ``logs/fuse_colmap.json``, the newer one), whatever ``-o`` was; ``WS/fused.ply`` when no log names
+    one. Second: the logged path when that file is no longer there (None otherwise)."""
+    logs = [ws.log_path(s) for s in FUSE_LOGS if ws.log_path(s).is_file()]
+    for log in sorted(logs, key=lambda p: p.stat().st_mtime, reverse=True)[:1]:
+        doc = read_json_or_none(log) or {}
+        out = doc.get("output") or (doc.get("report") or {}).get("output")
+        if isinstance(out, str) and out:
+            path = Path(out)
+            if path.is_file():
+                return path, None
+            return ws.fused_path, path
+    return ws.fused_path, None
+
+
 def model_stats(ws: Workspace) -> dict[str, Any] | None:
     """Numbers of the workspace model (registered images, points, errors), or None without a model."""
     if not ws.has_model():

@@ -212,7 +212,7 @@ def fuse_colmap(
     rep = ColmapFuseReport(
         num_views=len(names),
         num_points=n,
-        output=str(out),
+        output=str(out.resolve()),
         neighbors=neighbors,
         options={
             "min_num_pixels": fo.min_num_pixels,
@@ -228,7 +228,8 @@ def fuse_colmap(
         "fuse_colmap",
         {**asdict(options), **rep.options, "neighbors": neighbors},
         rep.timings,
-        report={"num_points": n, "num_views": len(names), "output": str(out)},
+        output=rep.output,  # absolute: `deepmvs report` shows this cloud, wherever -o put it
+        report={"num_points": n, "num_views": len(names), "output": rep.output},
     )
     return rep
 

@@ -363,10 +363,14 @@ def run_fuse(
     finally:
         spill.close()
     t3 = time.perf_counter()
-    rep.output = str(out)
+    rep.output = str(out.resolve())
     rep.timings = {"load": t1 - t0, "fuse": t2 - t1, "normals_write": t3 - t2}
     ws.write_log(
-        "fuse", asdict(options), rep.timings, report={k: v for k, v in asdict(rep).items() if k != "timings"}
+        "fuse",
+        asdict(options),
+        rep.timings,
+        output=rep.output,  # absolute: `deepmvs report` shows this cloud, wherever -o put it
+        report={k: v for k, v in asdict(rep).items() if k != "timings"},
     )
     return rep
 
