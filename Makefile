@@ -6,7 +6,7 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.deepmvs-installed
 
-.PHONY: setup demo test test-fast lint clean-venv
+.PHONY: setup demo test test-deps test-fast lint clean-venv
 
 setup: $(STAMP)
 
@@ -25,12 +25,17 @@ $(STAMP): pyproject.toml Makefile
 demo: $(STAMP)
 	$(BIN)/deepmvs demo
 
+# the test set-up only: headless Chromium for the report rendering test (skipped without it);
+# `make demo` installs no browser
+test-deps: $(STAMP)
+	@sh scripts/ensure_system_deps.sh --test
+
 # lint first: CI runs `make test`, so a lint error fails it
-test: lint
+test: lint test-deps
 	$(BIN)/python -m pytest -q tests
 
 # the quick loop while developing: no end-to-end, real-data or training tests (`make test` runs all)
-test-fast: $(STAMP)
+test-fast: test-deps
 	$(BIN)/python -m pytest -q -m "not slow and not realdata and not train" tests
 
 lint: $(STAMP)

@@ -124,7 +124,7 @@ def test_plot_curves_draws_something():
 
 
 @pytest.mark.skipif(
-    not CHROMIUM.is_file(), reason="headless check needs /usr/bin/chromium (apt-get install chromium)"
+    not CHROMIUM.is_file(), reason="headless check needs /usr/bin/chromium (make test-deps installs it)"
 )
 def test_report_renders_in_headless_chromium(report, tmp_path):
     shot = tmp_path / "shot.png"
