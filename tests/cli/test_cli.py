@@ -123,3 +123,23 @@ def test_stdout_is_data_only(posed_ws):
         env=env,
     )
     assert p.returncode == 2 and p.stdout == "" and "error:" in p.stderr
+
+
+def test_max_megapixels_caps_the_map_and_an_explicit_image_height_wins(posed_ws):
+    """`--max-megapixels` sizes the maps (160 x 120 images: 0.005 MP gives 81 x 61); `--image-height`,
+    given, wins; a cap below 16 x 16 pixels is one error line."""
+    ws = str(posed_ws.root)
+    assert _run("select", "-w", ws).exit_code == 0
+    common = ["--ref", "a.png", "-w", ws, "--max-disparity", "0.6", "--num-disparities", "8", "--overwrite"]
+    res = _run("depth", *common, "--max-megapixels", "0.005")
+    assert res.exit_code == 0, res.output
+    assert np.load(posed_ws.depth_path("a.png"))["disparity"].shape == (61, 81)
+    res = _run("depth", *common, "--max-megapixels", "0.005", "--image-height", "60")
+    assert res.exit_code == 0, res.output
+    assert np.load(posed_ws.depth_path("a.png"))["disparity"].shape == (60, 80)
+    res = _run("depth", *common)  # the default cap is above 160 x 120: the images' size
+    assert res.exit_code == 0, res.output
+    assert np.load(posed_ws.depth_path("a.png"))["disparity"].shape == (120, 160)
+    _one_error_line(
+        _run("depth", *common, "--max-megapixels", "0.0001"), 2, "--max-megapixels 0.0001 is too small"
+    )

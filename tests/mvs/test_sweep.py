@@ -2,9 +2,12 @@ import numpy as np
 import torch
 
 from deepmvs_cli.core.camera import Camera
+from deepmvs_cli.core.settings import DepthOptions
 from deepmvs_cli.mvs.matchers.classical import ClassicalMatcher
+from deepmvs_cli.mvs.stages import map_pixels
 from deepmvs_cli.mvs.sweep import (
     build_sweep,
+    capped_size,
     decode_volume,
     disparity_to_label,
     encode_volume,
@@ -122,3 +125,46 @@ def test_image_height_shrinks_but_never_enlarges():
     K = small.ref_camera.K  # array-index pixel centres: c' + 0.5 = (c + 0.5) / 2
     np.testing.assert_allclose([K[0, 0], K[1, 1]], [ref.K[0, 0] / 2, ref.K[1, 1] / 2], rtol=1e-6)
     np.testing.assert_allclose(K[:2, 2] + 0.5, (ref.K[:2, 2] + 0.5) / 2, rtol=1e-6)
+
+
+def _phone_sweep(width: int, height: int, options: DepthOptions):
+    """A sweep of a (width x height) phone photo and its neighbour, sized as `depth` sizes it."""
+    K = np.array(
+        [[0.8 * max(width, height), 0, width / 2], [0, 0.8 * max(width, height), height / 2], [0, 0, 1]]
+    )
+    ref = Camera(K, np.c_[np.eye(3), np.zeros(3)], width, height)
+    nbr = Camera(K, np.c_[rot_y(0.05), [-0.3, 0.05, 0.02]], width, height)
+    img = np.zeros((height, width, 3), np.uint8)
+    return build_sweep(
+        img, ref, [img], [nbr], 1.0, 4, options.image_height or None, "cpu", map_pixels(options)
+    )
+
+
+def test_portrait_and_landscape_photos_give_maps_of_the_same_size():
+    """The default caps the pixel count: a 1080 x 1920 portrait photo gets the landscape one's map,
+    transposed (the height cap of old gave it 304 x 540, 0.16 MP), with at least 0.4 MP."""
+    opts = DepthOptions()
+    portrait, landscape = _phone_sweep(1080, 1920, opts), _phone_sweep(1920, 1080, opts)
+    assert portrait.hw == landscape.hw[::-1]
+    h, w = portrait.hw
+    assert 0.4e6 <= h * w <= opts.max_megapixels * 1e6 and h > w
+    assert portrait.ref_camera.height == h and portrait.nbr_cameras[0].width == w
+    assert abs(w / h - 1080 / 1920) < 2 / h  # aspect kept
+    # 4:3 too (a phone's main camera), either way round
+    assert _phone_sweep(3024, 4032, opts).hw == _phone_sweep(4032, 3024, opts).hw[::-1]
+    # an explicit --image-height wins: the height cap (a portrait map is then narrower)
+    assert _phone_sweep(1080, 1920, DepthOptions(image_height=540)).hw == (540, 304)
+    assert _phone_sweep(1920, 1080, DepthOptions(image_height=540)).hw == (540, 960)
+    # 0 keeps the size, whichever option says it
+    assert _phone_sweep(1080, 1920, DepthOptions(image_height=0)).hw == (1920, 1080)
+    assert _phone_sweep(1080, 1920, DepthOptions(max_megapixels=None)).hw == (1920, 1080)
+
+
+def test_capped_size_never_enlarges_and_stays_under_the_cap():
+    assert capped_size(480, 640, 0.52e6) == (480, 640)
+    for h, w in [(1080, 1920), (2128, 2832), (1063, 780), (100, 10000)]:
+        for cap in (0.3e6, 0.52e6, 0.8e6):
+            ch, cw = capped_size(h, w, cap)
+            assert ch * cw <= cap and (ch, cw) != (h, w)
+            assert (ch + 1) * (cw + 1) > cap  # the largest such size, up to the rounding
+            assert capped_size(w, h, cap) == (cw, ch)

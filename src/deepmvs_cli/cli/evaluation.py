@@ -60,6 +60,7 @@ from .options import settings_options, to_settings
     DepthOptions,
     only=(
         "num_disparities",
+        "max_megapixels",
         "image_height",
         "max_disparity",
         "num_neighbors",

@@ -23,6 +23,7 @@ DEVICES = ("auto", "cpu", "cuda")
 AGGREGATIONS = ("none", "sgm", "guided")
 PAIR_STRATEGIES = ("exhaustive", "sequential", "spatial")  # `sfm --matcher`: which image pairs SfM matches
 MATCH_STRIDE = 2  # the classical matcher's grid (matching.ClassicalMatcher.stride)
+DEFAULT_MAX_MEGAPIXELS = 0.52  # depth maps: 960 x 540 from a 1920 x 1080 photo, 540 x 960 from a portrait one
 CRF_STRIDE = 4  # the DenseCRF iterations' grid (crf.refine; its 80 px wide messages are smooth there)
 
 
@@ -171,12 +172,24 @@ class DepthOptions:
     )
     method_options: dict[str, Any] = field(default_factory=dict)  # more matcher parameters (e.g. window)
     num_disparities: int = cli_field(100, "--num-disparities", min=2, help="Sweep planes D.")
-    image_height: int | None = cli_field(
-        540,
-        "--image-height",
+    # the map size: at most max_megapixels pixels whichever way the photo was held (issue 25,
+    # docs/benchmarks.md "Map size"); an explicit --image-height wins (the height cap of old)
+    max_megapixels: float | None = cli_field(
+        DEFAULT_MAX_MEGAPIXELS,
+        "--max-megapixels",
+        type="float",
         min=0,
         zero_is_none=True,
-        help="Shrink taller images to this height (never enlarges; 0: keep), intrinsics scaled.",
+        help="Shrink larger images to at most this many million pixels, aspect kept (portrait and "
+        "landscape alike; never enlarges; 0: keep), intrinsics scaled. --image-height, if given, wins.",
+    )
+    image_height: int | None = cli_field(
+        None,
+        "--image-height",
+        type="int",
+        min=0,
+        help="Instead of --max-megapixels (this wins when given): shrink taller images to this height "
+        "(never enlarges; 0: keep the size), intrinsics scaled.",
     )
     max_disparity: float | None = cli_field(
         None, "--max-disparity", type="float", help="Override the estimated maximum disparity (1/depth)."

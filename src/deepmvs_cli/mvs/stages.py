@@ -44,6 +44,14 @@ SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
 MIN_IMAGE_HEIGHT = 16  # --image-height below this gives maps no later step can use (1 x 1: mesh died)
 
 
+def map_pixels(options: DepthOptions) -> float | None:
+    """The pixel cap of a map: ``--max-megapixels`` unless ``--image-height`` was given (it wins; 0
+    keeps the images' size); None: no pixel cap."""
+    if options.image_height is not None or not options.max_megapixels:
+        return None
+    return options.max_megapixels * 1e6
+
+
 def _image_for(ws: Workspace, name: str, camera: Camera) -> np.ndarray:
     return workspace_rgb(ws, name, camera)
 
@@ -89,8 +97,9 @@ def prepare_sweep(
         cams,
         view_max_disparity(entry, options, ref.camera, cams, matched),
         options.num_disparities,
-        options.image_height,
+        options.image_height or None,
         resolve_device(options.device),
+        map_pixels(options),
     )
 
 
@@ -155,6 +164,12 @@ def _run_per_ref(
         raise InputError(
             f"--image-height {options.image_height} is too small for a depth map: give at least "
             f"{MIN_IMAGE_HEIGHT} pixels, or 0 to keep the images' size"
+        )
+    pixels = map_pixels(options)
+    if pixels is not None and pixels < MIN_IMAGE_HEIGHT**2:
+        raise InputError(
+            f"--max-megapixels {options.max_megapixels:g} is too small for a depth map: give at least "
+            f"{MIN_IMAGE_HEIGHT**2 / 1e6:g}, or 0 to keep the images' size"
         )
     views = load_views(ws)
     entries = resolve_refs(views, refs, all_views)

@@ -17,6 +17,7 @@ mask, so that a legitimately mid-grey sample is never mistaken for "outside".
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
@@ -66,6 +67,27 @@ def resize_to_height(image: np.ndarray, camera: Camera, height: int) -> tuple[np
     interp = cv2.INTER_AREA if height < h else cv2.INTER_LINEAR
     out = cv2.resize(image, (new_w, height), interpolation=interp)
     return out, camera.resized(new_w, height)
+
+
+def capped_size(height: int, width: int, max_pixels: float) -> tuple[int, int]:
+    """(h, w) of an image of ``height`` x ``width`` shrunk to at most ``max_pixels`` pixels, aspect
+    kept (never enlarged). Symmetric in the two sides: a portrait and a landscape photo of the same
+    camera get the same map size, transposed."""
+    if height * width <= max_pixels:
+        return height, width
+    s = math.sqrt(max_pixels / (height * width))
+    return max(1, int(height * s)), max(1, int(width * s))
+
+
+def resize_to_pixels(image: np.ndarray, camera: Camera, max_pixels: float) -> tuple[np.ndarray, Camera]:
+    """Shrink to at most ``max_pixels`` pixels (:func:`capped_size`, INTER_AREA), intrinsics scaled
+    per axis; an image that already fits is returned as it is."""
+    h, w = image.shape[:2]
+    nh, nw = capped_size(h, w, max_pixels)
+    if (nh, nw) == (h, w):
+        return image, camera
+    out = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+    return out, camera.resized(nw, nh)
 
 
 def warp_stack(
@@ -210,9 +232,11 @@ def build_sweep(
     num_planes: int = 100,
     image_height: int | None = 540,
     device: torch.device | str = "cpu",
+    max_pixels: float | None = None,
 ) -> PlaneSweep:
-    """Shrink the images to at most ``image_height`` rows (intrinsics scaled; smaller images are never
-    enlarged: that adds work and no information) and set up the homographies.
+    """Shrink the images to at most ``image_height`` rows, else (``image_height`` None or 0) to at most
+    ``max_pixels`` pixels (intrinsics scaled; smaller images are never enlarged: that adds work and no
+    information) and set up the homographies. Neither: the images' own size.
 
     Args:
         ref_rgb, nbr_rgbs: (H, W, 3) uint8 RGB images at the resolution of their cameras.
@@ -223,6 +247,13 @@ def build_sweep(
         resized = [
             resize_to_height(im, cam, min(image_height, im.shape[0]))
             for im, cam in zip(nbr_rgbs, nbr_cameras, strict=True)
+        ]
+        nbr_rgbs = [r[0] for r in resized]
+        nbr_cameras = [r[1] for r in resized]
+    elif max_pixels:
+        ref_rgb, ref_camera = resize_to_pixels(ref_rgb, ref_camera, max_pixels)
+        resized = [
+            resize_to_pixels(im, cam, max_pixels) for im, cam in zip(nbr_rgbs, nbr_cameras, strict=True)
         ]
         nbr_rgbs = [r[0] for r in resized]
         nbr_cameras = [r[1] for r in resized]
