@@ -79,6 +79,31 @@ def test_camera_model_validation():
         sfm.validate_options(SfmOptions(matcher="vocab"))
     with pytest.raises(InputError, match="max image size"):
         sfm.validate_options(SfmOptions(max_image_size=0))
+    with pytest.raises(InputError, match="--max-num-features must be a positive count"):
+        sfm.validate_options(SfmOptions(max_num_features=0))
+
+
+def test_sift_options_reach_colmap(tmp_path, monkeypatch):
+    """--max-image-size and --max-num-features are what COLMAP's feature extraction is given."""
+    import pycolmap
+
+    seen = {}
+
+    def spy(*args, extraction_options, **kw):
+        seen["size"] = extraction_options.max_image_size
+        seen["features"] = extraction_options.sift.max_num_features
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(pycolmap, "extract_features", spy)
+    _noise_image(tmp_path / "img" / "a.png")
+    _noise_image(tmp_path / "img" / "b.png", seed=1)
+    with pytest.raises(PipelineError):
+        run_sfm(
+            tmp_path / "img",
+            Workspace(tmp_path / "ws"),
+            SfmOptions(max_image_size=1234, max_num_features=777),
+        )
+    assert seen == {"size": 1234, "features": 777}
 
 
 def test_bad_camera_model_leaves_workspace_untouched(tmp_path):

@@ -87,6 +87,8 @@ class SfmOptions:
             are triangulated with these poses and intrinsics held fixed instead of running incremental
             mapping. Only the model's images are used; ``camera_model`` and ``single_camera`` are ignored.
         overlap: sequential / spatial matchers: how many other images each image is matched with.
+        max_num_features: SIFT features kept per image (COLMAP's default 8192); matching costs grow
+            with its square.
         num_threads: CPU threads (-1: all cores).
         overwrite: recompute even if the workspace already holds a sparse model.
     """
@@ -101,6 +103,9 @@ class SfmOptions:
     camera_model: str = cli_field("SIMPLE_RADIAL", "--camera-model", help="COLMAP camera model for SfM.")
     single_camera: bool = cli_field(False, "--single-camera", help="All images share one camera.")
     max_image_size: int = cli_field(2000, "--max-image-size", min=100, help="SIFT and undistortion size.")
+    max_num_features: int = cli_field(
+        8192, "--max-num-features", min=64, help="SIFT features kept per image (the strongest)."
+    )
     known_poses: Path | None = cli_field(
         None,
         "--known-poses",

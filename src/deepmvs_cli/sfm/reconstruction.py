@@ -87,6 +87,8 @@ def validate_options(options: SfmOptions) -> SfmOptions:
         raise InputError(f"unknown camera model {options.camera_model!r}: use one of {', '.join(models)}")
     if int(options.max_image_size) < 1:
         raise InputError(f"max image size must be a positive number of pixels (got {options.max_image_size})")
+    if int(options.max_num_features) < 1:
+        raise InputError(f"--max-num-features must be a positive count (got {options.max_num_features})")
     if int(options.num_threads) == 0 or int(options.num_threads) < -1:
         raise InputError(
             f"num_threads must be -1 (all cores) or a positive count (got {options.num_threads})"
@@ -352,6 +354,7 @@ def _run_colmap(
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.use_gpu = False
     extraction.max_image_size = int(options.max_image_size)
+    extraction.sift.max_num_features = int(options.max_num_features)
     extraction.num_threads = nthreads
     matching = pycolmap.FeatureMatchingOptions()
     matching.use_gpu = False
