@@ -23,6 +23,7 @@ DEVICES = ("auto", "cpu", "cuda")
 AGGREGATIONS = ("none", "sgm", "guided")
 PAIR_STRATEGIES = ("exhaustive", "sequential", "spatial")  # `sfm --matcher`: which image pairs SfM matches
 MATCH_STRIDE = 2  # the classical matcher's grid (matching.ClassicalMatcher.stride)
+DEFAULT_MAX_MEGAPIXELS = 0.52  # depth maps: 960 x 540 from a 1920 x 1080 photo, 540 x 960 from a portrait one
 CRF_STRIDE = 4  # the DenseCRF iterations' grid (crf.refine; its 80 px wide messages are smooth there)
 
 
@@ -86,6 +87,8 @@ class SfmOptions:
             are triangulated with these poses and intrinsics held fixed instead of running incremental
             mapping. Only the model's images are used; ``camera_model`` and ``single_camera`` are ignored.
         overlap: sequential / spatial matchers: how many other images each image is matched with.
+        max_num_features: SIFT features kept per image (COLMAP's default 8192); matching costs grow
+            with its square.
         num_threads: CPU threads (-1: all cores).
         overwrite: recompute even if the workspace already holds a sparse model.
     """
@@ -100,6 +103,9 @@ class SfmOptions:
     camera_model: str = cli_field("SIMPLE_RADIAL", "--camera-model", help="COLMAP camera model for SfM.")
     single_camera: bool = cli_field(False, "--single-camera", help="All images share one camera.")
     max_image_size: int = cli_field(2000, "--max-image-size", min=100, help="SIFT and undistortion size.")
+    max_num_features: int = cli_field(
+        8192, "--max-num-features", min=64, help="SIFT features kept per image (the strongest)."
+    )
     known_poses: Path | None = cli_field(
         None,
         "--known-poses",
@@ -171,12 +177,24 @@ class DepthOptions:
     )
     method_options: dict[str, Any] = field(default_factory=dict)  # more matcher parameters (e.g. window)
     num_disparities: int = cli_field(100, "--num-disparities", min=2, help="Sweep planes D.")
-    image_height: int | None = cli_field(
-        540,
-        "--image-height",
+    # the map size: at most max_megapixels pixels whichever way the photo was held (issue 25,
+    # docs/benchmarks.md "Map size"); an explicit --image-height wins (the height cap of old)
+    max_megapixels: float | None = cli_field(
+        DEFAULT_MAX_MEGAPIXELS,
+        "--max-megapixels",
+        type="float",
         min=0,
         zero_is_none=True,
-        help="Shrink taller images to this height (never enlarges; 0: keep), intrinsics scaled.",
+        help="Shrink larger images to at most this many million pixels, aspect kept (portrait and "
+        "landscape alike; never enlarges; 0: keep), intrinsics scaled. --image-height, if given, wins.",
+    )
+    image_height: int | None = cli_field(
+        None,
+        "--image-height",
+        type="int",
+        min=0,
+        help="Instead of --max-megapixels (this wins when given): shrink taller images to this height "
+        "(never enlarges; 0: keep the size), intrinsics scaled.",
     )
     max_disparity: float | None = cli_field(
         None, "--max-disparity", type="float", help="Override the estimated maximum disparity (1/depth)."
