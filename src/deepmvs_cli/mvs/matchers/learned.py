@@ -139,7 +139,11 @@ class DeepMVSMatcher:
             if weights is None:
                 weights = shipped_weights(model)
                 if weights is None:
-                    extra = "" if model == "lite" else " (e.g. the authors' DeepMVS_final.model)"
+                    extra = {
+                        "paper": " (e.g. the authors' DeepMVS_final.model)",
+                        "paper-stage1": " (e.g. the authors' DeepMVS_final.model)",
+                        "residual": " (e.g. the committed checkpoint training/checkpoints/residual.pt)",
+                    }.get(model, "")
                     raise InputError(
                         f"no trained weights are shipped for the {model!r} DeepMVS model and none were "
                         "given: "
