@@ -290,7 +290,11 @@ TRAIN_PRESETS["residual"] = replace(
     TRAIN_PRESETS["lite2"],
     name="residual",
     model="residual",
-    data_weights=(0.5, 0.5),
+    # from step 2330: real 0.6 / synthetic 0.4 and 40 % untextured synthetic objects (was 0.5 / 0.5 and
+    # 20 %): by step 2000 the sky was answered at infinity but so were some textureless indoor
+    # surfaces (ScanNet abs_rel 0.235 classical -> 0.322), docs/model-card.md
+    data_weights=(0.6, 0.4),
+    synth_plain_prob=0.4,
     holdout="sun3d_studyroom_b,tum_fr3_cabinet",
     holdout_samples=20,
     val_patch=(192, 256),
