@@ -14,9 +14,7 @@ from torch import nn
 
 from ..core.errors import InputError
 from .train_config import TrainConfig
-from .weights import save_torch
-
-_CKPT_FORMAT = 1
+from .weights import CHECKPOINT_FORMAT, save_torch
 
 
 def _state_dict_of(path: Path) -> dict[str, torch.Tensor]:
@@ -122,7 +120,7 @@ def save_checkpoint(
     path = checkpoint_dir(out) / f"step_{step:08d}.pt"
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
-        "format": _CKPT_FORMAT,
+        "format": CHECKPOINT_FORMAT,
         "step": int(step),
         "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "model_config": model.config.to_dict() if hasattr(model, "config") else None,
@@ -142,6 +140,6 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001
         raise InputError(f"cannot read checkpoint {path}: {exc}") from exc
-    if not isinstance(ck, dict) or ck.get("format") != _CKPT_FORMAT:
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"{path} is not a deepmvs training checkpoint")
     return ck

@@ -30,10 +30,20 @@ from ..mvs.matchers.classical import ClassicalMatcher
 from ..mvs.sweep import PlaneSweep
 from .backbones import MobileNetV2Stem
 
+#: The classical matcher exactly as ``--method classical`` builds it with its defaults (stateless
+#: between calls: its thread-local buffers live inside ``grid_scores``).
+CLASSICAL = ClassicalMatcher()
+
 
 def classical_matcher() -> ClassicalMatcher:
-    """The classical matcher exactly as ``--method classical`` builds it with its defaults."""
-    return ClassicalMatcher()
+    """:data:`CLASSICAL`, the matcher whose evidence the correction is added to."""
+    return CLASSICAL
+
+
+def reference_rgb(ref: Tensor) -> np.ndarray:
+    """(3, H, W) reference in [-0.5, 0.5] -> (H, W, 3) contiguous uint8 (the CRF guide)."""
+    rgb = ((ref.detach().float().cpu().permute(1, 2, 0).numpy() + 0.5) * 255.0).clip(0, 255)
+    return np.ascontiguousarray(rgb.astype(np.uint8))
 
 
 def _conv3(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
@@ -65,7 +75,7 @@ class ResidualNet(nn.Module):
 
     @property
     def classical_temperature(self) -> float:
-        return classical_matcher().temperature
+        return CLASSICAL.temperature
 
     def reset_parameters(self) -> None:
         for m in self.modules():
@@ -82,11 +92,10 @@ class ResidualNet(nn.Module):
     def evidence(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
         """(B, 3, H, W), (B, N, 3, Hn, Wn), (B, N, D, 3, 3) -> (B, D, h, w) classical grid scores
         (cropping the neighbours does not pay here: the per-plane warps and box sums dominate)."""
-        matcher = classical_matcher()
         out = []
         for b in range(ref.shape[0]):
             sweep = sweep_from_batch(ref[b], nbrs[b], homographies[b])
-            out.append(matcher.grid_scores(sweep).to(ref.device))
+            out.append(CLASSICAL.grid_scores(sweep).to(ref.device))
         return torch.stack(out)
 
     # -- the correction ----------------------------------------------------------------------------------
@@ -94,8 +103,7 @@ class ResidualNet(nn.Module):
         """(B, 3, H, W) reference, (B, D, h, w) classical grid scores -> (B, D, h, w) correction."""
         B, D, h, w = scores.shape
         p = int(self.config.res_pool)
-        temp = classical_matcher().temperature
-        lp = torch.log_softmax(scores / temp, dim=1)
+        lp = torch.log_softmax(scores / CLASSICAL.temperature, dim=1)
         hc, wc = max(1, -(-h // p)), max(1, -(-w // p))
         s = F.adaptive_avg_pool2d(scores, (hc, wc))
         q = F.adaptive_avg_pool2d(lp.clamp_min(-30.0), (hc, wc)) / 10.0
@@ -122,7 +130,7 @@ class ResidualNet(nn.Module):
 
     def grid_logits(self, ref: Tensor, scores: Tensor) -> Tensor:
         """Classical logits (scores / temperature) + the correction, (B, D, h, w)."""
-        return scores / classical_matcher().temperature + self.correction(ref, scores)
+        return scores / CLASSICAL.temperature + self.correction(ref, scores)
 
     def forward(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
         scores = self.evidence(ref, nbrs, homographies)
@@ -136,10 +144,9 @@ def sweep_from_batch(ref: Tensor, nbrs: Tensor, homographies: Tensor) -> PlaneSw
     d x step; only the homographies and images are used by the classical matcher)."""
     ref = ref.detach().float().cpu()
     D = int(homographies.shape[1])
-    rgb = ((ref.permute(1, 2, 0).numpy() + 0.5) * 255.0).clip(0, 255).astype(np.uint8)
     return PlaneSweep(
         ref_image=ref,
-        ref_rgb=rgb,
+        ref_rgb=reference_rgb(ref),
         ref_camera=None,  # type: ignore[arg-type] - not used by the classical matcher
         nbr_images=[n.detach().float().cpu() for n in nbrs],
         nbr_cameras=[],

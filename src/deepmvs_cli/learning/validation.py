@@ -60,8 +60,6 @@ def validate(
 ) -> dict[str, float]:
     """Validation of the argmax prediction: loss, label accuracy, geometric error (mean |disp - disp_gt|
     over valid GT, sky included) and the depth metrics abs_rel / a1 (GT at infinity excluded)."""
-    from ..evaluation.metrics import depth_metrics
-
     was_training = model.training
     model.eval()
     acc: dict[str, list[float]] = {
@@ -84,16 +82,25 @@ def validate(
         vm = v.cpu().numpy()
         acc["val_geo"].append(float(np.abs(disp - gt)[vm].mean()))
         for i in range(disp.shape[0]):
-            with np.errstate(divide="ignore"):
-                pd = np.where(disp[i] > 0, 1.0 / np.maximum(disp[i], 1e-12), 0.0)
-                gd = np.where(vm[i] & (gt[i] > 0), 1.0 / np.maximum(gt[i], 1e-12), 0.0)
-            m = depth_metrics(pd, gd)
-            if m.get("n", 0):
+            m = _disparity_metrics(disp[i], gt[i], vm[i])
+            if m is not None:
                 acc["val_abs_rel"].append(m["abs_rel"])
                 acc["val_a1"].append(m["a1"])
     if was_training:
         model.train()
     return {k: float(np.mean(x)) if x else float("nan") for k, x in acc.items()}
+
+
+def _disparity_metrics(disp: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dict[str, float] | None:
+    """abs_rel, a1 ... of a predicted disparity map against the GT disparity where ``valid`` (GT at
+    infinity excluded; a prediction of 0 counts as the far end); None when no pixel is scored."""
+    from ..evaluation.metrics import depth_metrics
+
+    with np.errstate(divide="ignore"):
+        pd = np.where(disp > 0, 1.0 / np.maximum(disp, 1e-12), 0.0)
+        gd = np.where(valid & (gt > 0), 1.0 / np.maximum(gt, 1e-12), 0.0)
+    m = depth_metrics(pd, gd)
+    return m if m.get("n", 0) else None
 
 
 def holdout_names(config: TrainConfig) -> tuple[str, ...]:
@@ -135,8 +142,8 @@ def validate_refined(
     aggregation and the CRF exactly as ``deepmvs depth`` runs them (default options), then abs_rel / a1
     against the GT depth. ``classical``: the same with a zero correction (``--method classical``)."""
     from ..core.settings import DepthOptions
-    from ..evaluation.metrics import depth_metrics
     from ..mvs.refine.crf import aggregate_and_refine
+    from .residual import reference_rgb
 
     was_training = model.training
     model.eval()
@@ -149,15 +156,11 @@ def validate_refined(
         logits = scores / model.classical_temperature if classical else model.grid_logits(b["ref"], scores)
         for i in range(logits.shape[0]):
             lp = torch.log_softmax(logits[i].float().cpu(), dim=0)
-            rgb = ((b["ref"][i].cpu().permute(1, 2, 0).numpy() + 0.5) * 255).clip(0, 255).astype(np.uint8)
-            res, _ = aggregate_and_refine(lp, np.ascontiguousarray(rgb), float(b["max_disparity"][i]), opts)
-            gt = b["disparity"][i].cpu().numpy()
-            vm = b["valid"][i].cpu().numpy() & (gt > 0)
-            with np.errstate(divide="ignore"):
-                pd = np.where(res.disparity > 0, 1.0 / np.maximum(res.disparity, 1e-12), 0.0)
-                gd = np.where(vm, 1.0 / np.maximum(gt, 1e-12), 0.0)
-            m = depth_metrics(pd, gd)
-            if m.get("n", 0):
+            rgb = reference_rgb(b["ref"][i])
+            res, _ = aggregate_and_refine(lp, rgb, float(b["max_disparity"][i]), opts)
+            gt, valid = b["disparity"][i].cpu().numpy(), b["valid"][i].cpu().numpy()
+            m = _disparity_metrics(res.disparity, gt, valid)
+            if m is not None:
                 rel.append(m["abs_rel"])
                 a1.append(m["a1"])
     if was_training:

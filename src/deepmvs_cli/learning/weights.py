@@ -379,11 +379,14 @@ def read_weights(path: Path | str) -> tuple[ModelConfig, dict[str, Tensor], dict
     raise InputError(f"{p}: neither a deepmvs weights file nor a DeepMVS checkpoint in the authors' naming")
 
 
+CHECKPOINT_FORMAT = 1  # of ``deepmvs train`` checkpoints (learning.checkpoints writes them)
+
+
 def _is_train_checkpoint(obj: Any) -> bool:
     """A checkpoint of :func:`learning.train.save_checkpoint` (format 1) with its network config."""
     return (
         isinstance(obj, Mapping)
-        and obj.get("format") == 1
+        and obj.get("format") == CHECKPOINT_FORMAT
         and isinstance(obj.get("model"), Mapping)
         and isinstance(obj.get("model_config"), Mapping)
     )

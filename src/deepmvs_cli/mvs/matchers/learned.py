@@ -40,9 +40,10 @@ from ...core.errors import InputError
 from ...learning.grids import translation_matrix
 from ...learning.model_config import MODEL_PRESETS, VGG_INPUTS
 from ...learning.network import DeepMVSNet
+from ...learning.residual import classical_matcher
 from ...learning.weights import load_vgg19, load_weights
 from ..sweep import PlaneSweep, warp_stack
-from .classical import ClassicalMatcher, upsample_planes
+from .classical import upsample_planes
 
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 MODES = ("tiled", "full")
@@ -333,7 +334,7 @@ class ResidualMatcher:
 
     def __init__(self, loaded: DeepMVSMatcher) -> None:
         self.net, self.meta, self.device = loaded.net, loaded.meta, loaded.device
-        self.classical = ClassicalMatcher()
+        self.classical = classical_matcher()
 
     @property
     def config(self):  # noqa: ANN201 - ModelConfig
@@ -352,9 +353,8 @@ class ResidualMatcher:
         scores = self.classical.grid_scores(sweep)
         dev = self.device or sweep.ref_image.device
         self.net.to(dev)
-        corr = self.net.correction(sweep.ref_image.to(dev)[None], scores.to(dev)[None])[0]
-        out_dev = sweep.ref_image.device
-        return scores.to(out_dev) / self.classical.temperature + corr.float().to(out_dev)
+        logits = self.net.grid_logits(sweep.ref_image.to(dev)[None], scores.to(dev)[None])[0]
+        return logits.float().to(sweep.ref_image.device)
 
     def grid_log_probs(self, sweep: PlaneSweep) -> torch.Tensor:
         """(D, h, w) log-probabilities on the stride grid (the aggregation upsamples them)."""
