@@ -129,3 +129,73 @@ def test_a_train_checkpoint_loads_as_weights(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a torch file")
     with pytest.raises(InputError):
         load_weights(tmp_path / "junk.pt")
+
+
+def _scored_batch(seed: int = 0):
+    ref, nbrs, hom = _batch(B=2, N=2, D=12, seed=seed)
+    g = torch.Generator().manual_seed(seed + 1)
+    disparity = 0.2 + 0.6 * torch.rand(2, ref.shape[-2], ref.shape[-1], generator=g)
+    return {
+        "ref": ref,
+        "nbrs": nbrs,
+        "homographies": hom,
+        "disparity": disparity,
+        "valid": torch.ones_like(disparity, dtype=torch.bool),
+        "max_disparity": torch.ones(2),
+    }
+
+
+def test_weights_saved_before_logit_scale_load_at_scale_one(tmp_path):
+    from deepmvs_cli.learning.weights import load_weights
+
+    net = build_model("residual")
+    net.logit_scale.fill_(0.3)
+    old = {k: v for k, v in net.state_dict().items() if k != "logit_scale"}
+    fresh = build_model("residual")
+    fresh.logit_scale.fill_(0.7)
+    fresh.load_state_dict(old)  # strict: the pre-hook supplies the missing buffer
+    assert float(fresh.logit_scale) == 1.0
+    path = save_weights(net, tmp_path / "w.pt", {"data": "test"})
+    loaded, _ = load_weights(path)
+    assert float(loaded.logit_scale) == pytest.approx(0.3)  # saved with the weights
+    blob = torch.load(path, weights_only=False)
+    key = next(k for k in blob if isinstance(blob[k], dict) and "logit_scale" in blob[k])
+    del blob[key]["logit_scale"]
+    torch.save(blob, tmp_path / "old.pt")
+    assert float(load_weights(tmp_path / "old.pt")[0].logit_scale) == 1.0
+
+
+def test_the_matcher_hands_the_refinement_the_calibrated_logits(tmp_path):
+    torch.manual_seed(0)
+    net = build_model("residual").eval()
+    torch.nn.init.normal_(net.out.weight, std=0.05)
+    ref, nbrs, hom = _batch(N=2, D=12)
+    sweep = sweep_from_batch(ref[0], nbrs[0], hom[0])
+    one = get_matcher("deepmvs", model=str(save_weights(net, tmp_path / "a.pt", {"data": "t"})))
+    net.logit_scale.fill_(0.4)
+    scaled = get_matcher("deepmvs", model=str(save_weights(net, tmp_path / "b.pt", {"data": "t"})))
+    la, lb = one.grid_log_probs(sweep), scaled.grid_log_probs(sweep)
+    assert torch.allclose(lb, torch.log_softmax(0.4 * one.grid_logits(sweep), dim=0), atol=1e-5)
+    assert not torch.allclose(la, lb, atol=1e-3)
+    assert torch.equal(la.argmax(0), lb.argmax(0))  # a scale never moves the argmax
+
+
+def test_validation_calibrates_the_logit_scale_after_the_crf():
+    from deepmvs_cli.learning.validation import validate_refined
+
+    torch.manual_seed(0)
+    net = build_model("residual")
+    torch.nn.init.normal_(net.out.weight, std=0.2)
+    batches = [_scored_batch(0), _scored_batch(3)]
+    dev = torch.device("cpu")
+    single = {s: validate_refined(net, batches, dev, scales=(s,)) for s in (0.2, 1.0, 3.0)}
+    assert len({round(v["abs_rel"], 6) for v in single.values()}) > 1  # the scale matters here
+    best = validate_refined(net, batches, dev, scales=(0.2, 1.0, 3.0))
+    want = min(single, key=lambda s: single[s]["abs_rel"])
+    assert best["scale"] == want and best["abs_rel"] == single[want]["abs_rel"]
+    net.logit_scale.fill_(want)  # without scales: the model's own scale
+    assert validate_refined(net, batches, dev)["abs_rel"] == single[want]["abs_rel"]
+    cls = validate_refined(net, batches, dev, classical=True)
+    untrained = build_model("residual")
+    assert "scale" not in cls
+    assert cls["abs_rel"] == validate_refined(untrained, batches, dev)["abs_rel"]

@@ -8,6 +8,7 @@ import dataclasses
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from deepmvs_cli.core.camera import Camera
 from deepmvs_cli.core.errors import InputError
@@ -159,6 +160,38 @@ def test_training_validates_on_the_held_out_sequence(tmp_path, root):
     assert "hold_abs_rel" in log.splitlines()[0]
     with pytest.raises(InputError, match="no posed-rgbd data source"):
         train(cfg.replace(holdout="nope"), tmp_path / "run2", model=_tiny(), validation=[])
+
+
+def test_a_residual_run_calibrates_its_logit_scale_on_the_held_out_sequence(tmp_path, root):
+    from test_train import _cfg
+
+    from deepmvs_cli.learning.network import build_model
+    from deepmvs_cli.learning.residual import CALIBRATION_SCALES
+    from deepmvs_cli.learning.weights import load_weights
+
+    torch.manual_seed(0)
+    net = build_model("residual")
+    torch.nn.init.normal_(net.out.weight, std=0.2)  # a correction the scale matters for
+    cfg = _cfg(
+        model="residual",
+        steps=2,
+        lr=1e-6,
+        data=(f"posed-rgbd:{root}",),
+        holdout="seq_b",
+        holdout_samples=2,
+        val_every=2,
+        image_size=(64, 80),
+        min_valid=0.5,
+        val_patch=(32, 32),
+    )
+    res = train(cfg, tmp_path / "run", model=net, validation=[])
+    scale = res.validation["hold_crf_scale"]
+    assert scale in CALIBRATION_SCALES
+    assert np.isfinite(res.validation["hold_crf_abs_rel"])
+    assert np.isfinite(res.validation["hold_classical_abs_rel"])
+    assert "hold_crf_scale" in (tmp_path / "run" / "log.csv").read_text().splitlines()[0]
+    for name in ("best.pt", "checkpoints/step_00000002.pt"):
+        assert float(load_weights(tmp_path / "run" / name)[0].logit_scale) == pytest.approx(scale), name
 
 
 def test_lite2_presets_and_their_checks(tmp_path):

@@ -46,6 +46,7 @@ from .checkpoints import (
     load_checkpoint,
     save_checkpoint,
 )
+from .residual import CALIBRATION_SCALES
 from .sampling import SampleOptions
 from .sources import make_source
 from .streams import TrainStream, validation_batches
@@ -385,7 +386,9 @@ class _Run:
             if getattr(self.model, "config", None) is not None and self.model.config.arch == "residual":
                 if self.classical_score is None:  # fixed samples: the classical score never changes
                     self.classical_score = validate_refined(self.model, self.holdout, self.device, True)
-                rv = validate_refined(self.model, self.holdout, self.device)
+                # calibrate logit_scale on the held-out sequences; checkpoints save the chosen scale
+                rv = validate_refined(self.model, self.holdout, self.device, scales=CALIBRATION_SCALES)
+                self.model.logit_scale.fill_(rv["scale"])
                 last_val.update({f"hold_crf_{k}": v for k, v in rv.items()})
                 last_val.update({f"hold_classical_{k}": v for k, v in self.classical_score.items()})
         self.last_val = last_val

@@ -32,6 +32,7 @@ LOG_COLUMNS = (
     "hold_crf_a1",
     "hold_classical_abs_rel",
     "hold_classical_a1",
+    "hold_crf_scale",
 )
 
 

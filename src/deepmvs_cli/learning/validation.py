@@ -136,11 +136,17 @@ def _holdout_sequence(
 
 @torch.no_grad()
 def validate_refined(
-    model: nn.Module, batches: list[dict[str, torch.Tensor]], device: torch.device, classical: bool = False
+    model: nn.Module,
+    batches: list[dict[str, torch.Tensor]],
+    device: torch.device,
+    classical: bool = False,
+    scales: tuple[float, ...] | None = None,
 ) -> dict[str, float]:
     """The product's score of a residual model: each sample's grid log-probabilities through the guided
     aggregation and the CRF exactly as ``deepmvs depth`` runs them (default options), then abs_rel / a1
-    against the GT depth. ``classical``: the same with a zero correction (``--method classical``)."""
+    against the GT depth. ``classical``: the same with a zero correction (``--method classical``).
+    ``scales``: score the logits at each of these scales (the calibration of ``logit_scale``) and
+    return the best one's score with ``scale``; otherwise the model's own ``logit_scale`` is used."""
     from ..core.settings import DepthOptions
     from ..mvs.refine.crf import aggregate_and_refine
     from .residual import reference_rgb
@@ -148,24 +154,31 @@ def validate_refined(
     was_training = model.training
     model.eval()
     opts = DepthOptions()
-    rel: list[float] = []
-    a1: list[float] = []
+    if classical:
+        scales = (1.0,)
+    elif not scales:
+        scales = (float(model.logit_scale),)
+    rel: dict[float, list[float]] = {s: [] for s in scales}
+    a1: dict[float, list[float]] = {s: [] for s in scales}
     for b in batches:
         b = to_device(b, device)
         scores = model.evidence(b["ref"], b["nbrs"], b["homographies"])
         logits = scores / model.classical_temperature if classical else model.grid_logits(b["ref"], scores)
         for i in range(logits.shape[0]):
-            lp = torch.log_softmax(logits[i].float().cpu(), dim=0)
             rgb = reference_rgb(b["ref"][i])
-            res, _ = aggregate_and_refine(lp, rgb, float(b["max_disparity"][i]), opts)
             gt, valid = b["disparity"][i].cpu().numpy(), b["valid"][i].cpu().numpy()
-            m = _disparity_metrics(res.disparity, gt, valid)
-            if m is not None:
-                rel.append(m["abs_rel"])
-                a1.append(m["a1"])
+            for s in scales:
+                lp = torch.log_softmax(logits[i].float().cpu() * s, dim=0)
+                res, _ = aggregate_and_refine(lp, rgb, float(b["max_disparity"][i]), opts)
+                m = _disparity_metrics(res.disparity, gt, valid)
+                if m is not None:
+                    rel[s].append(m["abs_rel"])
+                    a1[s].append(m["a1"])
     if was_training:
         model.train()
-    return {
-        "abs_rel": float(np.mean(rel)) if rel else float("nan"),
-        "a1": float(np.mean(a1)) if a1 else float("nan"),
-    }
+    mean = {s: float(np.mean(rel[s])) if rel[s] else float("nan") for s in scales}
+    best = min(scales, key=lambda s: mean[s] if np.isfinite(mean[s]) else float("inf"))
+    out = {"abs_rel": mean[best], "a1": float(np.mean(a1[best])) if a1[best] else float("nan")}
+    if not classical:
+        out["scale"] = float(best)
+    return out
