@@ -126,16 +126,16 @@ def test_stale_temp_clean_up_never_deletes_through_a_symlinked_folder(done_ws, t
 
 
 # 3. trunc: a corrupt or empty map is not finished: status, depth's skip and fuse agree ------------
-@pytest.mark.parametrize("damage", ["half", "empty", "nan"])
+@pytest.mark.parametrize("damage", ["half", "empty", "nan", "negative"])
 def test_a_corrupt_map_is_recomputed_with_a_warning_not_skipped(done_ws, damage):
     from deepmvs_cli.core.workspace import write_npz
     from deepmvs_cli.mvs.status import workspace_status
 
     path = done_ws.depth_path("b.png")
-    if damage == "nan":  # a readable map without one valid pixel
+    if damage in ("nan", "negative"):  # a readable map without one valid pixel
         with np.load(path) as z:
             arrays = dict(z)
-        arrays["disparity"] = np.full_like(arrays["disparity"], np.nan)
+        arrays["disparity"] = np.full_like(arrays["disparity"], np.nan if damage == "nan" else -0.5)
         write_npz(path, **arrays)
     else:
         data = path.read_bytes()
