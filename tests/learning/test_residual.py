@@ -145,42 +145,7 @@ def _scored_batch(seed: int = 0):
     }
 
 
-def test_weights_saved_before_logit_scale_load_at_scale_one(tmp_path):
-    from deepmvs_cli.learning.weights import load_weights
-
-    net = build_model("residual")
-    net.logit_scale.fill_(0.3)
-    old = {k: v for k, v in net.state_dict().items() if k != "logit_scale"}
-    fresh = build_model("residual")
-    fresh.logit_scale.fill_(0.7)
-    fresh.load_state_dict(old)  # strict: the pre-hook supplies the missing buffer
-    assert float(fresh.logit_scale) == 1.0
-    path = save_weights(net, tmp_path / "w.pt", {"data": "test"})
-    loaded, _ = load_weights(path)
-    assert float(loaded.logit_scale) == pytest.approx(0.3)  # saved with the weights
-    blob = torch.load(path, weights_only=False)
-    key = next(k for k in blob if isinstance(blob[k], dict) and "logit_scale" in blob[k])
-    del blob[key]["logit_scale"]
-    torch.save(blob, tmp_path / "old.pt")
-    assert float(load_weights(tmp_path / "old.pt")[0].logit_scale) == 1.0
-
-
-def test_the_matcher_hands_the_refinement_the_calibrated_logits(tmp_path):
-    torch.manual_seed(0)
-    net = build_model("residual").eval()
-    torch.nn.init.normal_(net.out.weight, std=0.05)
-    ref, nbrs, hom = _batch(N=2, D=12)
-    sweep = sweep_from_batch(ref[0], nbrs[0], hom[0])
-    one = get_matcher("deepmvs", model=str(save_weights(net, tmp_path / "a.pt", {"data": "t"})))
-    net.logit_scale.fill_(0.4)
-    scaled = get_matcher("deepmvs", model=str(save_weights(net, tmp_path / "b.pt", {"data": "t"})))
-    la, lb = one.grid_log_probs(sweep), scaled.grid_log_probs(sweep)
-    assert torch.allclose(lb, torch.log_softmax(0.4 * one.grid_logits(sweep), dim=0), atol=1e-5)
-    assert not torch.allclose(la, lb, atol=1e-3)
-    assert torch.equal(la.argmax(0), lb.argmax(0))  # a scale never moves the argmax
-
-
-def test_validation_calibrates_the_logit_scale_after_the_crf():
+def test_validation_scores_after_the_crf_and_probes_logit_scales():
     from deepmvs_cli.learning.validation import validate_refined
 
     torch.manual_seed(0)
@@ -188,14 +153,32 @@ def test_validation_calibrates_the_logit_scale_after_the_crf():
     torch.nn.init.normal_(net.out.weight, std=0.2)
     batches = [_scored_batch(0), _scored_batch(3)]
     dev = torch.device("cpu")
-    single = {s: validate_refined(net, batches, dev, scales=(s,)) for s in (0.2, 1.0, 3.0)}
-    assert len({round(v["abs_rel"], 6) for v in single.values()}) > 1  # the scale matters here
-    best = validate_refined(net, batches, dev, scales=(0.2, 1.0, 3.0))
-    want = min(single, key=lambda s: single[s]["abs_rel"])
-    assert best["scale"] == want and best["abs_rel"] == single[want]["abs_rel"]
-    net.logit_scale.fill_(want)  # without scales: the model's own scale
-    assert validate_refined(net, batches, dev)["abs_rel"] == single[want]["abs_rel"]
+    plain = validate_refined(net, batches, dev)
+    assert set(plain) == {"abs_rel", "a1"} and np.isfinite(plain["abs_rel"])
+    probed = validate_refined(net, batches, dev, scales=(0.2, 3.0))
+    assert probed["abs_rel"] == plain["abs_rel"] and probed["a1"] == plain["a1"]  # scale 1 as used
+    singles = {}
+    for s in (0.2, 3.0):  # a probe is the logits times s
+        singles[s] = validate_refined(_Scaled(net, s), batches, dev)["abs_rel"]
+    singles[1.0] = plain["abs_rel"]
+    assert len({round(v, 6) for v in singles.values()}) > 1  # the scale matters on these samples
+    want = min(singles, key=singles.get)
+    assert probed["best_scale"] == want and probed["best_abs_rel"] == pytest.approx(singles[want])
     cls = validate_refined(net, batches, dev, classical=True)
-    untrained = build_model("residual")
-    assert "scale" not in cls
-    assert cls["abs_rel"] == validate_refined(untrained, batches, dev)["abs_rel"]
+    assert set(cls) == {"abs_rel", "a1"}
+    assert cls["abs_rel"] == validate_refined(build_model("residual"), batches, dev)["abs_rel"]
+
+
+class _Scaled(torch.nn.Module):
+    """A residual net whose grid logits are multiplied by ``s`` (what a probe scores)."""
+
+    def __init__(self, net, s):
+        super().__init__()
+        self.net, self.s = net, s
+        self.classical_temperature = net.classical_temperature
+
+    def evidence(self, *a):
+        return self.net.evidence(*a)
+
+    def grid_logits(self, ref, scores):
+        return self.net.grid_logits(ref, scores) * self.s

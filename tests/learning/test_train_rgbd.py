@@ -162,16 +162,15 @@ def test_training_validates_on_the_held_out_sequence(tmp_path, root):
         train(cfg.replace(holdout="nope"), tmp_path / "run2", model=_tiny(), validation=[])
 
 
-def test_a_residual_run_calibrates_its_logit_scale_on_the_held_out_sequence(tmp_path, root):
+def test_a_residual_run_scores_the_held_out_sequence_after_the_crf(tmp_path, root):
     from test_train import _cfg
 
     from deepmvs_cli.learning.network import build_model
-    from deepmvs_cli.learning.residual import CALIBRATION_SCALES
-    from deepmvs_cli.learning.weights import load_weights
+    from deepmvs_cli.learning.validation import SCALE_PROBES
 
     torch.manual_seed(0)
     net = build_model("residual")
-    torch.nn.init.normal_(net.out.weight, std=0.2)  # a correction the scale matters for
+    torch.nn.init.normal_(net.out.weight, std=0.2)
     cfg = _cfg(
         model="residual",
         steps=2,
@@ -184,14 +183,12 @@ def test_a_residual_run_calibrates_its_logit_scale_on_the_held_out_sequence(tmp_
         min_valid=0.5,
         val_patch=(32, 32),
     )
-    res = train(cfg, tmp_path / "run", model=net, validation=[])
-    scale = res.validation["hold_crf_scale"]
-    assert scale in CALIBRATION_SCALES
-    assert np.isfinite(res.validation["hold_crf_abs_rel"])
-    assert np.isfinite(res.validation["hold_classical_abs_rel"])
-    assert "hold_crf_scale" in (tmp_path / "run" / "log.csv").read_text().splitlines()[0]
-    for name in ("best.pt", "checkpoints/step_00000002.pt"):
-        assert float(load_weights(tmp_path / "run" / name)[0].logit_scale) == pytest.approx(scale), name
+    v = train(cfg, tmp_path / "run", model=net, validation=[]).validation
+    for k in ("hold_crf_abs_rel", "hold_classical_abs_rel", "hold_crf_best_abs_rel"):
+        assert np.isfinite(v[k]), k
+    assert v["hold_crf_best_scale"] in SCALE_PROBES and v["hold_crf_best_abs_rel"] <= v["hold_crf_abs_rel"]
+    header = (tmp_path / "run" / "log.csv").read_text().splitlines()[0].split(",")
+    assert {"hold_crf_abs_rel", "hold_crf_best_scale", "hold_crf_best_abs_rel"} <= set(header)
 
 
 def test_lite2_presets_and_their_checks(tmp_path):

@@ -14,13 +14,6 @@ classical log-probability (how peaked the evidence is there), an indicator of pl
 infinity whatever the range: the sky), and ImageNet MobileNetV2 features of the reference broadcast
 along the planes (what the pixel shows: sky, wall, thin pole). The neighbours enter only through the
 classical top-k mean, so the network is order invariant and takes any N >= 1.
-
-The product's refinement (guided aggregation, CRF) was tuned on the classical logits; the trained
-logits are sharper (the label loss rewards confidence). ``logit_scale`` (a buffer saved with the
-weights, 1 until calibrated) multiplies the logits handed to the refinement (:meth:`refine_logits`):
-training's validation picks it on the held-out sequences after the CRF
-(:data:`CALIBRATION_SCALES`). It changes neither the argmax nor the guided aggregation's argmax (a
-linear filter of the log-probabilities), only the CRF's balance and the confidence.
 Pixel convention: array-index pixel centres (see :mod:`deepmvs_cli.mvs.sweep`).
 """
 
@@ -36,9 +29,6 @@ from torch import Tensor, nn
 from ..mvs.matchers.classical import ClassicalMatcher
 from ..mvs.sweep import PlaneSweep
 from .backbones import MobileNetV2Stem
-
-#: The logit scales the held-out calibration tries (1 = the logits as trained).
-CALIBRATION_SCALES = (0.2, 0.3, 0.4, 0.5, 0.7, 1.0)
 
 #: The classical matcher exactly as ``--method classical`` builds it with its defaults (stateless
 #: between calls: its thread-local buffers live inside ``grid_scores``).
@@ -81,17 +71,7 @@ class ResidualNet(nn.Module):
         self.up = nn.Conv3d(2 * c, c, 1)  # at the coarse level, then trilinear up and added to the skip
         self.dec = _conv3(c, c)
         self.out = nn.Conv3d(c, 1, 3, 1, 1)
-        # the calibrated scale of the logits handed to the refinement (module docstring); saved
-        self.register_buffer("logit_scale", torch.ones(()))
-        self.register_load_state_dict_pre_hook(_upgrade_hook)
         self.reset_parameters()
-
-    @staticmethod
-    def upgrade_state_dict(sd: dict[str, Tensor], prefix: str = "") -> dict[str, Tensor]:
-        """Weights saved before ``logit_scale`` existed get scale 1 (what they were used with)."""
-        sd = dict(sd)
-        sd.setdefault(prefix + "logit_scale", torch.ones(()))
-        return sd
 
     @property
     def classical_temperature(self) -> float:
@@ -149,22 +129,13 @@ class ResidualNet(nn.Module):
         return corr
 
     def grid_logits(self, ref: Tensor, scores: Tensor) -> Tensor:
-        """Classical logits (scores / temperature) + the correction, (B, D, h, w) (what training fits)."""
+        """Classical logits (scores / temperature) + the correction, (B, D, h, w)."""
         return scores / CLASSICAL.temperature + self.correction(ref, scores)
-
-    def refine_logits(self, ref: Tensor, scores: Tensor) -> Tensor:
-        """:meth:`grid_logits` x ``logit_scale``: the logits the refinement takes (untrained: x 1 exactly)."""
-        return self.grid_logits(ref, scores) * self.logit_scale
 
     def forward(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
         scores = self.evidence(ref, nbrs, homographies)
         logits = self.grid_logits(ref, scores)
         return F.interpolate(logits, size=tuple(ref.shape[-2:]), mode="bilinear", align_corners=False)
-
-
-def _upgrade_hook(module: nn.Module, state_dict: dict, prefix: str, *args: Any) -> None:
-    """``load_state_dict`` of weights saved before ``logit_scale`` existed (see upgrade_state_dict)."""
-    state_dict.setdefault(prefix + "logit_scale", torch.ones(()))
 
 
 def sweep_from_batch(ref: Tensor, nbrs: Tensor, homographies: Tensor) -> PlaneSweep:

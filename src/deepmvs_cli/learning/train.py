@@ -46,13 +46,13 @@ from .checkpoints import (
     load_checkpoint,
     save_checkpoint,
 )
-from .residual import CALIBRATION_SCALES
 from .sampling import SampleOptions
 from .sources import make_source
 from .streams import TrainStream, validation_batches
 from .train_config import TrainConfig
 from .train_log import TrainLog
 from .validation import (
+    SCALE_PROBES,
     config_holdout_batches,
     forward,
     holdout_names,
@@ -386,9 +386,8 @@ class _Run:
             if getattr(self.model, "config", None) is not None and self.model.config.arch == "residual":
                 if self.classical_score is None:  # fixed samples: the classical score never changes
                     self.classical_score = validate_refined(self.model, self.holdout, self.device, True)
-                # calibrate logit_scale on the held-out sequences; checkpoints save the chosen scale
-                rv = validate_refined(self.model, self.holdout, self.device, scales=CALIBRATION_SCALES)
-                self.model.logit_scale.fill_(rv["scale"])
+                # scored as the weights are used, plus the scale probes (a logged diagnostic)
+                rv = validate_refined(self.model, self.holdout, self.device, scales=SCALE_PROBES)
                 last_val.update({f"hold_crf_{k}": v for k, v in rv.items()})
                 last_val.update({f"hold_classical_{k}": v for k, v in self.classical_score.items()})
         self.last_val = last_val

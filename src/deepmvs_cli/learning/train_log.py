@@ -32,7 +32,8 @@ LOG_COLUMNS = (
     "hold_crf_a1",
     "hold_classical_abs_rel",
     "hold_classical_a1",
-    "hold_crf_scale",
+    "hold_crf_best_scale",
+    "hold_crf_best_abs_rel",
 )
 
 

@@ -134,19 +134,24 @@ def _holdout_sequence(
     raise InputError(f"holdout {name!r}: no posed-rgbd data source holds a sequence folder of that name")
 
 
+#: The logit scales the held-out validation also scores after the CRF (a diagnostic: how the CRF,
+#: tuned on the classical logits, would take softer logits; the weights are used at scale 1).
+SCALE_PROBES = (0.3, 0.5, 1.0)
+
+
 @torch.no_grad()
 def validate_refined(
     model: nn.Module,
     batches: list[dict[str, torch.Tensor]],
     device: torch.device,
     classical: bool = False,
-    scales: tuple[float, ...] | None = None,
+    scales: tuple[float, ...] = (),
 ) -> dict[str, float]:
     """The product's score of a residual model: each sample's grid log-probabilities through the guided
     aggregation and the CRF exactly as ``deepmvs depth`` runs them (default options), then abs_rel / a1
     against the GT depth. ``classical``: the same with a zero correction (``--method classical``).
-    ``scales``: score the logits at each of these scales (the calibration of ``logit_scale``) and
-    return the best one's score with ``scale``; otherwise the model's own ``logit_scale`` is used."""
+    ``scales``: also score the logits multiplied by each of these and report the best one
+    (``best_scale``, ``best_abs_rel``); ``abs_rel`` / ``a1`` are always the logits as they are."""
     from ..core.settings import DepthOptions
     from ..mvs.refine.crf import aggregate_and_refine
     from .residual import reference_rgb
@@ -154,12 +159,9 @@ def validate_refined(
     was_training = model.training
     model.eval()
     opts = DepthOptions()
-    if classical:
-        scales = (1.0,)
-    elif not scales:
-        scales = (float(model.logit_scale),)
-    rel: dict[float, list[float]] = {s: [] for s in scales}
-    a1: dict[float, list[float]] = {s: [] for s in scales}
+    probes = (1.0,) if classical else tuple(dict.fromkeys((1.0, *scales)))
+    rel: dict[float, list[float]] = {s: [] for s in probes}
+    a1: dict[float, list[float]] = {s: [] for s in probes}
     for b in batches:
         b = to_device(b, device)
         scores = model.evidence(b["ref"], b["nbrs"], b["homographies"])
@@ -167,7 +169,7 @@ def validate_refined(
         for i in range(logits.shape[0]):
             rgb = reference_rgb(b["ref"][i])
             gt, valid = b["disparity"][i].cpu().numpy(), b["valid"][i].cpu().numpy()
-            for s in scales:
+            for s in probes:
                 lp = torch.log_softmax(logits[i].float().cpu() * s, dim=0)
                 res, _ = aggregate_and_refine(lp, rgb, float(b["max_disparity"][i]), opts)
                 m = _disparity_metrics(res.disparity, gt, valid)
@@ -176,9 +178,9 @@ def validate_refined(
                     a1[s].append(m["a1"])
     if was_training:
         model.train()
-    mean = {s: float(np.mean(rel[s])) if rel[s] else float("nan") for s in scales}
-    best = min(scales, key=lambda s: mean[s] if np.isfinite(mean[s]) else float("inf"))
-    out = {"abs_rel": mean[best], "a1": float(np.mean(a1[best])) if a1[best] else float("nan")}
-    if not classical:
-        out["scale"] = float(best)
+    mean = {s: float(np.mean(rel[s])) if rel[s] else float("nan") for s in probes}
+    out = {"abs_rel": mean[1.0], "a1": float(np.mean(a1[1.0])) if a1[1.0] else float("nan")}
+    if scales and not classical:
+        best = min(probes, key=lambda s: mean[s] if np.isfinite(mean[s]) else float("inf"))
+        out.update(best_scale=float(best), best_abs_rel=mean[best])
     return out

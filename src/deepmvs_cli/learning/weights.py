@@ -259,9 +259,6 @@ def init_from(model: DeepMVSNet, state_dict: Mapping[str, Tensor]) -> list[str]:
 
 
 def _load_strict(model: DeepMVSNet, sd: Mapping[str, Tensor], source: str) -> None:
-    upgrade = getattr(model, "upgrade_state_dict", None)  # a buffer added since (residual: logit_scale)
-    if upgrade is not None:
-        sd = upgrade(dict(sd))
     own = model.state_dict()
     missing = sorted(set(own) - set(sd))
     unexpected = sorted(set(sd) - set(own))

@@ -342,8 +342,7 @@ class ResidualMatcher:
 
     @torch.no_grad()
     def grid_logits(self, sweep: PlaneSweep) -> torch.Tensor:
-        """(D, h, w) classical logits + correction on the classical grid, times the model's calibrated
-        ``logit_scale`` (:mod:`deepmvs_cli.learning.residual`), on the sweep's device."""
+        """(D, h, w) classical logits + correction on the classical grid, on the sweep's device."""
         if sweep.num_neighbors == 0:
             raise InputError("DeepMVS needs at least one neighbour view")
         if sweep.stored is not None:
@@ -354,7 +353,7 @@ class ResidualMatcher:
         scores = self.classical.grid_scores(sweep)
         dev = self.device or sweep.ref_image.device
         self.net.to(dev)
-        logits = self.net.refine_logits(sweep.ref_image.to(dev)[None], scores.to(dev)[None])[0]
+        logits = self.net.grid_logits(sweep.ref_image.to(dev)[None], scores.to(dev)[None])[0]
         return logits.float().to(sweep.ref_image.device)
 
     def grid_log_probs(self, sweep: PlaneSweep) -> torch.Tensor:
