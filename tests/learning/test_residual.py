@@ -158,8 +158,8 @@ def test_validation_scores_after_the_crf_and_probes_logit_scales():
     probed = validate_refined(net, batches, dev, scales=(0.2, 3.0))
     assert probed["abs_rel"] == plain["abs_rel"] and probed["a1"] == plain["a1"]  # scale 1 as used
     singles = {}
-    for s in (0.2, 3.0):  # a probe is the logits times s
-        singles[s] = validate_refined(_Scaled(net, s), batches, dev)["abs_rel"]
+    for s in (0.2, 3.0):
+        singles[s] = validate_refined(net, batches, dev, scale=s)["abs_rel"]
     singles[1.0] = plain["abs_rel"]
     assert len({round(v, 6) for v in singles.values()}) > 1  # the scale matters on these samples
     want = min(singles, key=singles.get)
@@ -167,18 +167,3 @@ def test_validation_scores_after_the_crf_and_probes_logit_scales():
     cls = validate_refined(net, batches, dev, classical=True)
     assert set(cls) == {"abs_rel", "a1"}
     assert cls["abs_rel"] == validate_refined(build_model("residual"), batches, dev)["abs_rel"]
-
-
-class _Scaled(torch.nn.Module):
-    """A residual net whose grid logits are multiplied by ``s`` (what a probe scores)."""
-
-    def __init__(self, net, s):
-        super().__init__()
-        self.net, self.s = net, s
-        self.classical_temperature = net.classical_temperature
-
-    def evidence(self, *a):
-        return self.net.evidence(*a)
-
-    def grid_logits(self, ref, scores):
-        return self.net.grid_logits(ref, scores) * self.s

@@ -146,12 +146,14 @@ def validate_refined(
     device: torch.device,
     classical: bool = False,
     scales: tuple[float, ...] = (),
+    scale: float = 1.0,
 ) -> dict[str, float]:
     """The product's score of a residual model: each sample's grid log-probabilities through the guided
     aggregation and the CRF exactly as ``deepmvs depth`` runs them (default options), then abs_rel / a1
     against the GT depth. ``classical``: the same with a zero correction (``--method classical``).
+    ``scale``: the logits multiplied by it (1: as the weights are used; ``benchmarks/logit_scale.py``).
     ``scales``: also score the logits multiplied by each of these and report the best one
-    (``best_scale``, ``best_abs_rel``); ``abs_rel`` / ``a1`` are always the logits as they are."""
+    (``best_scale``, ``best_abs_rel``); ``abs_rel`` / ``a1`` are those at ``scale``."""
     from ..core.settings import DepthOptions
     from ..mvs.refine.crf import aggregate_and_refine
     from .residual import reference_rgb
@@ -159,7 +161,7 @@ def validate_refined(
     was_training = model.training
     model.eval()
     opts = DepthOptions()
-    probes = (1.0,) if classical else tuple(dict.fromkeys((1.0, *scales)))
+    probes = (1.0,) if classical else tuple(dict.fromkeys((float(scale), *scales)))
     rel: dict[float, list[float]] = {s: [] for s in probes}
     a1: dict[float, list[float]] = {s: [] for s in probes}
     for b in batches:
@@ -179,7 +181,8 @@ def validate_refined(
     if was_training:
         model.train()
     mean = {s: float(np.mean(rel[s])) if rel[s] else float("nan") for s in probes}
-    out = {"abs_rel": mean[1.0], "a1": float(np.mean(a1[1.0])) if a1[1.0] else float("nan")}
+    first = probes[0]
+    out = {"abs_rel": mean[first], "a1": float(np.mean(a1[first])) if a1[first] else float("nan")}
     if scales and not classical:
         best = min(probes, key=lambda s: mean[s] if np.isfinite(mean[s]) else float("inf"))
         out.update(best_scale=float(best), best_abs_rel=mean[best])
