@@ -118,12 +118,13 @@ class ResidualNet(nn.Module):
             dim=1,
         )
         ctx = self.context(feat)  # (B, c, hc, wc)
-        x = torch.relu(self.inp(torch.stack([s, q, inf], dim=1)) + ctx[:, :, None])
-        x1 = self.enc1(x)
+        x = torch.relu(conv3d_by_planes(self.inp, torch.stack([s, q, inf], dim=1)) + ctx[:, :, None])
+        # channels-last 3D convolutions: about 2x faster on CPU (oneDNN), the same arithmetic
+        x1 = self.enc1(x.contiguous(memory_format=torch.channels_last_3d))
         x2 = self.enc2(self.down(x1))
         u = F.interpolate(self.up(x2), size=x1.shape[-3:], mode="trilinear", align_corners=False)
         y = self.dec(x1 + u)
-        corr = self.out(y)[:, 0]  # (B, D, hc, wc)
+        corr = self.out(y)[:, 0].contiguous()  # (B, D, hc, wc)
         if (hc, wc) != (h, w):
             corr = F.interpolate(corr, size=(h, w), mode="bilinear", align_corners=False)
         return corr
@@ -136,6 +137,21 @@ class ResidualNet(nn.Module):
         scores = self.evidence(ref, nbrs, homographies)
         logits = self.grid_logits(ref, scores)
         return F.interpolate(logits, size=tuple(ref.shape[-2:]), mode="bilinear", align_corners=False)
+
+
+def conv3d_by_planes(conv: nn.Conv3d, x: Tensor) -> Tensor:
+    """``conv(x)`` for a 3 x 3 x 3, stride-1, padding-1 Conv3d, as three 2D convolutions over the plane
+    slices (one per kernel depth), summed. The same sums in another order (float rounding apart);
+    about 3x faster on CPU for the 3-channel input layer, where torch's conv3d is slow."""
+    B, C, D, H, W = x.shape
+    xp = F.pad(x, (0, 0, 0, 0, 1, 1))  # zero planes before the first and after the last
+    out = None
+    for kd in range(3):
+        xs = xp[:, :, kd : kd + D].transpose(1, 2).reshape(B * D, C, H, W)
+        y = F.conv2d(xs, conv.weight[:, :, kd], None, padding=1)
+        out = y if out is None else out + y
+    out = out.reshape(B, D, -1, H, W).transpose(1, 2)
+    return out + conv.bias.view(1, -1, 1, 1, 1) if conv.bias is not None else out
 
 
 def sweep_from_batch(ref: Tensor, nbrs: Tensor, homographies: Tensor) -> PlaneSweep:
