@@ -191,6 +191,33 @@ def test_a_residual_run_scores_the_held_out_sequence_after_the_crf(tmp_path, roo
     assert {"hold_crf_abs_rel", "hold_crf_best_scale", "hold_crf_best_abs_rel"} <= set(header)
 
 
+def test_resuming_with_other_validation_samples_chooses_best_afresh(tmp_path, root, capsys):
+    from test_train import _cfg, _tiny
+
+    cfg = _cfg(
+        steps=2,
+        data=(f"posed-rgbd:{root}",),
+        holdout="seq_b",
+        holdout_samples=2,
+        val_every=2,
+        checkpoint_every=2,
+        image_size=(64, 80),
+        min_valid=0.5,
+        val_patch=(32, 32),
+    )
+    out = tmp_path / "run"
+    first = train(cfg, out, model=_tiny(), validation=[])
+    assert first.best_validation["step"] == 2
+    again = train(cfg.replace(steps=4), out, model=_tiny(), validation=[], resume=True)
+    assert "chosen afresh" not in capsys.readouterr().err
+    assert again.best_validation["step"] in (2, 4)  # compared with the step-2 score
+    other = train(
+        cfg.replace(steps=6, holdout_patch=(48, 64)), out, model=_tiny(), validation=[], resume=True
+    )
+    assert "validation samples changed" in capsys.readouterr().err
+    assert other.best_validation["step"] == 6  # the first score on the new samples is the best so far
+
+
 def test_lite2_presets_and_their_checks(tmp_path):
     cfg = TRAIN_PRESETS["lite2"]
     assert cfg.model == "lite2" and cfg.backbone_init == "imagenet" and cfg.holdout

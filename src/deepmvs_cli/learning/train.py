@@ -225,6 +225,11 @@ class _Run:
         run.holdout = config_holdout_batches(config, run.sample_opt) if config.holdout else []
         run.log = TrainLog(out, run.step if run.ck is not None else None)
         run.best = run.extra.get("best_validation")
+        if run.ck is not None and run.best is not None and _validation_changed(run.ck["config"], config):
+            console.info(
+                "train: the validation samples changed since the checkpoint; best.pt is chosen afresh"
+            )
+            run.best = None
         run.last_val = run.extra.get("last_validation") or {}
         return run
 
@@ -481,6 +486,15 @@ class _Run:
 
 
 _DATA_FIELDS = {f.name for f in fields(SampleOptions)} | {"seed", "batch_size", "data", "synth_reuse"}
+
+
+_VALIDATION_FIELDS = ("holdout", "holdout_samples", "holdout_patch", "val_patch", "val_scenes", "seed")
+
+
+def _validation_changed(old: dict[str, Any], new: TrainConfig) -> bool:
+    """Whether the fixed validation samples differ from those the checkpoint's best was scored on."""
+    a, b = TrainConfig.from_dict(old).to_dict(), new.to_dict()
+    return any(a.get(k) != b.get(k) for k in _VALIDATION_FIELDS)
 
 
 def _warn_config_changes(old: TrainConfig, new: TrainConfig) -> None:

@@ -113,6 +113,9 @@ class TrainConfig:
     val_every: int = cli_field(500, "--val-every", min=0, help="Validate every N steps (0: never).")
     val_scenes: int = 8
     val_patch: tuple[int, int] = (128, 160)
+    # the held-out samples' size (None: val_patch); the residual preset scores whole frames, so the CRF
+    # sees the product's scale (its result on crops did not rank checkpoints as DeMoN dev did)
+    holdout_patch: tuple[int, int] | None = None
     checkpoint_every: int = 500
     keep_checkpoints: int = 3
 
@@ -298,6 +301,7 @@ TRAIN_PRESETS["residual"] = replace(
     holdout="sun3d_studyroom_b,tum_fr3_cabinet",
     holdout_samples=20,
     val_patch=(192, 256),
+    holdout_patch=(480, 640),  # whole frames (docs/experiments.md "Logit scale")
     plane_range=(48, 128),
     sequence_weighting="sqrt",  # 7-Scenes is 63 % of the real frames
     image_size=(480, 640),  # the product's scale (maps up to 0.52 MP), not lite2's 240 x 320

@@ -129,7 +129,12 @@ def _holdout_sequence(
         if (root / name / "K.txt").is_file():
             console.info(f"train: validating on the held-out sequence {root / name}")
             return holdout_batches(
-                root, name, sample_opt, config.holdout_samples, config.val_patch, config.seed
+                root,
+                name,
+                sample_opt,
+                config.holdout_samples,
+                config.holdout_patch or config.val_patch,
+                config.seed,
             )
     raise InputError(f"holdout {name!r}: no posed-rgbd data source holds a sequence folder of that name")
 
