@@ -15,6 +15,7 @@ from click.testing import CliRunner
 from torch import nn
 
 from deepmvs_cli.core.camera import Camera, K_to_colmap
+from deepmvs_cli.core.errors import InputError
 from deepmvs_cli.learning.checkpoints import init_from, list_checkpoints
 from deepmvs_cli.learning.sampling import (
     Frame,
@@ -489,3 +490,49 @@ def test_train_cli_with_the_lite_network(tmp_path):
     assert json.loads(res2.stdout)["resumed_from"] == 2
     bad = CliRunner().invoke(cli, ["train", "-o", str(tmp_path / "x"), "--set", "nope=1"])
     assert bad.exit_code == 2 and "unknown" in bad.output
+
+
+def test_ema_follows_the_recurrence_resumes_and_is_what_is_exported(tmp_path):
+    cfg = _cfg(steps=4, ema_decay=0.9, checkpoint_every=1, keep_checkpoints=10)
+    out = tmp_path / "run"
+    res = train(cfg, out, model=_tiny())
+    cks = [torch.load(p, weights_only=True) for p in list_checkpoints(out)]
+    assert [c["step"] for c in cks] == [1, 2, 3, 4]
+    ema = {k: v.clone() for k, v in _tiny().state_dict().items()}  # starts at the initial weights
+    for k, c in enumerate(cks, start=1):
+        d = min(0.9, k / (9 + k))
+        ema = {n: d * v + (1 - d) * c["model"][n] for n, v in ema.items()}
+        for n, v in ema.items():
+            assert torch.allclose(c["ema"][n], v, atol=1e-6), (k, n)
+    last = cks[-1]
+    assert any(not torch.equal(last["ema"][n], last["model"][n]) for n in last["model"])
+    exported = torch.load(res.weights, weights_only=True)["state_dict"]
+    for n, v in last["ema"].items():
+        assert torch.equal(exported[n], v), n  # the final weights are the average
+    # a resumed run continues the average exactly
+    part = tmp_path / "part"
+    train(cfg.replace(steps=2), part, model=_tiny())
+    train(cfg, part, model=_tiny(1), resume=True)
+    resumed = torch.load(list_checkpoints(part)[-1], weights_only=True)
+    for n, v in last["ema"].items():
+        assert torch.allclose(resumed["ema"][n], v, atol=1e-6), n
+    with pytest.raises(InputError, match="ema_decay"):
+        train(cfg.replace(ema_decay=1.0), tmp_path / "bad", model=_tiny())
+
+
+def test_a_checkpoint_loads_its_averaged_weights(tmp_path):
+    from deepmvs_cli.learning.checkpoints import save_checkpoint
+    from deepmvs_cli.learning.network import build_model
+    from deepmvs_cli.learning.weights import read_weights
+
+    torch.manual_seed(0)
+    net, avg = build_model("residual"), build_model("residual")
+    torch.nn.init.normal_(avg.out.weight, std=0.1)
+    opt = torch.optim.Adam(net.parameters())
+    plain = save_checkpoint(tmp_path / "a", net, opt, 3, _cfg(), {})
+    with_ema = save_checkpoint(tmp_path / "b", net, opt, 3, _cfg(), {}, ema=avg)
+    _, sd, meta = read_weights(plain)
+    assert meta["weights"] == "live" and torch.equal(sd["out.weight"], net.state_dict()["out.weight"])
+    _, sd, meta = read_weights(with_ema)
+    assert meta["weights"] == "ema" and torch.equal(sd["out.weight"], avg.state_dict()["out.weight"])
+    assert not torch.equal(sd["out.weight"], net.state_dict()["out.weight"])

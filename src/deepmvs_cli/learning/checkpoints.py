@@ -116,7 +116,10 @@ def save_checkpoint(
     step: int,
     config: TrainConfig,
     extra: dict[str, Any],
+    ema: nn.Module | None = None,
 ) -> Path:
+    """``OUT/checkpoints/step_N.pt``: everything a resumed run needs (``ema``: the averaged weights,
+    which :func:`deepmvs_cli.learning.weights.read_weights` prefers when it loads a checkpoint)."""
     path = checkpoint_dir(out) / f"step_{step:08d}.pt"
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
@@ -129,6 +132,8 @@ def save_checkpoint(
         "rng": _rng_state(),
         "extra": _jsonable(extra),
     }
+    if ema is not None:
+        payload["ema"] = {k: v.detach().cpu() for k, v in ema.state_dict().items()}
     save_torch(payload, path)
     for old in list_checkpoints(out)[: -max(1, config.keep_checkpoints)]:
         old.unlink(missing_ok=True)

@@ -22,6 +22,7 @@ the batches the uninterrupted run would have seen (with the same ``num_workers``
 
 from __future__ import annotations
 
+import copy
 import math
 import random
 import time
@@ -255,6 +256,12 @@ class _Run:
                     p.requires_grad_(False)
             console.info(f"train: {len(frozen)} parameter tensors frozen ({', '.join(config.freeze)})")
         self.params = [p for p in self.model.parameters() if p.requires_grad]
+        # the averaged weights (config.ema_decay > 0): what validation scores and the exports carry
+        self.ema: nn.Module | None = None
+        if config.ema_decay > 0:
+            self.ema = copy.deepcopy(self.model).eval()
+            self.ema.requires_grad_(False)
+            self._ema_params = {n for n, _ in self.model.named_parameters()}
         opt_cls = torch.optim.AdamW if config.optimizer == "adamw" else torch.optim.Adam
         self.opt = opt_cls(
             self.params, lr=config.lr, betas=tuple(config.betas), weight_decay=config.weight_decay
@@ -264,6 +271,9 @@ class _Run:
         ck = self.ck
         assert ck is not None
         self.model.load_state_dict(ck["model"])
+        if self.ema is not None:
+            # a checkpoint of a run without the average starts it at the checkpoint's weights
+            self.ema.load_state_dict(ck["ema"] if isinstance(ck.get("ema"), dict) else ck["model"])
         self.opt.load_state_dict(ck["optimizer"])
         _set_rng_state(ck["rng"])
         self.step = int(ck["step"])
@@ -348,6 +358,8 @@ class _Run:
         max_norm = config.grad_clip if config.grad_clip > 0 else float("inf")
         gn = float(torch.nn.utils.clip_grad_norm_(self.params, max_norm))
         self.opt.step()
+        if self.ema is not None:
+            self._update_ema()
         self.step += 1
         with torch.no_grad():
             pred = logits.argmax(1)
@@ -359,6 +371,24 @@ class _Run:
         self.window["loss"].append(self.final_loss)
         self.window["grad_norm"].append(gn)
         return True
+
+    @torch.no_grad()
+    def _update_ema(self) -> None:
+        """ema <- d * ema + (1 - d) * weights, with the usual warm-up of d over the first steps;
+        buffers (e.g. BatchNorm statistics) are copied."""
+        assert self.ema is not None
+        d = min(self.config.ema_decay, (1 + self.step) / (10 + self.step))
+        live = self.model.state_dict()
+        for k, v in self.ema.state_dict().items():
+            if v.dtype.is_floating_point and k in self._ema_params:
+                v.mul_(d).add_(live[k].detach(), alpha=1 - d)
+            else:
+                v.copy_(live[k])
+
+    @property
+    def scored(self) -> nn.Module:
+        """The weights validation scores and the exports carry: the average when there is one."""
+        return self.ema if self.ema is not None else self.model
 
     def _log_window(self, now: float) -> None:
         config = self.config
@@ -384,15 +414,15 @@ class _Run:
         if not self.validation and not self.holdout:
             return
         config = self.config
-        last_val = validate(self.model, self.validation, self.device)
+        last_val = validate(self.scored, self.validation, self.device)
         if self.holdout:
-            hv = validate(self.model, self.holdout, self.device)
+            hv = validate(self.scored, self.holdout, self.device)
             last_val.update({f"hold_{k[4:]}": v for k, v in hv.items() if k[4:] in ("geo", "abs_rel", "a1")})
             if getattr(self.model, "config", None) is not None and self.model.config.arch == "residual":
                 if self.classical_score is None:  # fixed samples: the classical score never changes
-                    self.classical_score = validate_refined(self.model, self.holdout, self.device, True)
+                    self.classical_score = validate_refined(self.scored, self.holdout, self.device, True)
                 # scored as the weights are used, plus the scale probes (a logged diagnostic)
-                rv = validate_refined(self.model, self.holdout, self.device, scales=SCALE_PROBES)
+                rv = validate_refined(self.scored, self.holdout, self.device, scales=SCALE_PROBES)
                 last_val.update({f"hold_crf_{k}": v for k, v in rv.items()})
                 last_val.update({f"hold_classical_{k}": v for k, v in self.classical_score.items()})
         self.last_val = last_val
@@ -407,7 +437,7 @@ class _Run:
         if self.best is None or last_val[key] < self.best.get(key, float("inf")):
             self.best = {**last_val, "step": self.step}
             export_weights(
-                self.model,
+                self.scored,
                 self.best_path,
                 {"train_config": config.to_dict(), "step": self.step, "validation": last_val},
             )
@@ -442,6 +472,7 @@ class _Run:
                 "last_validation": self.last_val,
                 "elapsed_s": self.extra.get("elapsed_s", 0.0) + time.perf_counter() - self.t_start,
             },
+            ema=self.ema,
         )
         write_json(
             self.out / "summary.json",
@@ -465,7 +496,7 @@ class _Run:
             self.checkpoint()
         self.log.close()
         weights = export_weights(
-            self.model,
+            self.scored,
             Path(export) if export else self.out / "final.pt",
             {"train_config": config.to_dict(), "step": self.step, "validation": self.last_val},
         )

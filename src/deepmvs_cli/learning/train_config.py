@@ -52,6 +52,9 @@ class TrainConfig:
     warmup_steps: int = 0
     min_lr_ratio: float = 0.1
     grad_clip: float = 1.0  # max gradient norm (0: no clipping)
+    # exponential moving average of the weights (0: none); validation, best.pt and the final weights
+    # use the average, the optimiser the live weights (decay min(d, (1 + step) / (10 + step)))
+    ema_decay: float = 0.0
     # samples (REFERENCE section 3)
     patch: tuple[int, int] = (64, 64)
     num_planes: int = 100
@@ -157,6 +160,8 @@ class TrainConfig:
             raise InputError("need 1 <= min_neighbors <= max_neighbors")
         if self.optimizer not in ("adam", "adamw") or self.schedule not in ("constant", "cosine"):
             raise InputError("optimizer must be adam|adamw and schedule constant|cosine")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise InputError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.num_planes < 2 or min(self.patch) < 8:
             raise InputError("num_planes must be >= 2 and the patch at least 8 x 8")
         if self.data_weights is not None and len(self.data_weights) != len(self.data):
@@ -317,6 +322,8 @@ TRAIN_PRESETS["residual"] = replace(
     val_every=500,
     checkpoint_every=250,
     max_disp_wide_prob=0.3,
+    # from step 3325: batch-8 steps at lr 3e-4 move the held-out score by +-0.01 between validations
+    ema_decay=0.999,
 )
 
 

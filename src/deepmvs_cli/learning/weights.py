@@ -374,8 +374,15 @@ def read_weights(path: Path | str) -> tuple[ModelConfig, dict[str, Tensor], dict
         model = model_from_authors_state_dict(obj, str(p))
         return model.config, model.state_dict(), {"source": "authors", "file": str(p)}
     if _is_train_checkpoint(obj):  # a `deepmvs train` checkpoint (model + optimiser + RNG state)
-        meta = {"source": "train checkpoint", "file": str(p), "step": int(obj.get("step", 0))}
-        return _config(obj["model_config"], p), dict(obj["model"]), meta
+        # the averaged weights when the run kept them (ema_decay > 0): those are the ones it validated
+        ema = isinstance(obj.get("ema"), Mapping)
+        meta = {
+            "source": "train checkpoint",
+            "file": str(p),
+            "step": int(obj.get("step", 0)),
+            "weights": "ema" if ema else "live",
+        }
+        return _config(obj["model_config"], p), dict(obj["ema"] if ema else obj["model"]), meta
     raise InputError(f"{p}: neither a deepmvs weights file nor a DeepMVS checkpoint in the authors' naming")
 
 
