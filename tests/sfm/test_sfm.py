@@ -81,10 +81,13 @@ def test_camera_model_validation():
         sfm.validate_options(SfmOptions(max_image_size=0))
     with pytest.raises(InputError, match="--max-num-features must be a positive count"):
         sfm.validate_options(SfmOptions(max_num_features=0))
+    with pytest.raises(InputError, match="--first-octave must be -1, 0 or 1"):
+        sfm.validate_options(SfmOptions(first_octave=-2))
 
 
 def test_sift_options_reach_colmap(tmp_path, monkeypatch):
-    """--max-image-size and --max-num-features are what COLMAP's feature extraction is given."""
+    """--max-image-size, --max-num-features and --first-octave are what COLMAP's feature extraction
+    is given."""
     import pycolmap
 
     seen = {}
@@ -92,6 +95,7 @@ def test_sift_options_reach_colmap(tmp_path, monkeypatch):
     def spy(*args, extraction_options, **kw):
         seen["size"] = extraction_options.max_image_size
         seen["features"] = extraction_options.sift.max_num_features
+        seen["octave"] = extraction_options.sift.first_octave
         raise RuntimeError("stop here")
 
     monkeypatch.setattr(pycolmap, "extract_features", spy)
@@ -101,9 +105,12 @@ def test_sift_options_reach_colmap(tmp_path, monkeypatch):
         run_sfm(
             tmp_path / "img",
             Workspace(tmp_path / "ws"),
-            SfmOptions(max_image_size=1234, max_num_features=777),
+            SfmOptions(max_image_size=1234, max_num_features=777, first_octave=0),
         )
-    assert seen == {"size": 1234, "features": 777}
+    assert seen == {"size": 1234, "features": 777, "octave": 0}
+    with pytest.raises(PipelineError):
+        run_sfm(tmp_path / "img", Workspace(tmp_path / "ws2"))
+    assert seen["octave"] == -1  # COLMAP's default unless asked
 
 
 def test_bad_camera_model_leaves_workspace_untouched(tmp_path):

@@ -89,6 +89,8 @@ class SfmOptions:
         overlap: sequential / spatial matchers: how many other images each image is matched with.
         max_num_features: SIFT features kept per image (COLMAP's default 8192); matching costs grow
             with its square.
+        first_octave: SIFT's first octave (COLMAP's ``sift.first_octave``): -1 upsamples the image 2x
+            before the first octave, 0 starts at the extraction size.
         num_threads: CPU threads (-1: all cores).
         overwrite: recompute even if the workspace already holds a sparse model.
     """
@@ -105,6 +107,14 @@ class SfmOptions:
     max_image_size: int = cli_field(2000, "--max-image-size", min=100, help="SIFT and undistortion size.")
     max_num_features: int = cli_field(
         8192, "--max-num-features", min=64, help="SIFT features kept per image (the strongest)."
+    )
+    first_octave: int = cli_field(
+        -1,
+        "--first-octave",
+        min=-1,
+        max=1,
+        help="SIFT's first octave: -1 doubles the image first (COLMAP's default: finer features), "
+        "0 starts at the image's size (about 3x faster extraction, half the keypoints).",
     )
     known_poses: Path | None = cli_field(
         None,

@@ -89,6 +89,8 @@ def validate_options(options: SfmOptions) -> SfmOptions:
         raise InputError(f"max image size must be a positive number of pixels (got {options.max_image_size})")
     if int(options.max_num_features) < 1:
         raise InputError(f"--max-num-features must be a positive count (got {options.max_num_features})")
+    if int(options.first_octave) not in (-1, 0, 1):
+        raise InputError(f"--first-octave must be -1, 0 or 1 (got {options.first_octave})")
     if int(options.num_threads) == 0 or int(options.num_threads) < -1:
         raise InputError(
             f"num_threads must be -1 (all cores) or a positive count (got {options.num_threads})"
@@ -355,6 +357,7 @@ def _run_colmap(
     extraction.use_gpu = False
     extraction.max_image_size = int(options.max_image_size)
     extraction.sift.max_num_features = int(options.max_num_features)
+    extraction.sift.first_octave = int(options.first_octave)
     extraction.num_threads = nthreads
     matching = pycolmap.FeatureMatchingOptions()
     matching.use_gpu = False
