@@ -1,14 +1,16 @@
 """The residual network's logits softened before the refinement: held-out abs_rel after the CRF per scale.
 
 Usage: .venv/bin/python benchmarks/logit_scale.py CHECKPOINT [--scales 1,0.5,0.3] [--patch 480x640]
-       [--samples 10]
+       [--samples 10] [--res-pool P]
 
 On the held-out training sequences of the checkpoint's training config (``holdout``; training data,
 so this may be tuned on), with ``--samples`` fixed samples per sequence at ``--patch`` (the whole
 480 x 640 frame by default; ``deepmvs train`` validates on 192 x 256 crops): each sample's grid logits
 times each scale through ``aggregate_and_refine`` with the default options
 (:func:`deepmvs_cli.learning.validation.validate_refined` with ``scale``), next to the classical
-matcher's score.
+matcher's score. ``--res-pool P`` runs the same weights with the correction on the matching grid
+pooled by P instead of the trained factor (the weights do not depend on the grid size; a larger P is
+a cheaper correction).
 Skips with a reason when ../shared/data/train is absent.
 """
 
@@ -34,6 +36,7 @@ def main() -> None:
     ap.add_argument("--scales", default="1,0.75,0.5,0.3")
     ap.add_argument("--patch", default="480x640")
     ap.add_argument("--samples", type=int, default=10)
+    ap.add_argument("--res-pool", type=int, default=None)
     args = ap.parse_args()
     if not DATA.is_dir():
         print(f"skipped: {DATA} not found (see ../shared/data/INDEX.md)")
@@ -45,6 +48,9 @@ def main() -> None:
     )
     batches = config_holdout_batches(cfg, cfg.sample_options())
     model, _ = load_weights(args.checkpoint)
+    if args.res_pool is not None:
+        model.config = dataclasses.replace(model.config, res_pool=args.res_pool)
+        print(f"res_pool {args.res_pool} (trained with {cfg.model} defaults / the weights' config)")
     dev = torch.device("cpu")
     print(f"held-out {cfg.holdout}: {len(batches)} samples at {h} x {w}")
     print(f"{'scale':>10s} {'abs_rel':>8s} {'a1':>6s}")

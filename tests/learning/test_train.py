@@ -536,3 +536,18 @@ def test_a_checkpoint_loads_its_averaged_weights(tmp_path):
     _, sd, meta = read_weights(with_ema)
     assert meta["weights"] == "ema" and torch.equal(sd["out.weight"], avg.state_dict()["out.weight"])
     assert not torch.equal(sd["out.weight"], net.state_dict()["out.weight"])
+
+
+def test_resuming_with_other_network_settings_warns(tmp_path, capsys):
+    from deepmvs_cli.learning.network import build_model
+
+    torch.manual_seed(0)
+    out = tmp_path / "run"
+    cfg = _cfg(model="residual", steps=0, checkpoint_every=1)
+    net = build_model("residual", res_pool=4)
+    from deepmvs_cli.learning.checkpoints import save_checkpoint
+
+    save_checkpoint(out, net, torch.optim.Adam(net.parameters()), 0, cfg, {})
+    res = train(cfg, out, model=build_model("residual", res_pool=6), resume=True)
+    assert res.resumed_from == 0
+    assert "other network settings: res_pool 4 -> 6" in capsys.readouterr().err

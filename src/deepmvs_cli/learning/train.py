@@ -271,6 +271,14 @@ class _Run:
         ck = self.ck
         assert ck is not None
         self.model.load_state_dict(ck["model"])
+        old_net = ck.get("model_config") or {}
+        new_net = self.model.config.to_dict() if hasattr(self.model, "config") else {}
+        net_changed = sorted(k for k in old_net if k in new_net and old_net[k] != new_net[k])
+        if net_changed:  # same parameter shapes (load_state_dict checked them), another network setting
+            console.warn(
+                "resuming with other network settings: "
+                + ", ".join(f"{k} {old_net[k]} -> {new_net[k]}" for k in net_changed)
+            )
         if self.ema is not None:
             # a checkpoint of a run without the average starts it at the checkpoint's weights
             self.ema.load_state_dict(ck["ema"] if isinstance(ck.get("ema"), dict) else ck["model"])
