@@ -234,7 +234,7 @@ MODEL_PRESETS["lite2"] = replace(
 )
 # residual: a plane-shared 3D correction added to the classical matcher's logits (learning.residual).
 # The correction's grid is the matching grid pooled 6x (stride 12 of the image; 4x up to training step
-# 4129): at 640 x 480, N = 4, D = 100 `depth` took 1.66x the classical time with 4x and 1.29x with 6x
+# 4154): at 640 x 480, N = 4, D = 100 `depth` took 1.66x the classical time with 4x and 1.29x with 6x
 # (docs/benchmarks.md); weights files keep the factor they were trained with.
 MODEL_PRESETS["residual"] = ModelConfig(
     name="residual", arch="residual", use_vgg=False, backbone="mobilenet_v2", vgg_buffer=(), res_pool=6
