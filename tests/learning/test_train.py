@@ -551,3 +551,13 @@ def test_resuming_with_other_network_settings_warns(tmp_path, capsys):
     res = train(cfg, out, model=build_model("residual", res_pool=6), resume=True)
     assert res.resumed_from == 0
     assert "other network settings: res_pool 4 -> 6" in capsys.readouterr().err
+
+
+def test_far_share_counts_finite_pixels_answered_at_infinity():
+    from deepmvs_cli.learning.validation import far_share
+
+    gt = np.array([[0.5, 0.5], [0.5, 0.0]])  # one GT pixel at infinity: not scored
+    valid = np.ones((2, 2), bool)
+    disp = np.array([[0.004, 0.5], [0.3, 0.0]])  # plane step 0.01: 0.004 rounds to plane 0
+    assert far_share(disp, gt, valid, 0.01) == pytest.approx(1 / 3)
+    assert far_share(disp, gt, valid & False, 0.01) is None

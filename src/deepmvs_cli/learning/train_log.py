@@ -34,6 +34,8 @@ LOG_COLUMNS = (
     "hold_classical_a1",
     "hold_crf_best_scale",
     "hold_crf_best_abs_rel",
+    "hold_crf_far",
+    "hold_classical_far",
 )
 
 

@@ -103,6 +103,17 @@ def _disparity_metrics(disp: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> d
     return m if m.get("n", 0) else None
 
 
+def far_share(disp: np.ndarray, gt: np.ndarray, valid: np.ndarray, plane_step: float) -> float | None:
+    """Share of the pixels with a finite GT depth (``valid``, GT disparity > 0) whose predicted
+    disparity rounds to plane 0 (infinity, below half a plane step): surfaces sent to the sky, the
+    failure abs_rel alone hides when it is rare. None when no pixel is scored."""
+    scored = valid & (gt > 0)
+    n = int(scored.sum())
+    if n == 0:
+        return None
+    return float(((disp < 0.5 * plane_step) & scored).sum() / n)
+
+
 def holdout_names(config: TrainConfig) -> tuple[str, ...]:
     """The held-out posed-rgbd sequences (``holdout`` is one folder name or several, comma-separated)."""
     return tuple(n.strip() for n in (config.holdout or "").split(",") if n.strip())
@@ -158,7 +169,8 @@ def validate_refined(
     against the GT depth. ``classical``: the same with a zero correction (``--method classical``).
     ``scale``: the logits multiplied by it (1: as the weights are used; ``benchmarks/logit_scale.py``).
     ``scales``: also score the logits multiplied by each of these and report the best one
-    (``best_scale``, ``best_abs_rel``); ``abs_rel`` / ``a1`` are those at ``scale``."""
+    (``best_scale``, ``best_abs_rel``); ``abs_rel`` / ``a1`` are those at ``scale``; ``far`` (at
+    ``scale``): the share of finite-depth pixels answered at infinity (:func:`far_share`)."""
     from ..core.settings import DepthOptions
     from ..mvs.refine.crf import aggregate_and_refine
     from .residual import reference_rgb
@@ -169,6 +181,7 @@ def validate_refined(
     probes = (1.0,) if classical else tuple(dict.fromkeys((float(scale), *scales)))
     rel: dict[float, list[float]] = {s: [] for s in probes}
     a1: dict[float, list[float]] = {s: [] for s in probes}
+    far: list[float] = []
     for b in batches:
         b = to_device(b, device)
         scores = model.evidence(b["ref"], b["nbrs"], b["homographies"])
@@ -183,11 +196,20 @@ def validate_refined(
                 if m is not None:
                     rel[s].append(m["abs_rel"])
                     a1[s].append(m["a1"])
+                if s == probes[0]:
+                    step = float(b["max_disparity"][i]) / max(1, logits.shape[1] - 1)
+                    f = far_share(res.disparity, gt, valid, step)
+                    if f is not None:
+                        far.append(f)
     if was_training:
         model.train()
     mean = {s: float(np.mean(rel[s])) if rel[s] else float("nan") for s in probes}
     first = probes[0]
-    out = {"abs_rel": mean[first], "a1": float(np.mean(a1[first])) if a1[first] else float("nan")}
+    out = {
+        "abs_rel": mean[first],
+        "a1": float(np.mean(a1[first])) if a1[first] else float("nan"),
+        "far": float(np.mean(far)) if far else float("nan"),
+    }
     if scales and not classical:
         best = min(probes, key=lambda s: mean[s] if np.isfinite(mean[s]) else float("inf"))
         out.update(best_scale=float(best), best_abs_rel=mean[best])
