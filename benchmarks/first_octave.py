@@ -24,17 +24,10 @@ import time
 from pathlib import Path
 
 from clouds import deepmvs, floaters
+from sfm_options import DATA, SETS
 
 from deepmvs_cli.core.workspace import Workspace
 from deepmvs_cli.io.views import load_views
-
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-SETS = {
-    "sceaux": DATA / "openmvg_sceaux_castle" / "images",
-    "sacre_coeur": DATA / "hloc_sacre_coeur" / "mapping",
-    "ET": DATA / "bundler_examples" / "ET",
-    "kermit": DATA / "bundler_examples" / "kermit",
-}
 
 
 def main() -> None:

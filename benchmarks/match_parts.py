@@ -21,14 +21,7 @@ import time
 from pathlib import Path
 
 import pycolmap
-
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-SETS = {
-    "sceaux": DATA / "openmvg_sceaux_castle" / "images",
-    "sacre_coeur": DATA / "hloc_sacre_coeur" / "mapping",
-    "ET": DATA / "bundler_examples" / "ET",
-    "kermit": DATA / "bundler_examples" / "kermit",
-}
+from sfm_options import SETS
 
 
 def main() -> None:

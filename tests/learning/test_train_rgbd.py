@@ -140,10 +140,11 @@ def test_holdout_batches_are_fixed_and_use_the_sparse_rule(root):
     assert len(a) == 3 and all(np.array_equal(x["label"], y["label"]) for x, y in zip(a, b, strict=True))
 
 
-def test_training_validates_on_the_held_out_sequence(tmp_path, root):
-    from test_train import _cfg, _tiny
+def _holdout_cfg(root, **kw):
+    """A 2-step run on the posed-rgbd ``root`` validating on its sequence ``seq_b`` every 2 steps."""
+    from test_train import _cfg
 
-    cfg = _cfg(
+    base = dict(
         steps=2,
         data=(f"posed-rgbd:{root}",),
         holdout="seq_b",
@@ -151,9 +152,15 @@ def test_training_validates_on_the_held_out_sequence(tmp_path, root):
         val_every=2,
         image_size=(64, 80),
         min_valid=0.5,
-        crop_neighbors=True,
         val_patch=(32, 32),
     )
+    return _cfg(**{**base, **kw})
+
+
+def test_training_validates_on_the_held_out_sequence(tmp_path, root):
+    from test_train import _tiny
+
+    cfg = _holdout_cfg(root, crop_neighbors=True)
     res = train(cfg, tmp_path / "run", model=_tiny(), validation=[])
     assert np.isfinite(res.validation["hold_abs_rel"])
     log = (tmp_path / "run" / "log.csv").read_text()
@@ -163,26 +170,13 @@ def test_training_validates_on_the_held_out_sequence(tmp_path, root):
 
 
 def test_a_residual_run_scores_the_held_out_sequence_after_the_crf(tmp_path, root):
-    from test_train import _cfg
-
     from deepmvs_cli.learning.network import build_model
     from deepmvs_cli.learning.validation import SCALE_PROBES
 
     torch.manual_seed(0)
     net = build_model("residual")
     torch.nn.init.normal_(net.out.weight, std=0.2)
-    cfg = _cfg(
-        model="residual",
-        steps=2,
-        lr=1e-6,
-        data=(f"posed-rgbd:{root}",),
-        holdout="seq_b",
-        holdout_samples=2,
-        val_every=2,
-        image_size=(64, 80),
-        min_valid=0.5,
-        val_patch=(32, 32),
-    )
+    cfg = _holdout_cfg(root, model="residual", lr=1e-6)
     v = train(cfg, tmp_path / "run", model=net, validation=[]).validation
     for k in ("hold_crf_abs_rel", "hold_classical_abs_rel", "hold_crf_best_abs_rel"):
         assert np.isfinite(v[k]), k
@@ -194,19 +188,9 @@ def test_a_residual_run_scores_the_held_out_sequence_after_the_crf(tmp_path, roo
 
 
 def test_resuming_with_other_validation_samples_chooses_best_afresh(tmp_path, root, capsys):
-    from test_train import _cfg, _tiny
+    from test_train import _tiny
 
-    cfg = _cfg(
-        steps=2,
-        data=(f"posed-rgbd:{root}",),
-        holdout="seq_b",
-        holdout_samples=2,
-        val_every=2,
-        checkpoint_every=2,
-        image_size=(64, 80),
-        min_valid=0.5,
-        val_patch=(32, 32),
-    )
+    cfg = _holdout_cfg(root, checkpoint_every=2)
     out = tmp_path / "run"
     first = train(cfg, out, model=_tiny(), validation=[])
     assert first.best_validation["step"] == 2

@@ -261,7 +261,13 @@ class _Run:
         if config.ema_decay > 0:
             self.ema = copy.deepcopy(self.model).eval()
             self.ema.requires_grad_(False)
-            self._ema_params = {n for n, _ in self.model.named_parameters()}
+            # (averaged, live) tensor pairs, built once: state_dict tensors share the modules' storage
+            # and load_state_dict copies into them, so the pairs stay valid for the whole run
+            params = {n for n, _ in self.model.named_parameters()}
+            live, avg = self.model.state_dict(), self.ema.state_dict()
+            pairs = [(avg[k], live[k], k in params and live[k].is_floating_point()) for k in avg]
+            self._ema_avg = [(a, v) for a, v, p in pairs if p]
+            self._ema_copy = [(a, v) for a, v, p in pairs if not p]  # buffers: copied as they are
         opt_cls = torch.optim.AdamW if config.optimizer == "adamw" else torch.optim.Adam
         self.opt = opt_cls(
             self.params, lr=config.lr, betas=tuple(config.betas), weight_decay=config.weight_decay
@@ -384,14 +390,11 @@ class _Run:
     def _update_ema(self) -> None:
         """ema <- d * ema + (1 - d) * weights, with the usual warm-up of d over the first steps;
         buffers (e.g. BatchNorm statistics) are copied."""
-        assert self.ema is not None
         d = min(self.config.ema_decay, (1 + self.step) / (10 + self.step))
-        live = self.model.state_dict()
-        for k, v in self.ema.state_dict().items():
-            if v.dtype.is_floating_point and k in self._ema_params:
-                v.mul_(d).add_(live[k].detach(), alpha=1 - d)
-            else:
-                v.copy_(live[k])
+        for a, v in self._ema_avg:
+            a.mul_(d).add_(v, alpha=1 - d)
+        for a, v in self._ema_copy:
+            a.copy_(v)
 
     @property
     def scored(self) -> nn.Module:
