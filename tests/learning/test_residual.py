@@ -16,6 +16,7 @@ from deepmvs_cli.learning.network import build_model
 from deepmvs_cli.learning.residual import ResidualNet, sweep_from_batch
 from deepmvs_cli.learning.weights import save_weights
 from deepmvs_cli.mvs.matchers import get_matcher
+from deepmvs_cli.mvs.matchers.classical import ClassicalMatcher
 from deepmvs_cli.mvs.stages import run_depth
 from deepmvs_cli.sfm.select import run_select
 
@@ -36,12 +37,12 @@ def test_untrained_correction_is_exactly_zero_and_logits_are_classical():
     assert isinstance(net, ResidualNet)
     ref, nbrs, hom = _batch()
     with torch.no_grad():
-        scores = net.evidence(ref, nbrs, hom)
-        corr = net.correction(ref, scores)
+        scores, visible = net.evidence(ref, nbrs, hom)
+        corr = net.correction(ref, scores, visible)
     assert corr.shape == scores.shape and bool((corr == 0).all())
     classical = get_matcher("classical")
     want = classical.grid_scores(sweep_from_batch(ref[0], nbrs[0], hom[0])) / classical.temperature
-    assert torch.equal(net.grid_logits(ref, scores)[0], want)
+    assert torch.equal(net.grid_logits(ref, scores, visible)[0], want)
 
 
 def test_the_correction_shares_weights_along_planes_and_ignores_neighbour_order():
@@ -60,9 +61,10 @@ def test_the_correction_shares_weights_along_planes_and_ignores_neighbour_order(
         # the same evidence shifted by k (even: one stride-2 level) planes gives the correction shifted by
         # k planes, away from the borders, the plane-0 infinity indicator and the rolled-in planes (the
         # receptive field is +-11 planes): every plane is treated alike
-        scores = net.evidence(ref, nbrs, hom40)
+        scores, vis = net.evidence(ref, nbrs, hom40)
         k = 4
-        c0, c1 = net.correction(ref, scores), net.correction(ref, torch.roll(scores, k, dims=1))
+        c0 = net.correction(ref, scores, vis)
+        c1 = net.correction(ref, torch.roll(scores, k, dims=1), torch.roll(vis, k, dims=1))
     inner = slice(16, 28)
     assert torch.allclose(c1[:, inner], torch.roll(c0, k, dims=1)[:, inner], atol=1e-4)
     assert not torch.allclose(c0[:, inner], torch.roll(c0, k, dims=1)[:, inner], atol=1e-2)  # not flat
@@ -75,7 +77,7 @@ def test_residual_trains_and_only_the_correction_moves():
     net = build_model("residual").train()
     ref, nbrs, hom = _batch(B=2, D=8)
     label = torch.full((2, 48, 64), 3)  # a learnable answer: plane 3 everywhere
-    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], 1e-2)
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], 3e-3)  # 1e-2 oscillates
     losses = []
     for _ in range(6):
         loss = torch.nn.functional.cross_entropy(net(ref, nbrs, hom), label)
@@ -168,3 +170,43 @@ def test_validation_scores_after_the_crf_and_probes_logit_scales():
     cls = validate_refined(net, batches, dev, classical=True)
     assert set(cls) == {"abs_rel", "a1", "far"}
     assert cls["abs_rel"] == validate_refined(build_model("residual"), batches, dev)["abs_rel"]
+
+
+def test_the_visible_share_marks_planes_no_neighbour_sees():
+    # neighbour 0 sees every plane; neighbour 1 is shifted so far at the last planes that the window
+    # falls outside it: there the share is 1/2, and the score is the visible neighbour's alone
+    ref, nbrs, hom = _batch(N=2, D=6)
+    hom[0, 1, :, 0, 2] = torch.tensor([4.0, 8.0, 20.0, 60.0, 200.0, 400.0])
+    sweep = sweep_from_batch(ref[0], nbrs[0], hom[0])
+    for backend in ("opencv", "torch"):
+        m = ClassicalMatcher(backend=backend)
+        scores, visible = m.grid_evidence(sweep)
+        assert torch.equal(scores, m.grid_scores(sweep))  # the same scores as ever
+        assert visible.shape == scores.shape and float(visible.min()) >= 0 and float(visible.max()) <= 1
+        inner = visible[:, 4:-4, 4:-4]  # (windows at the reference's own corners are never scored)
+        assert float(inner[0].min()) == 1.0  # both neighbours cover plane 0
+        assert float(visible[5].max()) == 0.5  # neighbour 1 (400 px away) sees nothing there
+        assert 0.5 < float(inner[3].mean()) < 1.0  # a partial overlap at 60 px
+    # a network without the input refuses nothing; one with it needs it
+    net = build_model("residual").eval()
+    with pytest.raises(ValueError, match="visible share"):
+        net.correction(ref, scores[None])
+
+
+def test_a_three_input_checkpoint_resumes_widened_and_unchanged(tmp_path):
+    """The visible share was added to a trained network: its checkpoint resumes with the new input's
+    weights at zero, so the resumed network answers exactly as the checkpoint did."""
+    from deepmvs_cli.learning.checkpoints import widen_state
+
+    torch.manual_seed(0)
+    old = build_model("residual", res_visibility=False).eval()
+    for p in old.out.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    new = build_model("residual").eval()
+    assert new.inp.weight.shape[1] == old.inp.weight.shape[1] + 1
+    state = dict(old.state_dict())
+    assert widen_state(new.state_dict(), state) == ["inp.weight"]
+    new.load_state_dict(state)
+    ref, nbrs, hom = _batch(N=2, D=10)
+    with torch.no_grad():
+        assert torch.equal(new(ref, nbrs, hom), old(ref, nbrs, hom))

@@ -561,3 +561,24 @@ def test_far_share_counts_finite_pixels_answered_at_infinity():
     disp = np.array([[0.004, 0.5], [0.3, 0.0]])  # plane step 0.01: 0.004 rounds to plane 0
     assert far_share(disp, gt, valid, 0.01) == pytest.approx(1 / 3)
     assert far_share(disp, gt, valid & False, 0.01) is None
+
+
+def test_resuming_a_checkpoint_without_the_visible_share_widens_it(tmp_path, capsys):
+    from deepmvs_cli.learning.checkpoints import load_checkpoint, save_checkpoint
+    from deepmvs_cli.learning.network import build_model
+
+    torch.manual_seed(0)
+    out = tmp_path / "run"
+    cfg = _cfg(model="residual", steps=3, checkpoint_every=1, ema_decay=0.9)
+    old = build_model("residual", res_visibility=False)
+    opt = torch.optim.Adam([p for p in old.parameters() if p.requires_grad])
+    x = sum((p**2).sum() for p in old.parameters() if p.requires_grad)
+    x.backward()
+    opt.step()  # Adam moments of the old shapes in the checkpoint
+    save_checkpoint(out, old, opt, 2, cfg, {}, ema=old)
+    res = train(cfg, out, model=build_model("residual"), resume=True)
+    err = capsys.readouterr().err
+    assert res.resumed_from == 2
+    assert "res_visibility False -> True" in err and "inp.weight widened" in err
+    ck = load_checkpoint(out / "checkpoints" / "step_00000003.pt")
+    assert ck["model"]["inp.weight"].shape[1] == 4 and ck["ema"]["inp.weight"].shape[1] == 4

@@ -50,6 +50,24 @@ def init_from(model: nn.Module, path: Path) -> tuple[list[str], list[str]]:
     return loaded, sorted(set(own) - set(loaded))
 
 
+def widen_state(own: dict[str, torch.Tensor], src: dict[str, torch.Tensor]) -> list[str]:
+    """Zero-pad, in place in ``src``, the tensors that a network setting widened along the input
+    channels (dim 1: e.g. the residual's ``res_visibility`` input): ``src[k]`` becomes a tensor of
+    ``own[k]``'s shape with the old weights in the leading channels and zeros in the new ones, so the
+    widened network computes exactly what the checkpoint did. Returns the names widened."""
+    widened = []
+    for k, v in list(src.items()):
+        o = own.get(k)
+        if o is None or tuple(o.shape) == tuple(v.shape) or o.dim() != v.dim() or o.dim() < 2:
+            continue
+        if o.shape[0] == v.shape[0] and o.shape[2:] == v.shape[2:] and o.shape[1] > v.shape[1]:
+            w = torch.zeros_like(o)
+            w[:, : v.shape[1]] = v
+            src[k] = w
+            widened.append(k)
+    return widened
+
+
 def export_weights(model: nn.Module, path: Path, meta: dict[str, Any]) -> Path:
     """Write inference weights with :func:`deepmvs_cli.learning.weights.save_weights` (a weights_only torch
     file carrying the network config); a model without a ModelConfig gets a plain state_dict file."""

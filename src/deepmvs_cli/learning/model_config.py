@@ -131,6 +131,7 @@ class ModelConfig:
     zncc_skip: bool = False
     res_channels: int = 16  # residual: width of the 3D correction network
     res_pool: int = 4  # residual: the correction's grid is the matching grid pooled by this
+    res_visibility: bool = False  # residual: the neighbours' visible share per plane is an input
 
     def __post_init__(self) -> None:
         for f in fields(self):  # lists from JSON / weight files -> tuples (hashable, frozen)
@@ -235,9 +236,18 @@ MODEL_PRESETS["lite2"] = replace(
 # residual: a plane-shared 3D correction added to the classical matcher's logits (learning.residual).
 # The correction's grid is the matching grid pooled 6x (stride 12 of the image; 4x up to training step
 # 4154): at 640 x 480, N = 4, D = 100 `depth` took 1.66x the classical time with 4x and 1.29x with 6x
-# (docs/benchmarks.md); weights files keep the factor they were trained with.
+# (docs/benchmarks.md); weights files keep the factor they were trained with. From training step 7968
+# the neighbours' visible share per plane is a fourth input (res_visibility; its weights start at zero,
+# so the resumed network is unchanged at that step): 70-84 % of ScanNet's gross errors fall where the
+# true depth is outside the neighbour's view (docs/experiments.md "Where the gross errors are").
 MODEL_PRESETS["residual"] = ModelConfig(
-    name="residual", arch="residual", use_vgg=False, backbone="mobilenet_v2", vgg_buffer=(), res_pool=6
+    name="residual",
+    arch="residual",
+    use_vgg=False,
+    backbone="mobilenet_v2",
+    vgg_buffer=(),
+    res_pool=6,
+    res_visibility=True,
 )
 
 

@@ -11,9 +11,12 @@ along the plane axis, as MVSNet / DPSNet regularise cost volumes), never a layer
 weights, so a plane index carries no depth prior and any plane count D works. Its inputs per voxel of
 a coarse grid (the matching grid average-pooled by ``res_pool``): the aggregated ZNCC score, the
 classical log-probability (how peaked the evidence is there), an indicator of plane 0 (disparity 0 is
-infinity whatever the range: the sky), and ImageNet MobileNetV2 features of the reference broadcast
-along the planes (what the pixel shows: sky, wall, thin pole). The neighbours enter only through the
-classical top-k mean, so the network is order invariant and takes any N >= 1.
+infinity whatever the range: the sky), with ``res_visibility`` the share of the neighbours that see
+the pixel at that plane (:meth:`ClassicalMatcher.grid_evidence`: where none does the score is a neutral
+0 that means "unobserved", not "no match"; most gross errors on real sets fall where the true depth is
+outside the neighbours' view), and ImageNet MobileNetV2 features of the reference broadcast along the
+planes (what the pixel shows: sky, wall, thin pole). The neighbours enter only through the classical
+top-k mean and the visible share, so the network is order invariant and takes any N >= 1.
 Pixel convention: array-index pixel centres (see :mod:`deepmvs_cli.mvs.sweep`).
 """
 
@@ -64,7 +67,7 @@ class ResidualNet(nn.Module):
         self.mobilenet = MobileNetV2Stem()
         # the reference context enters every plane alike, as a per-pixel bias of the first 3D layer
         self.context = nn.Sequential(nn.Conv2d(24 + 32, c, 1), nn.ReLU(True), nn.Conv2d(c, c, 1))
-        self.inp = nn.Conv3d(3, c, 3, 1, 1)
+        self.inp = nn.Conv3d(self.num_inputs, c, 3, 1, 1)
         self.enc1 = _conv3(c, c)
         self.down = _conv3(c, 2 * c, stride=2)
         self.enc2 = nn.Sequential(_conv3(2 * c, 2 * c), _conv3(2 * c, 2 * c))
@@ -72,6 +75,15 @@ class ResidualNet(nn.Module):
         self.dec = _conv3(c, c)
         self.out = nn.Conv3d(c, 1, 3, 1, 1)
         self.reset_parameters()
+
+    @property
+    def num_inputs(self) -> int:
+        """Input channels per voxel: score, log-probability, plane-0 indicator (+ visible share)."""
+        return 4 if self.uses_visibility else 3
+
+    @property
+    def uses_visibility(self) -> bool:
+        return bool(getattr(self.config, "res_visibility", False))
 
     @property
     def classical_temperature(self) -> float:
@@ -89,19 +101,28 @@ class ResidualNet(nn.Module):
 
     # -- the classical evidence (never differentiated) --------------------------------------------------
     @torch.no_grad()
-    def evidence(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
-        """(B, 3, H, W), (B, N, 3, Hn, Wn), (B, N, D, 3, 3) -> (B, D, h, w) classical grid scores
-        (cropping the neighbours does not pay here: the per-plane warps and box sums dominate)."""
-        out = []
+    def evidence(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> tuple[Tensor, Tensor | None]:
+        """(B, 3, H, W), (B, N, 3, Hn, Wn), (B, N, D, 3, 3) -> (B, D, h, w) classical grid scores and,
+        with ``res_visibility``, the (B, D, h, w) visible share (else None); cropping the neighbours
+        does not pay here: the per-plane warps and box sums dominate."""
+        scores, visible = [], []
         for b in range(ref.shape[0]):
             sweep = sweep_from_batch(ref[b], nbrs[b], homographies[b])
-            out.append(CLASSICAL.grid_scores(sweep).to(ref.device))
-        return torch.stack(out)
+            if self.uses_visibility:
+                s, v = CLASSICAL.grid_evidence(sweep)
+                visible.append(v.to(ref.device))
+            else:
+                s = CLASSICAL.grid_scores(sweep)
+            scores.append(s.to(ref.device))
+        return torch.stack(scores), torch.stack(visible) if visible else None
 
     # -- the correction ----------------------------------------------------------------------------------
-    def correction(self, ref: Tensor, scores: Tensor) -> Tensor:
-        """(B, 3, H, W) reference, (B, D, h, w) classical grid scores -> (B, D, h, w) correction."""
+    def correction(self, ref: Tensor, scores: Tensor, visible: Tensor | None = None) -> Tensor:
+        """(B, 3, H, W) reference, (B, D, h, w) classical grid scores [and visible share, with
+        ``res_visibility``] -> (B, D, h, w) correction."""
         B, D, h, w = scores.shape
+        if self.uses_visibility and visible is None:
+            raise ValueError("this residual network takes the visible share (ClassicalMatcher.grid_evidence)")
         p = int(self.config.res_pool)
         lp = torch.log_softmax(scores / CLASSICAL.temperature, dim=1)
         hc, wc = max(1, -(-h // p)), max(1, -(-w // p))
@@ -118,7 +139,10 @@ class ResidualNet(nn.Module):
             dim=1,
         )
         ctx = self.context(feat)  # (B, c, hc, wc)
-        x = torch.relu(conv3d_by_planes(self.inp, torch.stack([s, q, inf], dim=1)) + ctx[:, :, None])
+        chans = [s, q, inf]
+        if self.uses_visibility:
+            chans.append(F.adaptive_avg_pool2d(visible, (hc, wc)))
+        x = torch.relu(conv3d_by_planes(self.inp, torch.stack(chans, dim=1)) + ctx[:, :, None])
         # channels-last 3D convolutions: about 2x faster on CPU (oneDNN), the same arithmetic
         x1 = self.enc1(x.contiguous(memory_format=torch.channels_last_3d))
         x2 = self.enc2(self.down(x1))
@@ -129,13 +153,13 @@ class ResidualNet(nn.Module):
             corr = F.interpolate(corr, size=(h, w), mode="bilinear", align_corners=False)
         return corr
 
-    def grid_logits(self, ref: Tensor, scores: Tensor) -> Tensor:
+    def grid_logits(self, ref: Tensor, scores: Tensor, visible: Tensor | None = None) -> Tensor:
         """Classical logits (scores / temperature) + the correction, (B, D, h, w)."""
-        return scores / CLASSICAL.temperature + self.correction(ref, scores)
+        return scores / CLASSICAL.temperature + self.correction(ref, scores, visible)
 
     def forward(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
-        scores = self.evidence(ref, nbrs, homographies)
-        logits = self.grid_logits(ref, scores)
+        scores, visible = self.evidence(ref, nbrs, homographies)
+        logits = self.grid_logits(ref, scores, visible)
         return F.interpolate(logits, size=tuple(ref.shape[-2:]), mode="bilinear", align_corners=False)
 
 

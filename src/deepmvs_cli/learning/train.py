@@ -23,6 +23,7 @@ the batches the uninterrupted run would have seen (with the same ``num_workers``
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import random
 import time
@@ -46,6 +47,7 @@ from .checkpoints import (
     list_checkpoints,
     load_checkpoint,
     save_checkpoint,
+    widen_state,
 )
 from .sampling import SampleOptions
 from .sources import make_source
@@ -276,10 +278,23 @@ class _Run:
     def _restore(self, ck_path: Path | None) -> None:
         ck = self.ck
         assert ck is not None
-        self.model.load_state_dict(ck["model"])
+        state = dict(ck["model"])
+        widened = widen_state(self.model.state_dict(), state)
+        self.model.load_state_dict(state)
         old_net = ck.get("model_config") or {}
         new_net = self.model.config.to_dict() if hasattr(self.model, "config") else {}
-        net_changed = sorted(k for k in old_net if k in new_net and old_net[k] != new_net[k])
+        cfg = getattr(self.model, "config", None)
+        defaults = (
+            {f.name: _plain(f.default) for f in dataclasses.fields(cfg)}
+            if dataclasses.is_dataclass(cfg)
+            else {}
+        )
+        net_changed = sorted(
+            k
+            for k in new_net
+            if (k in old_net or k in defaults) and old_net.get(k, defaults.get(k)) != new_net[k]
+        )
+        old_net = {k: old_net.get(k, defaults.get(k)) for k in net_changed}
         if net_changed:  # same parameter shapes (load_state_dict checked them), another network setting
             console.warn(
                 "resuming with other network settings: "
@@ -287,8 +302,19 @@ class _Run:
             )
         if self.ema is not None:
             # a checkpoint of a run without the average starts it at the checkpoint's weights
-            self.ema.load_state_dict(ck["ema"] if isinstance(ck.get("ema"), dict) else ck["model"])
-        self.opt.load_state_dict(ck["optimizer"])
+            ema = dict(ck["ema"] if isinstance(ck.get("ema"), dict) else ck["model"])
+            widen_state(self.ema.state_dict(), ema)
+            self.ema.load_state_dict(ema)
+        opt_state = ck["optimizer"]
+        if widened:  # the widened tensors' Adam moments start afresh (with their own step count)
+            names = [n for n, p in self.model.named_parameters() if p.requires_grad]
+            drop = {i for i, n in enumerate(names) if n in widened}
+            opt_state = {**opt_state, "state": {i: v for i, v in opt_state["state"].items() if i not in drop}}
+            console.warn(
+                f"train: {', '.join(widened)} widened for the new inputs (zeros: the network is unchanged "
+                "at this step; their optimizer moments start afresh)"
+            )
+        self.opt.load_state_dict(opt_state)
         _set_rng_state(ck["rng"])
         self.step = int(ck["step"])
         self.extra = dict(ck.get("extra") or {})
@@ -539,6 +565,10 @@ def _validation_changed(old: dict[str, Any], new: TrainConfig) -> bool:
     """Whether the fixed validation samples differ from those the checkpoint's best was scored on."""
     a, b = TrainConfig.from_dict(old).to_dict(), new.to_dict()
     return any(a.get(k) != b.get(k) for k in _VALIDATION_FIELDS)
+
+
+def _plain(v: Any) -> Any:
+    return list(v) if isinstance(v, tuple) else v
 
 
 def _warn_config_changes(old: TrainConfig, new: TrainConfig) -> None:

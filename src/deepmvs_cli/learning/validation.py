@@ -184,8 +184,11 @@ def validate_refined(
     far: list[float] = []
     for b in batches:
         b = to_device(b, device)
-        scores = model.evidence(b["ref"], b["nbrs"], b["homographies"])
-        logits = scores / model.classical_temperature if classical else model.grid_logits(b["ref"], scores)
+        scores, visible = model.evidence(b["ref"], b["nbrs"], b["homographies"])
+        if classical:
+            logits = scores / model.classical_temperature
+        else:
+            logits = model.grid_logits(b["ref"], scores, visible)
         for i in range(logits.shape[0]):
             rgb = reference_rgb(b["ref"][i])
             gt, valid = b["disparity"][i].cpu().numpy(), b["valid"][i].cpu().numpy()

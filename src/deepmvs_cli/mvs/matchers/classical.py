@@ -312,13 +312,29 @@ class ClassicalMatcher:
     @torch.no_grad()
     def grid_scores(self, sweep: PlaneSweep) -> torch.Tensor:
         """(D, h, w) aggregated ZNCC scores on the stride grid (:func:`grid_size` of the sweep)."""
+        return self._grid(sweep, False)[0]
+
+    @torch.no_grad()
+    def grid_evidence(self, sweep: PlaneSweep) -> tuple[torch.Tensor, torch.Tensor]:
+        """(scores, visible), both (D, h, w) on the stride grid: :meth:`grid_scores` and the share of the
+        N neighbours that see the pixel at each plane (enough of the window inside the neighbour to be
+        scored). Where no neighbour sees a plane its score is the neutral 0, which alone cannot tell
+        "unobserved" from "no match"; the visibility can (the residual network's input)."""
+        scores, visible = self._grid(sweep, True)
+        assert visible is not None
+        return scores, visible
+
+    def _grid(self, sweep: PlaneSweep, visibility: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
         if sweep.num_neighbors == 0:
             raise InputError("the classical matcher needs at least one neighbour view")
         if self._use_opencv(sweep):
-            return torch.from_numpy(self._scores_opencv(sweep))
-        return self._scores_torch(sweep)
+            s, v = self._scores_opencv(sweep, visibility)
+            return torch.from_numpy(s), None if v is None else torch.from_numpy(v)
+        return self._scores_torch(sweep, visibility)
 
-    def _scores_opencv(self, sweep: PlaneSweep) -> np.ndarray:
+    def _scores_opencv(
+        self, sweep: PlaneSweep, visibility: bool = False
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         D, N = sweep.num_planes, sweep.num_neighbors
         hw = grid_size(sweep.hw, self.stride)
         win = _grid_window(self.window, self.stride) if self.stride > 1 else self.window
@@ -336,6 +352,7 @@ class ClassicalMatcher:
         bounds = [valid_bounds(homs[n], hw, nbrs[n].shape) for n in range(N)]
         k = self._k(N)
         out = np.empty((D, *hw), np.float32)
+        vis = np.zeros((D, *hw), np.float32) if visibility else None
 
         def planes(d: int) -> None:
             if not hasattr(local, "kern"):
@@ -343,10 +360,13 @@ class ClassicalMatcher:
                 local.z = np.empty(hw, np.float32)
                 local.scratch = np.empty(hw, np.float32)
                 local.top = [np.empty(hw, np.float32) for _ in range(k)]
+                local.finite = np.empty(hw, bool)
             for t in local.top:
                 t.fill(-np.inf)
             for n in range(N):
                 z = local.kern.score(nbrs[n], homs[n][d], local.z, (bounds[n][0][d], bounds[n][1][d]))
+                if vis is not None:  # before _insert_top overwrites z
+                    np.add(vis[d], 1.0 / N, out=vis[d], where=np.isfinite(z, out=local.finite))
                 _insert_top(local.top, z, local.scratch)
             out[d] = _top_mean(local.top)
 
@@ -359,9 +379,11 @@ class ClassicalMatcher:
         else:
             with ThreadPoolExecutor(threads) as pool:  # OpenCV and numpy release the GIL
                 list(pool.map(planes, range(D)))
-        return out
+        return out, vis
 
-    def _scores_torch(self, sweep: PlaneSweep) -> torch.Tensor:
+    def _scores_torch(
+        self, sweep: PlaneSweep, visibility: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         D = sweep.num_planes
         H, W = sweep.hw
         N = sweep.num_neighbors
@@ -372,6 +394,7 @@ class ClassicalMatcher:
         ref = _grid_luma(luma(sweep.ref_image[None]), hw)
         k = self._k(N)
         top = torch.full((k, D, *hw), float("-inf"), device=dev)
+        vis = torch.zeros((D, *hw), device=dev) if visibility else None
         for n in range(N):
             if sweep.stored is None and s > 1:
                 img = sweep.nbr_images[n]
@@ -392,11 +415,13 @@ class ClassicalMatcher:
                         wl, valid = _grid_masked(wl, valid, hw)
                 z = masked_zncc(ref, wl, valid, win, self.min_valid, self.var_floor)
                 z = torch.nan_to_num(z, nan=float("-inf"))
+                if vis is not None:
+                    vis[sl] += torch.isfinite(z).float() / N
                 for j in range(k):  # insert into the sorted top-k (cheaper than topk for small k)
                     hi = torch.maximum(top[j, sl], z)
                     z = torch.minimum(top[j, sl], z)
                     top[j, sl] = hi
-        return _top_mean(top)
+        return _top_mean(top), vis
 
     def grid_log_probs(self, sweep: PlaneSweep) -> torch.Tensor:
         """(D, h, w) log-probabilities on the stride grid."""

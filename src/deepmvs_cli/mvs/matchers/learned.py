@@ -350,10 +350,14 @@ class ResidualMatcher:
                 "the residual DeepMVS model reads the neighbour images (a stored sweep volume holds warped "
                 "RGB only); run `deepmvs depth` (sweeps on the fly) or delete the stored sweep"
             )
-        scores = self.classical.grid_scores(sweep)
         dev = self.device or sweep.ref_image.device
         self.net.to(dev)
-        logits = self.net.grid_logits(sweep.ref_image.to(dev)[None], scores.to(dev)[None])[0]
+        if self.net.uses_visibility:
+            scores, vis = self.classical.grid_evidence(sweep)
+            visible = vis.to(dev)[None]
+        else:
+            scores, visible = self.classical.grid_scores(sweep), None
+        logits = self.net.grid_logits(sweep.ref_image.to(dev)[None], scores.to(dev)[None], visible)[0]
         return logits.float().to(sweep.ref_image.device)
 
     def grid_log_probs(self, sweep: PlaneSweep) -> torch.Tensor:
