@@ -458,3 +458,64 @@ def test_spatial_matcher_without_positions_is_one_clear_error(tmp_path):
     with pytest.raises(InputError, match="--matcher spatial needs camera positions"):
         run_sfm(tmp_path / "photos", ws, SfmOptions(matcher="spatial"))
     assert not (tmp_path / "ws" / "sparse").exists()
+
+
+def test_auto_pairing_by_count_names_and_poses():
+    few = [f"IMG_{i:04d}.JPG" for i in range(sfm.AUTO_EXHAUSTIVE_MAX)]
+    assert sfm.auto_pairing(few, False)[0] == "exhaustive"  # every pair while that is cheap
+    many = [f"IMG_{i:04d}.JPG" for i in range(40)]
+    assert sfm.auto_pairing(many, False)[0] == "sequential"  # a phone's numbered photos
+    assert sfm.auto_pairing([f"clip/frame_{i:06d}.png" for i in range(40)], False)[0] == "sequential"
+    assert sfm.auto_pairing(many, True)[0] == "spatial"  # known poses: nearest cameras
+    internet = [f"{1000 + 37 * i}_{9000 - 11 * i}.jpg" for i in range(40)]  # ids, no one sequence
+    assert sfm.auto_pairing(internet, False)[0] == "exhaustive"
+    mixed = many[:20] + [f"DSC{i:05d}.JPG" for i in range(20)]  # two cameras' numbering
+    assert sfm.auto_pairing(mixed, False)[0] == "exhaustive"
+    named = many[:39] + ["cover.jpg"]
+    assert sfm.auto_pairing(named, False)[0] == "exhaustive"
+
+
+@pytest.mark.realdata
+def test_auto_falls_back_to_every_pair_when_sequential_pairs_leave_photos_out(tmp_path, monkeypatch):
+    """ET's 9 photos as if they were a long numbered set whose sequential pairs cover only the first
+    four: mapping registers at most those, so auto matches the remaining pairs and maps again."""
+    import pycolmap
+
+    _need(ET)
+    monkeypatch.setattr(sfm, "AUTO_EXHAUSTIVE_MAX", 4)
+    names = sorted(p.name for p in ET.glob("*.jpg"))
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("".join(f"{a} {b}\n" for i, a in enumerate(names[:4]) for b in names[i + 1 : 4]))
+
+    def few_pairs(db_path, matching_options, pairing_options, device):
+        imported = pycolmap.ImportedPairingOptions()
+        imported.match_list_path = str(pairs)
+        pycolmap.match_image_pairs(
+            db_path, matching_options=matching_options, pairing_options=imported, device=device
+        )
+
+    monkeypatch.setattr(pycolmap, "match_sequential", few_pairs)
+    res = run_sfm(ET, Workspace(tmp_path / "ws"), SfmOptions(max_image_size=640))
+    assert res.pairing == "sequential+exhaustive"
+    assert res.num_registered >= 8  # as exhaustive matching alone (measured 9/9)
+    assert {"match_fallback", "map_fallback"} <= set(res.timings)
+    with pycolmap.Database.open(tmp_path / "ws" / "database.db") as db:
+        assert db.num_verified_image_pairs() > 6  # more than the four photos' pairs
+
+
+def test_mapping_runs_global_bundle_adjustment_less_often(tmp_path, monkeypatch):
+    o = sfm.mapping_options(3)
+    assert o.num_threads == 3
+    assert o.ba_global_frames_ratio == o.ba_global_points_ratio == sfm.BA_GLOBAL_RATIO == 1.3  # COLMAP 1.1
+    seen = []
+
+    def spy(num_threads=-1):
+        seen.append(num_threads)
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(sfm, "mapping_options", spy)
+    _noise_image(tmp_path / "img" / "a.png")
+    _noise_image(tmp_path / "img" / "b.png", seed=1)
+    with pytest.raises(RuntimeError, match="stop here"):
+        run_sfm(tmp_path / "img", Workspace(tmp_path / "ws"), SfmOptions(num_threads=2))
+    assert seen == [2]

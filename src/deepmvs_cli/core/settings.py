@@ -21,7 +21,12 @@ DEFAULT_METHOD = "classical"
 METHODS = ("classical", "deepmvs")
 DEVICES = ("auto", "cpu", "cuda")
 AGGREGATIONS = ("none", "sgm", "guided")
-PAIR_STRATEGIES = ("exhaustive", "sequential", "spatial")  # `sfm --matcher`: which image pairs SfM matches
+PAIR_STRATEGIES = (
+    "auto",
+    "exhaustive",
+    "sequential",
+    "spatial",
+)  # `sfm --matcher`: which image pairs SfM matches
 MATCH_STRIDE = 2  # the classical matcher's grid (matching.ClassicalMatcher.stride)
 DEFAULT_MAX_MEGAPIXELS = 0.52  # depth maps: 960 x 540 from a 1920 x 1080 photo, 540 x 960 from a portrait one
 CRF_STRIDE = 4  # the DenseCRF iterations' grid (crf.refine; its 80 px wide messages are smooth there)
@@ -76,7 +81,10 @@ class SfmOptions:
     """Options of :func:`deepmvs_cli.sfm.reconstruction.run_sfm`.
 
     Attributes:
-        matcher: "exhaustive" (every pair: N^2 / 2 pairs), "sequential" (each image with the next
+        matcher: "auto" (``sfm.reconstruction.auto_pairing``: exhaustive up to 30 images; above, spatial
+            with known poses, sequential for names of one numbered sequence with an exhaustive pass
+            if that leaves a photo unregistered, else exhaustive), "exhaustive" (every pair: N^2 / 2
+            pairs), "sequential" (each image with the next
             ``overlap`` in name order, plus quadratic steps: video; N x overlap pairs) or "spatial"
             (each image with its ``overlap`` nearest by position: the known poses' camera centres, else
             GPS in the photos' EXIF; N x overlap pairs).
@@ -96,11 +104,13 @@ class SfmOptions:
     """
 
     matcher: str = cli_field(
-        "exhaustive",
+        "auto",
         "--matcher",
         choices=PAIR_STRATEGIES,
-        help="Pairs to match: every pair (cost grows as N^2), sequential (video frames in name order) or "
-        "spatial (nearest camera positions: --known-poses or GPS EXIF); the last two grow as N x --overlap.",
+        help="Pairs to match: auto (every pair up to 30 images; above, sequential for numbered names such "
+        "as IMG_0001.jpg, spatial with --known-poses, else every pair), exhaustive (cost grows as N^2), "
+        "sequential (video frames in name order) or spatial (nearest camera positions: --known-poses or "
+        "GPS EXIF); the last two grow as N x --overlap.",
     )
     camera_model: str = cli_field("SIMPLE_RADIAL", "--camera-model", help="COLMAP camera model for SfM.")
     single_camera: bool = cli_field(False, "--single-camera", help="All images share one camera.")

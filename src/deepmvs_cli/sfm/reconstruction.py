@@ -21,6 +21,7 @@ import contextlib
 import dataclasses
 import math
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -51,6 +52,48 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 #: pairs at 0.5-1 degree) still get points; the range rule's 99th percentile tolerates the noisier ones.
 KNOWN_POSES_MIN_ANGLE = 0.25
 RAW_MODEL_DIRNAME = "raw_sparse"  # under ws.scratch_dir: the distorted model before undistortion
+#: ``--matcher auto``: up to this many images every pair is matched (435 pairs at 30); above it, photos
+#: named as a numbered sequence (IMG_0001.jpg ..., frame_000123.png: one camera's order of capture)
+#: are matched sequentially, each with its next ``--overlap`` plus quadratic steps, with an
+#: exhaustive pass afterwards if that leaves any photo unregistered; known poses go spatial.
+AUTO_EXHAUSTIVE_MAX = 30
+_NUMBERED = re.compile(r"^(.*?)(\d+)$")
+
+
+#: Global bundle adjustment each time the model grows by this factor (COLMAP: 1.1). On 50 frames of a
+#: real sequence 1.3 maps in 32 s instead of 46 s with the same registration, points and reprojection
+#: error, and the sets of 9-11 photos map the same (docs/benchmarks.md "Mapping options").
+BA_GLOBAL_RATIO = 1.3
+
+
+def mapping_options(num_threads: int = -1) -> Any:
+    """pycolmap.IncrementalPipelineOptions of ``deepmvs sfm``: COLMAP's, with the global bundle
+    adjustment run every :data:`BA_GLOBAL_RATIO` growth of the model (images and points)."""
+    import pycolmap
+
+    mapping = pycolmap.IncrementalPipelineOptions()
+    mapping.num_threads = int(num_threads)
+    mapping.ba_global_frames_ratio = BA_GLOBAL_RATIO
+    mapping.ba_global_points_ratio = BA_GLOBAL_RATIO
+    return mapping
+
+
+def auto_pairing(names: Sequence[str], known_poses: bool) -> tuple[str, str]:
+    """The pair strategy ``--matcher auto`` picks for these image names: (strategy, why)."""
+    n = len(names)
+    if n <= AUTO_EXHAUSTIVE_MAX:
+        return "exhaustive", f"{n} images (at most {AUTO_EXHAUSTIVE_MAX}: every pair)"
+    if known_poses:
+        return "spatial", f"{n} images with known poses (nearest camera centres)"
+    stems = [Path(x).with_suffix("").as_posix() for x in names]
+    parts = [_NUMBERED.match(x) for x in stems]
+    if (
+        all(parts)
+        and len({m.group(1) for m in parts if m}) == 1
+        and len({Path(x).suffix.lower() for x in names}) == 1
+    ):
+        return "sequential", f"{n} images named as one numbered sequence (capture order)"
+    return "exhaustive", f"{n} images in no numbered order (every pair)"
 
 
 @dataclass
@@ -61,6 +104,7 @@ class SfmResult:
     skipped_images: list[str] = field(default_factory=list)
     mean_reproj_error: float = float("nan")
     timings: dict[str, float] = field(default_factory=dict)
+    pairing: str = ""  # the pair strategy used (``--matcher auto`` resolved; "+exhaustive": the fallback)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -274,7 +318,7 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
     ws.scratch_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="sfm-", dir=ws.scratch_dir))
     try:
-        extracted = _run_colmap(images_dir, use, known, options, work, log_path, timings)
+        extracted, pairing = _run_colmap(images_dir, use, known, options, work, log_path, timings)
         skipped += [n for n in use if n not in extracted]
 
         # -- install -------------------------------------------------------------------------------
@@ -319,6 +363,7 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
         skipped_images=skipped,
         mean_reproj_error=float(rec.compute_mean_reprojection_error()),
         timings=timings,
+        pairing=pairing,
     )
     opts = {**dataclasses.asdict(options), "images_dir": str(images_dir)}
     ws.write_log("sfm", opts, timings, result=dataclasses.asdict(result), colmap_log=str(log_path))
@@ -337,11 +382,11 @@ def _run_colmap(
     work: Path,
     log_path: Path,
     timings: dict[str, float],
-) -> set[str]:
+) -> tuple[set[str], str]:
     """Extraction, matching, mapping/triangulation and undistortion inside ``work``.
 
     Writes ``work/database.db``, ``work/raw`` (the distorted model) and ``work/undistorted/{images,sparse}``;
-    returns the names of the images whose features were extracted.
+    returns the names of the images whose features were extracted and the pair strategy used.
     """
     import pycolmap
 
@@ -362,8 +407,7 @@ def _run_colmap(
     matching = pycolmap.FeatureMatchingOptions()
     matching.use_gpu = False
     matching.num_threads = nthreads
-    mapping = pycolmap.IncrementalPipelineOptions()
-    mapping.num_threads = nthreads
+    mapping = mapping_options(nthreads)
     if known is not None:
         # Posed few-view input (pairs, short clips, RGB-D rigs): COLMAP's defaults drop every track
         # seen by only two images and every point under 1.5 degrees of triangulation angle, which
@@ -410,47 +454,13 @@ def _run_colmap(
 
         # -- matching ------------------------------------------------------------------------------
         t0 = time.perf_counter()
-        task = bar.add_task(f"matching ({options.matcher})", total=None)
-        with colmap_call("feature matching", log_path):
-            if options.matcher == "sequential":
-                seq = pycolmap.SequentialPairingOptions()
-                seq.overlap = int(options.overlap)
-                logp.watch(task, r"Processing image \[(\d+)/(\d+)\]", indexed_progress)
-                pycolmap.match_sequential(
-                    db_path, matching_options=matching, pairing_options=seq, device=pycolmap.Device.cpu
-                )
-            elif options.matcher == "spatial" and known is not None:
-                pairs = work / "spatial_pairs.txt"
-                n_pairs = write_spatial_pairs(known, sorted(extracted), options.overlap, pairs)
-                con.info(f"sfm: spatial matching, {n_pairs} pairs ({options.overlap} nearest per image)")
-                imported = pycolmap.ImportedPairingOptions()
-                imported.match_list_path = str(pairs)
-                pycolmap.match_image_pairs(
-                    db_path, matching_options=matching, pairing_options=imported, device=pycolmap.Device.cpu
-                )
-            elif options.matcher == "spatial":
-                with pycolmap.Database.open(db_path) as db:
-                    n_priors = db.num_pose_priors()
-                if n_priors < 2:
-                    raise InputError(
-                        f"--matcher spatial needs camera positions: the photos in {images_dir} carry no GPS "
-                        "(EXIF); give --known-poses, or use --matcher sequential (video) or exhaustive"
-                    )
-                spatial = pycolmap.SpatialPairingOptions()
-                spatial.max_num_neighbors = int(options.overlap)
-                pycolmap.match_spatial(
-                    db_path, matching_options=matching, pairing_options=spatial, device=pycolmap.Device.cpu
-                )
-            else:
-                pairing = pycolmap.ExhaustivePairingOptions()
-                pairing.block_size = max(10, min(50, math.ceil(len(extracted) / 4)))  # finer progress
-                logp.watch(task, r"Processing block \[(\d+)/(\d+), (\d+)/(\d+)\]", block_progress)
-                pycolmap.match_exhaustive(
-                    db_path, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
-                )
-        logp.unwatch()
-        bar.update(task, total=1, completed=1)
+        strategy = options.matcher
+        if strategy == "auto":
+            strategy, why = auto_pairing(sorted(extracted), known is not None)
+            con.info(f"sfm: matching {strategy}: {why}")
+        _match(strategy, db_path, images_dir, work, known, extracted, options, matching, log_path, bar, logp)
         timings["match"] = time.perf_counter() - t0
+        pairing = strategy
 
         # -- poses and points ----------------------------------------------------------------------
         t0 = time.perf_counter()
@@ -471,30 +481,64 @@ def _run_colmap(
             bar.update(task, completed=known.num_reg_images())
             timings["triangulate"] = time.perf_counter() - t0
         else:
-            task = bar.add_task("mapping", total=len(extracted))
-            registered = [0]
+            out_dir = work / "mapping"
 
-            def initial_pair() -> None:
-                registered[0] += 2
-                bar.update(task, completed=min(registered[0], len(extracted)))
+            def incremental() -> tuple[Any, int, int]:
+                task = bar.add_task("mapping", total=len(extracted))
+                registered = [0]
 
-            def next_image() -> None:
-                registered[0] += 1
-                bar.update(task, completed=min(registered[0], len(extracted)))
+                def initial_pair() -> None:
+                    registered[0] += 2
+                    bar.update(task, completed=min(registered[0], len(extracted)))
 
-            with colmap_call("incremental mapping", log_path):
-                models = pycolmap.incremental_mapping(
+                def next_image() -> None:
+                    registered[0] += 1
+                    bar.update(task, completed=min(registered[0], len(extracted)))
+
+                if out_dir.exists():
+                    shutil.rmtree(out_dir)
+                with colmap_call("incremental mapping", log_path):
+                    models = pycolmap.incremental_mapping(
+                        db_path,
+                        images_dir,
+                        out_dir,
+                        options=mapping,
+                        initial_image_pair_callback=initial_pair,
+                        next_image_callback=next_image,
+                    )
+                rec = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
+                n_reg = 0 if rec is None else rec.num_reg_images()
+                bar.update(task, completed=n_reg)
+                return rec, n_reg, len(models)
+
+            rec, n_reg, n_models = incremental()
+            timings["map"] = time.perf_counter() - t0
+            if options.matcher == "auto" and strategy != "exhaustive" and n_reg < len(extracted):
+                # the cheap pairs missed some views (photos out of order, a second pass): match the
+                # remaining pairs (COLMAP skips the pairs already in the database) and map again
+                con.info(
+                    f"sfm: {strategy} pairs registered {n_reg} of {len(extracted)} images; "
+                    "matching every pair and mapping again"
+                )
+                t0 = time.perf_counter()
+                _match(
+                    "exhaustive",
                     db_path,
                     images_dir,
-                    work / "mapping",
-                    options=mapping,
-                    initial_image_pair_callback=initial_pair,
-                    next_image_callback=next_image,
+                    work,
+                    known,
+                    extracted,
+                    options,
+                    matching,
+                    log_path,
+                    bar,
+                    logp,
                 )
-            rec = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
-            n_reg = 0 if rec is None else rec.num_reg_images()
-            bar.update(task, completed=n_reg)
-            timings["map"] = time.perf_counter() - t0
+                timings["match_fallback"] = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                rec, n_reg, n_models = incremental()
+                timings["map_fallback"] = time.perf_counter() - t0
+                pairing = f"{strategy}+exhaustive"
             if n_reg < 2:
                 raise PipelineError(
                     f"SfM registered {n_reg} of {len(extracted)} images from {images_dir}: the photos need "
@@ -502,9 +546,9 @@ def _run_colmap(
                     "sequential matcher for video frames, try the single-camera option if one camera took "
                     f"them all, or a larger max image size (COLMAP log: {log_path})"
                 )
-            if len(models) > 1:
+            if n_models > 1:
                 con.warn(
-                    f"SfM split the photos into {len(models)} models; keeping the largest "
+                    f"SfM split the photos into {n_models} models; keeping the largest "
                     f"({n_reg} of {len(extracted)} images)"
                 )
         with colmap_call("writing the sparse model", log_path):
@@ -528,7 +572,65 @@ def _run_colmap(
         logp.unwatch()
         bar.update(task, completed=rec.num_reg_images())
         timings["undistort"] = time.perf_counter() - t0
-    return extracted
+    return extracted, pairing
+
+
+def _match(
+    strategy: str,
+    db_path: Path,
+    images_dir: Path,
+    work: Path,
+    known: Any,
+    extracted: set[str],
+    options: SfmOptions,
+    matching: Any,
+    log_path: Path,
+    bar: Any,
+    logp: LogProgress,
+) -> None:
+    """Match the image pairs of one strategy into the database (pycolmap's CPU matchers)."""
+    import pycolmap
+
+    task = bar.add_task(f"matching ({strategy})", total=None)
+    with colmap_call("feature matching", log_path):
+        if strategy == "sequential":
+            seq = pycolmap.SequentialPairingOptions()
+            seq.overlap = int(options.overlap)
+            logp.watch(task, r"Processing image \[(\d+)/(\d+)\]", indexed_progress)
+            pycolmap.match_sequential(
+                db_path, matching_options=matching, pairing_options=seq, device=pycolmap.Device.cpu
+            )
+        elif strategy == "spatial" and known is not None:
+            pairs = work / "spatial_pairs.txt"
+            n_pairs = write_spatial_pairs(known, sorted(extracted), options.overlap, pairs)
+            con.info(f"sfm: spatial matching, {n_pairs} pairs ({options.overlap} nearest per image)")
+            imported = pycolmap.ImportedPairingOptions()
+            imported.match_list_path = str(pairs)
+            pycolmap.match_image_pairs(
+                db_path, matching_options=matching, pairing_options=imported, device=pycolmap.Device.cpu
+            )
+        elif strategy == "spatial":
+            with pycolmap.Database.open(db_path) as db:
+                n_priors = db.num_pose_priors()
+            if n_priors < 2:
+                raise InputError(
+                    f"--matcher spatial needs camera positions: the photos in {images_dir} carry no GPS "
+                    "(EXIF); give --known-poses, or use --matcher sequential (video) or exhaustive"
+                )
+            spatial = pycolmap.SpatialPairingOptions()
+            spatial.max_num_neighbors = int(options.overlap)
+            pycolmap.match_spatial(
+                db_path, matching_options=matching, pairing_options=spatial, device=pycolmap.Device.cpu
+            )
+        else:
+            pairing = pycolmap.ExhaustivePairingOptions()
+            pairing.block_size = max(10, min(50, math.ceil(len(extracted) / 4)))  # finer progress
+            logp.watch(task, r"Processing block \[(\d+)/(\d+), (\d+)/(\d+)\]", block_progress)
+            pycolmap.match_exhaustive(
+                db_path, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
+            )
+    logp.unwatch()
+    bar.update(task, total=1, completed=1)
 
 
 def write_spatial_pairs(model: Any, names: list[str], k: int, path: Path) -> int:

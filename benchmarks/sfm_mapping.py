@@ -1,0 +1,95 @@
+"""Incremental mapping options on fixed matches: seconds against registration and reprojection error.
+
+Usage: .venv/bin/python benchmarks/sfm_mapping.py [--sets ET,kermit,sacre_coeur,sceaux,tabletop50]
+       [--variants colmap,ratio1.3,redundant,deepmvs]
+
+For each set: ``deepmvs sfm SET`` once (features and matches with the defaults), then
+``pycolmap.incremental_mapping`` on a copy of its database per variant, so every variant maps the
+same matches. Variants: ``colmap`` = COLMAP's defaults (global bundle adjustment each time the model
+grows by 10 %), ``ratio1.3`` / ``ratio1.5`` = every 30 / 50 % (``ba_global_frames_ratio`` /
+``ba_global_points_ratio``),
+``redundant`` = global BA ignoring redundant points (``mapper.ba_global_ignore_redundant_points3D``),
+``deepmvs`` = what ``deepmvs sfm`` uses (``sfm.reconstruction.mapping_options``). ``tabletop50`` is a
+50-frame training sequence, used here only as SfM input. The load average is printed per row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from sfm_options import SETS
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+ALL_SETS = {**SETS, "tabletop50": DATA / "train" / "tsdf_tabletop" / "rgb"}
+VARIANTS: dict[str, dict[str, object]] = {
+    "colmap": {},
+    "ratio1.3": {"ba_global_frames_ratio": 1.3, "ba_global_points_ratio": 1.3},
+    "ratio1.5": {"ba_global_frames_ratio": 1.5, "ba_global_points_ratio": 1.5},
+    "redundant": {"mapper.ba_global_ignore_redundant_points3D": True},
+}
+
+
+def _options(name: str):  # noqa: ANN202 - pycolmap.IncrementalPipelineOptions
+    import pycolmap
+
+    from deepmvs_cli.sfm.reconstruction import mapping_options
+
+    if name == "deepmvs":
+        return mapping_options(num_threads=-1)
+    o = pycolmap.IncrementalPipelineOptions()
+    for key, value in VARIANTS[name].items():
+        obj = o
+        *path, last = key.split(".")
+        for p in path:
+            obj = getattr(obj, p)
+        setattr(obj, last, value)
+    return o
+
+
+def main() -> None:
+    import pycolmap
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sets", default="ET,kermit,sacre_coeur,sceaux,tabletop50")
+    ap.add_argument("--variants", default="colmap,ratio1.3,redundant,deepmvs")
+    args = ap.parse_args()
+    print(f"{'set':12s} {'variant':10s} {'map s':>6s} {'reg':>7s} {'points':>7s} {'reproj':>6s} {'load':>5s}")
+    for name in args.sets.split(","):
+        src = ALL_SETS[name]
+        if not src.is_dir():
+            print(f"{name}: skipped ({src} not found)")
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            ws = Path(tmp) / "ws"
+            subprocess.run(
+                [sys.executable, "-m", "deepmvs_cli", "-q", "sfm", str(src), "-w", str(ws)], check=True
+            )
+            with pycolmap.Database.open(ws / "database.db") as db:
+                n = db.num_images()
+            for variant in args.variants.split(","):
+                run = Path(tmp) / variant
+                run.mkdir()
+                shutil.copy(ws / "database.db", run / "db.db")
+                t0 = time.perf_counter()
+                models = pycolmap.incremental_mapping(
+                    run / "db.db", src, run / "out", options=_options(variant)
+                )
+                dt = time.perf_counter() - t0
+                rec = max(models.values(), key=lambda r: r.num_reg_images())
+                print(
+                    f"{name:12s} {variant:10s} {dt:6.1f} {rec.num_reg_images():3d}/{n:<3d} "
+                    f"{rec.num_points3D():7d} "
+                    f"{rec.compute_mean_reprojection_error():6.3f} {os.getloadavg()[0]:5.2f}",
+                    flush=True,
+                )
+
+
+if __name__ == "__main__":
+    main()
