@@ -69,7 +69,9 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             ws = Path(tmp) / "ws"
             subprocess.run(
-                [sys.executable, "-m", "deepmvs_cli", "-q", "sfm", str(src), "-w", str(ws)], check=True
+                [sys.executable, "-m", "deepmvs_cli", "-q", "sfm", str(src), "-w", str(ws)],
+                check=True,
+                stdout=subprocess.DEVNULL,  # the workspace path
             )
             with pycolmap.Database.open(ws / "database.db") as db:
                 n = db.num_images()

@@ -506,7 +506,7 @@ def test_auto_falls_back_to_every_pair_when_sequential_pairs_leave_photos_out(tm
 def test_mapping_runs_global_bundle_adjustment_less_often(tmp_path, monkeypatch):
     o = sfm.mapping_options(3)
     assert o.num_threads == 3
-    assert o.ba_global_frames_ratio == o.ba_global_points_ratio == sfm.BA_GLOBAL_RATIO == 1.3  # COLMAP 1.1
+    assert o.ba_global_frames_ratio == o.ba_global_points_ratio == sfm.BA_GLOBAL_RATIO == 1.5  # COLMAP 1.1
     seen = []
 
     def spy(num_threads=-1):

@@ -60,10 +60,12 @@ AUTO_EXHAUSTIVE_MAX = 30
 _NUMBERED = re.compile(r"^(.*?)(\d+)$")
 
 
-#: Global bundle adjustment each time the model grows by this factor (COLMAP: 1.1). On 50 frames of a
-#: real sequence 1.3 maps in 32 s instead of 46 s with the same registration, points and reprojection
-#: error, and the sets of 9-11 photos map the same (docs/benchmarks.md "Mapping options").
-BA_GLOBAL_RATIO = 1.3
+#: Global bundle adjustment each time the model grows by this factor (COLMAP: 1.1; 50 images: 8 global
+#: adjustments instead of 34). On the same matches of 50 frames of a real sequence (both cores, idle)
+#: 1.5 mapped in 14.3 / 16.7 s against 18.6 / 22.4 s with the same registration and reprojection error
+#: (0.621 / 0.620 px against 0.621), and every photo set here maps the same (docs/benchmarks.md
+#: "Mapping options").
+BA_GLOBAL_RATIO = 1.5
 
 
 def mapping_options(num_threads: int = -1) -> Any:
