@@ -582,3 +582,15 @@ def test_resuming_a_checkpoint_without_the_visible_share_widens_it(tmp_path, cap
     assert "res_visibility False -> True" in err and "inp.weight widened" in err
     ck = load_checkpoint(out / "checkpoints" / "step_00000003.pt")
     assert ck["model"]["inp.weight"].shape[1] == 4 and ck["ema"]["inp.weight"].shape[1] == 4
+
+
+def test_gross_share_counts_pixels_off_by_more_than_half_their_depth():
+    from deepmvs_cli.learning.validation import gross_share
+
+    gt = np.array([[0.5, 0.5, 0.5], [0.5, 0.5, 0.0]])  # disparities; the last pixel is at infinity
+    valid = np.ones((2, 3), bool)
+    # depths 2 m; predicted 2 m, 2.5 m (25 % off), 5 m (150 % off), 1.25 m (37.5 % off), infinity
+    disp = np.array([[0.5, 0.4, 0.2], [0.8, 0.0, 0.3]])
+    assert gross_share(disp, gt, valid) == pytest.approx(2 / 5)
+    assert gross_share(disp, gt, valid, limit=0.2) == pytest.approx(4 / 5)
+    assert gross_share(disp, gt, valid & False) is None

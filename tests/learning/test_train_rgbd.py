@@ -180,11 +180,17 @@ def test_a_residual_run_scores_the_held_out_sequence_after_the_crf(tmp_path, roo
     v = train(cfg, tmp_path / "run", model=net, validation=[]).validation
     for k in ("hold_crf_abs_rel", "hold_classical_abs_rel", "hold_crf_best_abs_rel"):
         assert np.isfinite(v[k]), k
-    for k in ("hold_crf_far", "hold_classical_far"):
+    for k in ("hold_crf_far", "hold_classical_far", "hold_crf_gross", "hold_classical_gross"):
         assert 0.0 <= v[k] <= 1.0, k
     assert v["hold_crf_best_scale"] in SCALE_PROBES and v["hold_crf_best_abs_rel"] <= v["hold_crf_abs_rel"]
     header = (tmp_path / "run" / "log.csv").read_text().splitlines()[0].split(",")
-    assert {"hold_crf_abs_rel", "hold_crf_best_scale", "hold_crf_best_abs_rel", "hold_crf_far"} <= set(header)
+    assert {
+        "hold_crf_abs_rel",
+        "hold_crf_best_scale",
+        "hold_crf_best_abs_rel",
+        "hold_crf_far",
+        "hold_crf_gross",
+    } <= set(header)
 
 
 def test_resuming_with_other_validation_samples_chooses_best_afresh(tmp_path, root, capsys):

@@ -488,7 +488,9 @@ class _Run:
                 f"{last_val['hold_classical_abs_rel']:.4f}), a1 {last_val['hold_crf_a1']:.3f} "
                 f"(classical {last_val['hold_classical_a1']:.3f}), at infinity "
                 f"{last_val.get('hold_crf_far', float('nan')):.3f} "
-                f"(classical {last_val.get('hold_classical_far', float('nan')):.3f})"
+                f"(classical {last_val.get('hold_classical_far', float('nan')):.3f}), off by > 50 % "
+                f"{last_val.get('hold_crf_gross', float('nan')):.3f} "
+                f"(classical {last_val.get('hold_classical_gross', float('nan')):.3f})"
                 if "hold_crf_abs_rel" in last_val
                 else ""
             )

@@ -36,6 +36,8 @@ LOG_COLUMNS = (
     "hold_crf_best_abs_rel",
     "hold_crf_far",
     "hold_classical_far",
+    "hold_crf_gross",
+    "hold_classical_gross",
 )
 
 

@@ -103,6 +103,22 @@ def _disparity_metrics(disp: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> d
     return m if m.get("n", 0) else None
 
 
+def gross_share(disp: np.ndarray, gt: np.ndarray, valid: np.ndarray, limit: float = 0.5) -> float | None:
+    """Share of the pixels with a finite GT depth (``valid``, GT disparity > 0) whose predicted depth is
+    off by more than ``limit`` of the GT depth (a prediction at infinity counts as off): the gross
+    errors, which on ScanNet rose while abs_rel on the held-out sequences did not move (docs/experiments.md
+    "Where the gross errors are"). None when no pixel is scored."""
+    scored = valid & (gt > 0)
+    n = int(scored.sum())
+    if n == 0:
+        return None
+    d, g = disp[scored].astype(np.float64), gt[scored].astype(np.float64)
+    # |1/d - 1/g| / (1/g) = |g - d| / d, and infinite (off) where d = 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(d > 0, np.abs(g - d) / np.maximum(d, 1e-300), np.inf)
+    return float((rel > limit).sum() / n)
+
+
 def far_share(disp: np.ndarray, gt: np.ndarray, valid: np.ndarray, plane_step: float) -> float | None:
     """Share of the pixels with a finite GT depth (``valid``, GT disparity > 0) whose predicted
     disparity rounds to plane 0 (infinity, below half a plane step): surfaces sent to the sky, the
@@ -170,7 +186,8 @@ def validate_refined(
     ``scale``: the logits multiplied by it (1: as the weights are used; ``benchmarks/logit_scale.py``).
     ``scales``: also score the logits multiplied by each of these and report the best one
     (``best_scale``, ``best_abs_rel``); ``abs_rel`` / ``a1`` are those at ``scale``; ``far`` (at
-    ``scale``): the share of finite-depth pixels answered at infinity (:func:`far_share`)."""
+    ``scale``): the share of finite-depth pixels answered at infinity (:func:`far_share`); ``gross``
+    (at ``scale``): the share off by more than 50 % in depth (:func:`gross_share`)."""
     from ..core.settings import DepthOptions
     from ..mvs.refine.crf import aggregate_and_refine
     from .residual import reference_rgb
@@ -182,6 +199,7 @@ def validate_refined(
     rel: dict[float, list[float]] = {s: [] for s in probes}
     a1: dict[float, list[float]] = {s: [] for s in probes}
     far: list[float] = []
+    gross: list[float] = []
     for b in batches:
         b = to_device(b, device)
         scores, visible = model.evidence(b["ref"], b["nbrs"], b["homographies"])
@@ -204,6 +222,9 @@ def validate_refined(
                     f = far_share(res.disparity, gt, valid, step)
                     if f is not None:
                         far.append(f)
+                    g = gross_share(res.disparity, gt, valid)
+                    if g is not None:
+                        gross.append(g)
     if was_training:
         model.train()
     mean = {s: float(np.mean(rel[s])) if rel[s] else float("nan") for s in probes}
@@ -212,6 +233,7 @@ def validate_refined(
         "abs_rel": mean[first],
         "a1": float(np.mean(a1[first])) if a1[first] else float("nan"),
         "far": float(np.mean(far)) if far else float("nan"),
+        "gross": float(np.mean(gross)) if gross else float("nan"),
     }
     if scales and not classical:
         best = min(probes, key=lambda s: mean[s] if np.isfinite(mean[s]) else float("inf"))
