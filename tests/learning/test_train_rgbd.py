@@ -221,3 +221,26 @@ def test_lite2_presets_and_their_checks(tmp_path):
             TrainConfig(name="t", steps=1, freeze=("nothing.",), val_every=0, val_scenes=0, num_workers=0),
             tmp_path / "run",
         )
+
+
+def test_wide_neighbour_draws_reach_beyond_the_best_ranked(root):
+    from deepmvs_cli.learning.sampling import draw_sample
+
+    def drawn(prob: float) -> set[tuple[int, int]]:
+        opt = dataclasses.replace(OPT, select_pool=0, select_wide_prob=prob, fixed_range_prob=0.0)
+        seq = PosedRGBDSource(root / "seq_b", size=(64, 80), options=opt).sequence(0)
+        out = set()
+        for i in range(40):
+            s = draw_sample(seq, 1, np.random.default_rng(i), opt)
+            if s is not None:
+                r = int(s["ref_index"])
+                n = int(s["nbr_index"][0])
+                out.add((r, n))
+                assert n in seq.selector.neighbors(r, seq.frame(r))  # always within select's rules
+        return out
+
+    best = drawn(0.0)
+    seq = PosedRGBDSource(root / "seq_b", size=(64, 80), options=OPT).sequence(0)
+    assert all(n == seq.selector.neighbors(r, seq.frame(r))[0] for r, n in best)  # the best one only
+    wide = drawn(1.0)
+    assert any(n != seq.selector.neighbors(r, seq.frame(r))[0] for r, n in wide)

@@ -63,6 +63,9 @@ class SampleOptions:
     select_min_overlap: float = 0.3  # share of the reference's points a neighbour must see
     select_min_baseline: float = 0.01  # camera distance / median depth below which a frame adds nothing
     select_pool: int = 2  # draw N neighbours from the best N + select_pool
+    # with this probability draw them from every frame that passes select's overlap rule instead: more
+    # pixels whose true point is outside the neighbours' view (on ScanNet most gross errors are there)
+    select_wide_prob: float = 0.0
     fixed_range_prob: float = 0.3
     fixed_range: tuple[float, float] = (0.5, 4.0)
 
@@ -313,7 +316,8 @@ def draw_sample(
             ranked = seq.selector.neighbors(r, fr)
             if len(ranked) < num_neighbors:
                 continue
-            pool = ranked[: num_neighbors + opt.select_pool]
+            wide = opt.select_wide_prob > 0 and rng.random() < opt.select_wide_prob
+            pool = ranked if wide else ranked[: num_neighbors + opt.select_pool]
             nbr_idx = [int(i) for i in rng.choice(pool, size=num_neighbors, replace=False)]
             got = seq.selector.max_disparity(r, fr, nbr_idx, rng)
             if got is None:

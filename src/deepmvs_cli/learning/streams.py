@@ -123,7 +123,11 @@ def holdout_batches(
     import dataclasses
 
     opt = dataclasses.replace(
-        options, patch=tuple(patch) if patch else options.patch, photometric=False, fixed_range_prob=0.0
+        options,
+        patch=tuple(patch) if patch else options.patch,
+        photometric=False,
+        fixed_range_prob=0.0,
+        select_wide_prob=0.0,  # the held-out samples stay the same whatever the training draws
     )
     source = PosedRGBDSource(root, opt.image_size, opt, only=[sequence], seed=seed)
     seq = source.sequence(0)
