@@ -325,7 +325,7 @@ TRAIN_PRESETS["residual"] = replace(
     max_disp_wide_prob=0.3,
     # from step 3325: batch-8 steps at lr 3e-4 move the held-out score by +-0.01 between validations
     ema_decay=0.999,
-    # from step 8900: a third of the real samples draw their neighbours from every frame that passes the
+    # from step 8935: a third of the real samples draw their neighbours from every frame that passes the
     # overlap rule, not the best N + 2: the network had learned that planes no neighbour sees are
     # unlikely, and sent pixels whose true point is out of view too far (docs/experiments.md)
     select_wide_prob=0.3,
