@@ -29,6 +29,48 @@ from sfm_options import DATA, SETS
 from deepmvs_cli.core.workspace import Workspace
 from deepmvs_cli.io.views import load_views
 
+#: The columns :func:`run_row` measures (after the callers' own leading columns).
+RUN_COLUMNS = (
+    "wall extract match map undistort depth fuse registered points3D reproj fused floaters coverage load"
+)
+
+
+def run_row(images: Path, extra: list[str], src: Path | None = None) -> tuple[list[str], dict]:
+    """``deepmvs -q run IMAGES [EXTRA]`` in a temporary workspace (with the checkout ``src``, default
+    this one): the :data:`RUN_COLUMNS` cells and SfM's ``result`` from ``logs/sfm.json``. Matching and
+    mapping include an exhaustive fallback's second pass (``--matcher auto``)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        ws, cloud = Path(tmp) / "ws", Path(tmp) / "cloud.ply"
+        load = os.getloadavg()[0]
+        t0 = time.perf_counter()
+        deepmvs(["-q", "run", str(images), "-w", str(ws), "-o", str(cloud), *extra], src)
+        wall = time.perf_counter() - t0
+        sfm = json.loads((ws / "logs" / "sfm.json").read_text())
+        t, r = sfm["timings_s"], sfm["result"]
+        t["match"] = t.get("match", 0.0) + t.get("match_fallback", 0.0)
+        t["map"] = t.get("map", 0.0) + t.get("map_fallback", 0.0)
+        dep = json.loads((ws / "logs" / "depth.json").read_text())["timings_s"]
+        fus = json.loads((ws / "logs" / "fuse.json").read_text())["timings_s"]
+        n, fl = floaters(cloud)
+        first = sorted(e.name for e in load_views(Workspace(ws)))[0]
+        png = Path(tmp) / "view.png"
+        view = ["preview", str(cloud), "-w", str(ws), "--view", first, "-o", str(png), "--json"]
+        cov = json.loads(deepmvs(view, None).stdout).get("coverage", float("nan"))
+    cells = [
+        f"{wall:.1f}",
+        *(f"{t.get(k, float('nan')):.1f}" for k in ("extract", "match", "map", "undistort")),
+        f"{sum(dep.values()):.1f}",
+        f"{sum(fus.values()):.1f}",
+        f"{r['num_registered']}/{r['num_input_images']}",
+        str(r["num_points3D"]),
+        f"{r['mean_reproj_error']:.3f}",
+        str(n),
+        f"{fl:.3f}",
+        f"{cov:.3f}",
+        f"{load:.1f}",
+    ]
+    return cells, r
+
 
 def main() -> None:
     ap = argparse.ArgumentParser()
@@ -38,43 +80,11 @@ def main() -> None:
     if not DATA.is_dir():
         sys.exit(f"skipped: {DATA} not found (see ../shared/data/INDEX.md)")
     print(f"# {os.cpu_count()} CPUs")
-    cols = "set octave wall extract match map undistort depth fuse registered points3D reproj fused floaters"
-    print(" | ".join([*cols.split(), "coverage", "load"]))
+    print(" | ".join(["set", "octave", *RUN_COLUMNS.split()]))
     for name in args.sets.split(","):
         for octave in args.octaves.split(","):
-            with tempfile.TemporaryDirectory() as tmp:
-                ws, cloud = Path(tmp) / "ws", Path(tmp) / "cloud.ply"
-                load = os.getloadavg()[0]
-                t0 = time.perf_counter()
-                run = ["-q", "run", str(SETS[name]), "-w", str(ws), "-o", str(cloud)]
-                deepmvs([*run, "--first-octave", octave], None)
-                wall = time.perf_counter() - t0
-                sfm = json.loads((ws / "logs" / "sfm.json").read_text())
-                t, r = sfm["timings_s"], sfm["result"]
-                dep = json.loads((ws / "logs" / "depth.json").read_text())["timings_s"]
-                fus = json.loads((ws / "logs" / "fuse.json").read_text())["timings_s"]
-                n, fl = floaters(cloud)
-                first = sorted(e.name for e in load_views(Workspace(ws)))[0]
-                png = Path(tmp) / "view.png"
-                view = ["preview", str(cloud), "-w", str(ws), "--view", first, "-o", str(png), "--json"]
-                summary = deepmvs(view, None)
-                cov = json.loads(summary.stdout).get("coverage", float("nan"))
-            row = [
-                name,
-                octave,
-                f"{wall:.1f}",
-                *(f"{t.get(k, float('nan')):.1f}" for k in ("extract", "match", "map", "undistort")),
-                f"{sum(dep.values()):.1f}",
-                f"{sum(fus.values()):.1f}",
-                f"{r['num_registered']}/{r['num_input_images']}",
-                str(r["num_points3D"]),
-                f"{r['mean_reproj_error']:.3f}",
-                str(n),
-                f"{fl:.3f}",
-                f"{cov:.3f}",
-                f"{load:.1f}",
-            ]
-            print(" | ".join(row), flush=True)
+            cells, _ = run_row(SETS[name], ["--first-octave", octave])
+            print(" | ".join([name, octave, *cells]), flush=True)
 
 
 if __name__ == "__main__":

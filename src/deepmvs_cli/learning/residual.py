@@ -38,11 +38,6 @@ from .backbones import MobileNetV2Stem
 CLASSICAL = ClassicalMatcher()
 
 
-def classical_matcher() -> ClassicalMatcher:
-    """:data:`CLASSICAL`, the matcher whose evidence the correction is added to."""
-    return CLASSICAL
-
-
 def reference_rgb(ref: Tensor) -> np.ndarray:
     """(3, H, W) reference in [-0.5, 0.5] -> (H, W, 3) contiguous uint8 (the CRF guide)."""
     rgb = ((ref.detach().float().cpu().permute(1, 2, 0).numpy() + 0.5) * 255.0).clip(0, 255)
@@ -83,7 +78,7 @@ class ResidualNet(nn.Module):
 
     @property
     def uses_visibility(self) -> bool:
-        return bool(getattr(self.config, "res_visibility", False))
+        return bool(self.config.res_visibility)
 
     @property
     def classical_temperature(self) -> float:
@@ -105,16 +100,20 @@ class ResidualNet(nn.Module):
         """(B, 3, H, W), (B, N, 3, Hn, Wn), (B, N, D, 3, 3) -> (B, D, h, w) classical grid scores and,
         with ``res_visibility``, the (B, D, h, w) visible share (else None); cropping the neighbours
         does not pay here: the per-plane warps and box sums dominate."""
-        scores, visible = [], []
-        for b in range(ref.shape[0]):
-            sweep = sweep_from_batch(ref[b], nbrs[b], homographies[b])
-            if self.uses_visibility:
-                s, v = CLASSICAL.grid_evidence(sweep)
-                visible.append(v.to(ref.device))
-            else:
-                s = CLASSICAL.grid_scores(sweep)
-            scores.append(s.to(ref.device))
-        return torch.stack(scores), torch.stack(visible) if visible else None
+        got = [
+            self.sweep_evidence(sweep_from_batch(ref[b], nbrs[b], homographies[b]))
+            for b in range(ref.shape[0])
+        ]
+        scores = torch.stack([s.to(ref.device) for s, _ in got])
+        visible = torch.stack([v.to(ref.device) for _, v in got]) if self.uses_visibility else None
+        return scores, visible
+
+    def sweep_evidence(self, sweep: PlaneSweep) -> tuple[Tensor, Tensor | None]:
+        """The classical evidence of one sweep this network takes: (D, h, w) grid scores and, with
+        ``res_visibility``, the (D, h, w) visible share (else None)."""
+        if self.uses_visibility:
+            return CLASSICAL.grid_evidence(sweep)
+        return CLASSICAL.grid_scores(sweep), None
 
     # -- the correction ----------------------------------------------------------------------------------
     def correction(self, ref: Tensor, scores: Tensor, visible: Tensor | None = None) -> Tensor:

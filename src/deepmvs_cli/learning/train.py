@@ -23,7 +23,6 @@ the batches the uninterrupted run would have seen (with the same ``num_workers``
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 import random
 import time
@@ -281,20 +280,15 @@ class _Run:
         state = dict(ck["model"])
         widened = widen_state(self.model.state_dict(), state)
         self.model.load_state_dict(state)
-        old_net = ck.get("model_config") or {}
-        new_net = self.model.config.to_dict() if hasattr(self.model, "config") else {}
         cfg = getattr(self.model, "config", None)
-        defaults = (
-            {f.name: _plain(f.default) for f in dataclasses.fields(cfg)}
-            if dataclasses.is_dataclass(cfg)
+        new_net = cfg.to_dict() if cfg is not None else {}
+        # the checkpoint's settings with the defaults of those added since (e.g. res_visibility)
+        old_net = (
+            type(cfg).from_dict(ck["model_config"]).to_dict()
+            if cfg is not None and ck.get("model_config")
             else {}
         )
-        net_changed = sorted(
-            k
-            for k in new_net
-            if (k in old_net or k in defaults) and old_net.get(k, defaults.get(k)) != new_net[k]
-        )
-        old_net = {k: old_net.get(k, defaults.get(k)) for k in net_changed}
+        net_changed = sorted(k for k in old_net if old_net[k] != new_net.get(k))
         if net_changed:  # same parameter shapes (load_state_dict checked them), another network setting
             console.warn(
                 "resuming with other network settings: "
@@ -567,10 +561,6 @@ def _validation_changed(old: dict[str, Any], new: TrainConfig) -> bool:
     """Whether the fixed validation samples differ from those the checkpoint's best was scored on."""
     a, b = TrainConfig.from_dict(old).to_dict(), new.to_dict()
     return any(a.get(k) != b.get(k) for k in _VALIDATION_FIELDS)
-
-
-def _plain(v: Any) -> Any:
-    return list(v) if isinstance(v, tuple) else v
 
 
 def _warn_config_changes(old: TrainConfig, new: TrainConfig) -> None:

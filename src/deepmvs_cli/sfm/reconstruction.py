@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import math
 import os
 import re
@@ -460,7 +461,20 @@ def _run_colmap(
         if strategy == "auto":
             strategy, why = auto_pairing(sorted(extracted), known is not None)
             con.info(f"sfm: matching {strategy}: {why}")
-        _match(strategy, db_path, images_dir, work, known, extracted, options, matching, log_path, bar, logp)
+        match = functools.partial(
+            _match,
+            db_path=db_path,
+            images_dir=images_dir,
+            work=work,
+            known=known,
+            extracted=extracted,
+            options=options,
+            matching=matching,
+            log_path=log_path,
+            bar=bar,
+            logp=logp,
+        )
+        match(strategy)
         timings["match"] = time.perf_counter() - t0
         pairing = strategy
 
@@ -523,19 +537,7 @@ def _run_colmap(
                     "matching every pair and mapping again"
                 )
                 t0 = time.perf_counter()
-                _match(
-                    "exhaustive",
-                    db_path,
-                    images_dir,
-                    work,
-                    known,
-                    extracted,
-                    options,
-                    matching,
-                    log_path,
-                    bar,
-                    logp,
-                )
+                match("exhaustive")
                 timings["match_fallback"] = time.perf_counter() - t0
                 t0 = time.perf_counter()
                 rec, n_reg, n_models = incremental()

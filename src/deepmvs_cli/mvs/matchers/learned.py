@@ -40,7 +40,6 @@ from ...core.errors import InputError
 from ...learning.grids import translation_matrix
 from ...learning.model_config import MODEL_PRESETS, VGG_INPUTS
 from ...learning.network import DeepMVSNet
-from ...learning.residual import classical_matcher
 from ...learning.weights import load_vgg19, load_weights
 from ..sweep import PlaneSweep, warp_stack
 from .classical import upsample_planes
@@ -334,7 +333,6 @@ class ResidualMatcher:
 
     def __init__(self, loaded: DeepMVSMatcher) -> None:
         self.net, self.meta, self.device = loaded.net, loaded.meta, loaded.device
-        self.classical = classical_matcher()
 
     @property
     def config(self):  # noqa: ANN201 - ModelConfig
@@ -352,11 +350,8 @@ class ResidualMatcher:
             )
         dev = self.device or sweep.ref_image.device
         self.net.to(dev)
-        if self.net.uses_visibility:
-            scores, vis = self.classical.grid_evidence(sweep)
-            visible = vis.to(dev)[None]
-        else:
-            scores, visible = self.classical.grid_scores(sweep), None
+        scores, vis = self.net.sweep_evidence(sweep)
+        visible = None if vis is None else vis.to(dev)[None]
         logits = self.net.grid_logits(sweep.ref_image.to(dev)[None], scores.to(dev)[None], visible)[0]
         return logits.float().to(sweep.ref_image.device)
 
