@@ -1,5 +1,6 @@
 """Where are the gross errors? Pixels off by more than 50 %, split by whether the true 3D point lies
-inside any used neighbour's view (frustum only; occlusion is not modelled).
+inside any used neighbour's view (frustum only; occlusion is not modelled). The used neighbours are
+the ones ``select`` chose (read back from the run's views.json), not the first N frames.
 
 Usage: .venv/bin/python benchmarks/gross_errors.py [--model CK ...] [--sets scannet0708,kinect_ch5]
 Each model runs as ``--method deepmvs --model CK`` next to ``--method classical``, on the real sets of
@@ -25,6 +26,7 @@ from deepmvs_cli.core.workspace import Workspace
 from deepmvs_cli.evaluation.runs import EvalOptions, evaluate_workspace
 from deepmvs_cli.evaluation.samples import write_posed_workspace
 from deepmvs_cli.io import depthmap as dm
+from deepmvs_cli.io.views import load_views
 
 
 def in_view(gt: np.ndarray, ref: Camera, nbrs: list[Camera]) -> np.ndarray:
@@ -72,7 +74,6 @@ def main() -> None:
             gt = sample.depths[0]
             valid = (gt > rng["min_depth"]) & (gt < rng["max_depth"])
             for N in ns[:2]:
-                seen = in_view(gt, sample.cameras[0], sample.cameras[1 : N + 1])
                 for label, model in runs:
                     meth = "classical" if model is None else "deepmvs"
                     depth = DepthOptions(
@@ -95,6 +96,10 @@ def main() -> None:
                     work = root / f"work_{N}_{len(label)}_{abs(hash(label))}"
                     rows = evaluate_workspace(ws, gt_dir, work, opts, (meth,))
                     out_ws = Workspace(next(p for p in work.iterdir() if p.is_dir()))
+                    # the neighbours the depth stage used: select's choice, not the first N frames
+                    used = load_views(out_ws).by_name()[sample.names[0]].neighbor_names(N)
+                    cams = dict(zip(sample.names, sample.cameras, strict=True))
+                    seen = in_view(gt, sample.cameras[0], [cams[n] for n in used])
                     disp = dm.read_arrays(out_ws.depth_path(sample.names[0]), (dm.DISPARITY,))[dm.DISPARITY]
                     d = cv2.resize(disp.astype(np.float32), gt.shape[::-1], interpolation=cv2.INTER_NEAREST)
                     with np.errstate(divide="ignore"):

@@ -327,8 +327,10 @@ TRAIN_PRESETS["residual"] = replace(
     ema_decay=0.999,
     # from step 8935: a third of the real samples draw their neighbours from every frame that passes the
     # overlap rule, not the best N + 2: the network had learned that planes no neighbour sees are
-    # unlikely, and sent pixels whose true point is out of view too far (docs/experiments.md)
-    select_wide_prob=0.3,
+    # unlikely, and sent pixels whose true point is out of view too far (docs/experiments.md); from step
+    # 11872 every real sample does (labels at a plane no neighbour sees: 2 % of the pixels with the best
+    # N + 2, 6 % at 0.3, 13 % at 1.0; ScanNet 20 %, kinect_ch5 at N = 1 over 50 %)
+    select_wide_prob=1.0,
 )
 
 
