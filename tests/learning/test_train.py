@@ -594,3 +594,19 @@ def test_gross_share_counts_pixels_off_by_more_than_half_their_depth():
     assert gross_share(disp, gt, valid) == pytest.approx(2 / 5)
     assert gross_share(disp, gt, valid, limit=0.2) == pytest.approx(4 / 5)
     assert gross_share(disp, gt, valid & False) is None
+
+
+def test_unseen_mask_reads_the_visible_share_at_each_pixels_label_plane():
+    from deepmvs_cli.learning.validation import unseen_mask
+
+    # 3 planes on a 2 x 2 grid; the reference is 4 x 4 (each grid cell covers 2 x 2 pixels)
+    vis = torch.ones(3, 2, 2)
+    vis[2] = 0.0  # plane 2 is seen by no neighbour anywhere
+    vis[1, 0, 1] = 0.0  # plane 1 is unseen in the top-right cell only
+    label = np.array([[0, 1, 1, 2], [1, 1, 1, 1], [2, 2, -1, 0], [1, 0, 0, 1]])
+    m = unseen_mask(vis, label)
+    want = np.zeros((4, 4), bool)
+    want[0, 2] = want[0, 3] = want[1, 2] = want[1, 3] = True  # plane 1 in the top-right cell, plane 2 there
+    want[2, 0] = want[2, 1] = True  # plane 2 in the bottom-left cell
+    assert (m == want).all()
+    assert not m[2, 2]  # unlabelled pixels are never counted

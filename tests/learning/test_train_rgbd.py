@@ -180,8 +180,16 @@ def test_a_residual_run_scores_the_held_out_sequence_after_the_crf(tmp_path, roo
     v = train(cfg, tmp_path / "run", model=net, validation=[]).validation
     for k in ("hold_crf_abs_rel", "hold_classical_abs_rel", "hold_crf_best_abs_rel"):
         assert np.isfinite(v[k]), k
-    for k in ("hold_crf_far", "hold_classical_far", "hold_crf_gross", "hold_classical_gross"):
+    for k in (
+        "hold_crf_far",
+        "hold_classical_far",
+        "hold_crf_gross",
+        "hold_classical_gross",
+        "hold_crf_unseen",
+    ):
         assert 0.0 <= v[k] <= 1.0, k
+    for k in ("hold_crf_gross_unseen", "hold_classical_gross_unseen"):  # nan when no pixel is unseen
+        assert not v[k] < 0.0 and not v[k] > 1.0, k
     assert v["hold_crf_best_scale"] in SCALE_PROBES and v["hold_crf_best_abs_rel"] <= v["hold_crf_abs_rel"]
     header = (tmp_path / "run" / "log.csv").read_text().splitlines()[0].split(",")
     assert {
@@ -190,6 +198,8 @@ def test_a_residual_run_scores_the_held_out_sequence_after_the_crf(tmp_path, roo
         "hold_crf_best_abs_rel",
         "hold_crf_far",
         "hold_crf_gross",
+        "hold_crf_unseen",
+        "hold_crf_gross_unseen",
     } <= set(header)
 
 

@@ -484,7 +484,10 @@ class _Run:
                 f"{last_val.get('hold_crf_far', float('nan')):.3f} "
                 f"(classical {last_val.get('hold_classical_far', float('nan')):.3f}), off by > 50 % "
                 f"{last_val.get('hold_crf_gross', float('nan')):.3f} "
-                f"(classical {last_val.get('hold_classical_gross', float('nan')):.3f})"
+                f"(classical {last_val.get('hold_classical_gross', float('nan')):.3f}), among the "
+                f"{last_val.get('hold_crf_unseen', float('nan')):.3f} no neighbour sees "
+                f"{last_val.get('hold_crf_gross_unseen', float('nan')):.3f} "
+                f"(classical {last_val.get('hold_classical_gross_unseen', float('nan')):.3f})"
                 if "hold_crf_abs_rel" in last_val
                 else ""
             )

@@ -38,6 +38,9 @@ LOG_COLUMNS = (
     "hold_classical_far",
     "hold_crf_gross",
     "hold_classical_gross",
+    "hold_crf_unseen",
+    "hold_crf_gross_unseen",
+    "hold_classical_gross_unseen",
 )
 
 

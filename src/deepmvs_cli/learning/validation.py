@@ -166,6 +166,21 @@ def _holdout_sequence(
     raise InputError(f"holdout {name!r}: no posed-rgbd data source holds a sequence folder of that name")
 
 
+def unseen_mask(visible: torch.Tensor, label: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the labelled pixels (``label`` >= 0, a plane index at the reference resolution)
+    whose true plane no neighbour sees: the visible share of :meth:`ClassicalMatcher.grid_evidence`
+    ((D, h, w) on the matching grid, read at each pixel's nearest grid cell) is 0 at the label. Most
+    gross errors on ScanNet and kinect_ch5 fall there (docs/benchmarks.md)."""
+    vis = visible.detach().float().cpu().numpy()
+    D, h, w = vis.shape
+    H, W = label.shape
+    ys = np.minimum(((np.arange(H) + 0.5) * h / H).astype(np.int64), h - 1)
+    xs = np.minimum(((np.arange(W) + 0.5) * w / W).astype(np.int64), w - 1)
+    lab = np.clip(label, 0, D - 1)
+    seen = vis[lab, ys[:, None], xs[None, :]]
+    return (label >= 0) & (seen <= 0)
+
+
 #: The logit scales the held-out validation also scores after the CRF (a diagnostic: how the CRF,
 #: tuned on the classical logits, would take softer logits; the weights are used at scale 1).
 SCALE_PROBES = (0.3, 0.5, 1.0)
@@ -187,7 +202,9 @@ def validate_refined(
     ``scales``: also score the logits multiplied by each of these and report the best one
     (``best_scale``, ``best_abs_rel``); ``abs_rel`` / ``a1`` are those at ``scale``; ``far`` (at
     ``scale``): the share of finite-depth pixels answered at infinity (:func:`far_share`); ``gross``
-    (at ``scale``): the share off by more than 50 % in depth (:func:`gross_share`)."""
+    (at ``scale``): the share off by more than 50 % in depth (:func:`gross_share`); with the visible
+    share (``res_visibility``): ``unseen``, the share of those pixels whose true plane no neighbour
+    sees (:func:`unseen_mask`), and ``gross_unseen``, the gross share among them."""
     from ..core.settings import DepthOptions
     from ..mvs.refine.crf import aggregate_and_refine
     from .residual import reference_rgb
@@ -200,6 +217,8 @@ def validate_refined(
     a1: dict[float, list[float]] = {s: [] for s in probes}
     far: list[float] = []
     gross: list[float] = []
+    unseen: list[float] = []
+    gross_unseen: list[tuple[float, int]] = []  # (gross share, pixels) per sample: pooled over pixels
     for b in batches:
         b = to_device(b, device)
         scores, visible = model.evidence(b["ref"], b["nbrs"], b["homographies"])
@@ -225,6 +244,14 @@ def validate_refined(
                     g = gross_share(res.disparity, gt, valid)
                     if g is not None:
                         gross.append(g)
+                    if visible is not None:
+                        out_v = unseen_mask(visible[i], b["label"][i].cpu().numpy()) & valid & (gt > 0)
+                        scored = int((valid & (gt > 0)).sum())
+                        if scored:
+                            unseen.append(float(out_v.sum()) / scored)
+                        gu = gross_share(res.disparity, gt, out_v)
+                        if gu is not None:
+                            gross_unseen.append((gu, int(out_v.sum())))
     if was_training:
         model.train()
     mean = {s: float(np.mean(rel[s])) if rel[s] else float("nan") for s in probes}
@@ -235,6 +262,10 @@ def validate_refined(
         "far": float(np.mean(far)) if far else float("nan"),
         "gross": float(np.mean(gross)) if gross else float("nan"),
     }
+    if unseen:
+        n = sum(k for _, k in gross_unseen)
+        out["unseen"] = float(np.mean(unseen))
+        out["gross_unseen"] = sum(g * k for g, k in gross_unseen) / n if n else float("nan")
     if scales and not classical:
         best = min(probes, key=lambda s: mean[s] if np.isfinite(mean[s]) else float("inf"))
         out.update(best_scale=float(best), best_abs_rel=mean[best])
