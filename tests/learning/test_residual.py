@@ -156,8 +156,9 @@ def test_validation_scores_after_the_crf_and_probes_logit_scales():
     batches = [_scored_batch(0), _scored_batch(3)]
     dev = torch.device("cpu")
     plain = validate_refined(net, batches, dev)
-    assert set(plain) == {"abs_rel", "a1", "far", "gross"} and np.isfinite(plain["abs_rel"])
-    assert 0.0 <= plain["far"] <= 1.0 and 0.0 <= plain["gross"] <= 1.0
+    keys = {"abs_rel", "a1", "far", "gross", "unseen", "gross_unseen"}  # the preset takes the visible share
+    assert set(plain) == keys and np.isfinite(plain["abs_rel"])
+    assert 0.0 <= plain["far"] <= 1.0 and 0.0 <= plain["gross"] <= 1.0 and 0.0 <= plain["unseen"] <= 1.0
     probed = validate_refined(net, batches, dev, scales=(0.2, 3.0))
     assert probed["abs_rel"] == plain["abs_rel"] and probed["a1"] == plain["a1"]  # scale 1 as used
     singles = {}
@@ -168,7 +169,7 @@ def test_validation_scores_after_the_crf_and_probes_logit_scales():
     want = min(singles, key=singles.get)
     assert probed["best_scale"] == want and probed["best_abs_rel"] == pytest.approx(singles[want])
     cls = validate_refined(net, batches, dev, classical=True)
-    assert set(cls) == {"abs_rel", "a1", "far", "gross"}
+    assert set(cls) == keys and cls["unseen"] == plain["unseen"]  # the same pixels, whatever the model
     assert cls["abs_rel"] == validate_refined(build_model("residual"), batches, dev)["abs_rel"]
 
 

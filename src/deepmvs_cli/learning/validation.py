@@ -12,6 +12,7 @@ from torch import nn
 
 from ..core import console
 from ..core.errors import InputError
+from ..mvs.sweep import disparity_to_label
 from .sampling import SampleOptions
 from .streams import holdout_batches
 from .train_config import TrainConfig
@@ -245,7 +246,9 @@ def validate_refined(
                     if g is not None:
                         gross.append(g)
                     if visible is not None:
-                        out_v = unseen_mask(visible[i], b["label"][i].cpu().numpy()) & valid & (gt > 0)
+                        # the label rule on the GT (the batch's "label" is -1 outside the crop's valid GT)
+                        lab = disparity_to_label(gt, float(b["max_disparity"][i]), logits.shape[1])
+                        out_v = unseen_mask(visible[i], lab) & valid & (gt > 0)
                         scored = int((valid & (gt > 0)).sum())
                         if scored:
                             unseen.append(float(out_v.sum()) / scored)
