@@ -254,3 +254,25 @@ def test_wide_neighbour_draws_reach_beyond_the_best_ranked(root):
     assert all(n == seq.selector.neighbors(r, seq.frame(r))[0] for r, n in best)  # the best one only
     wide = drawn(1.0)
     assert any(n != seq.selector.neighbors(r, seq.frame(r))[0] for r, n in wide)
+
+
+def test_cover_crops_reach_the_frame_border_as_often_as_its_interior():
+    from deepmvs_cli.learning.sampling import crop_origin
+
+    rng = np.random.default_rng(0)
+    H, h, n = 60, 16, 40_000
+    cover = np.zeros(H)
+    uniform = np.zeros(H)
+    for _ in range(n):
+        y = crop_origin(rng, H, h, "cover")
+        assert 0 <= y <= H - h
+        cover[y : y + h] += 1
+        y = crop_origin(rng, H, h, "uniform")
+        uniform[y : y + h] += 1
+    interior = cover[h:-h].mean()
+    # the border rows: as often as the interior with "cover"; h times less with "uniform"
+    assert cover[0] == pytest.approx(interior, rel=0.05) and cover[-1] == pytest.approx(interior, rel=0.05)
+    assert uniform[0] == pytest.approx(uniform[h:-h].mean() / h, rel=0.15)
+    assert cover.max() <= 2.05 * interior  # rows near the border at most twice
+    with pytest.raises(InputError, match="crop_position"):
+        crop_origin(rng, H, h, "edges")

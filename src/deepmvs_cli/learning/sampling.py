@@ -38,6 +38,9 @@ class SampleOptions:
     min_neighbors: int = 1
     max_neighbors: int = 4
     min_valid: float = 0.8  # reject crops with less valid GT than this
+    # where crops are cut: "uniform" (every position alike: a frame's outermost rows and columns are
+    # then covered up to h x less often than its interior) or "cover" (see :func:`crop_origin`)
+    crop_position: str = "uniform"
     max_disp_mean: float = 1.2  # max disparity = image max GT disparity x N(mean, std) ...
     max_disp_std: float = 0.2
     max_disp_clip: tuple[float, float] = (0.8, 2.0)  # ... with the factor clipped to this range
@@ -288,6 +291,23 @@ def _to_tensor(x01: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x01.transpose(2, 0, 1)))
 
 
+def crop_origin(rng: np.random.Generator, size: int, patch: int, mode: str = "uniform") -> int:
+    """First row (or column) of a ``patch``-long crop of a ``size``-long frame axis.
+
+    ``uniform``: every origin alike, so the frame's first and last rows are inside a crop only when
+    the crop touches that border (1 / (size - patch + 1) of the draws, against patch / (size - patch
+    + 1) for an interior row: 96x less for 96-pixel crops of 480 rows). ``cover``: an origin uniform
+    in [-patch + 1, size - 1], clipped to the frame, so the border rows are covered as often as an
+    interior row (rows within a patch of the border up to twice as often). The frame's borders are
+    where a neighbour's view ends at near planes (ScanNet's and kinect_ch5's gross errors lie in bands
+    along them, docs/benchmarks.md); uniform crops almost never showed them to the network."""
+    if mode == "uniform":
+        return int(rng.integers(0, size - patch + 1))
+    if mode == "cover":
+        return int(np.clip(rng.integers(-patch + 1, size), 0, size - patch))
+    raise InputError(f"crop_position must be 'uniform' or 'cover', not {mode!r}")
+
+
 def draw_sample(
     seq: FrameSequence, num_neighbors: int, rng: np.random.Generator, opt: SampleOptions
 ) -> dict[str, torch.Tensor] | None:
@@ -305,7 +325,7 @@ def draw_sample(
                 f"{seq.name}: frame {r} is {W}x{H}, smaller than the {w}x{h} patch; "
                 "use a smaller patch or a larger image size"
             )
-        y0, x0 = int(rng.integers(0, H - h + 1)), int(rng.integers(0, W - w + 1))
+        y0, x0 = crop_origin(rng, H, h, opt.crop_position), crop_origin(rng, W, w, opt.crop_position)
         vc = fr.valid[y0 : y0 + h, x0 : x0 + w]
         if vc.mean() < opt.min_valid:
             continue

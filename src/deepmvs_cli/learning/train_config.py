@@ -63,6 +63,7 @@ class TrainConfig:
     min_neighbors: int = 1
     max_neighbors: int = 4
     min_valid: float = 0.8
+    crop_position: str = "uniform"  # "cover": a frame's border rows as often in a crop as its interior
     max_disp_mean: float = 1.2
     max_disp_std: float = 0.2
     max_disp_clip: tuple[float, float] = (0.8, 2.0)
@@ -163,6 +164,8 @@ class TrainConfig:
             raise InputError("optimizer must be adam|adamw and schedule constant|cosine")
         if not 0.0 <= self.ema_decay < 1.0:
             raise InputError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.crop_position not in ("uniform", "cover"):
+            raise InputError(f"crop_position must be uniform or cover, got {self.crop_position!r}")
         if self.num_planes < 2 or min(self.patch) < 8:
             raise InputError("num_planes must be >= 2 and the patch at least 8 x 8")
         if self.data_weights is not None and len(self.data_weights) != len(self.data):
@@ -331,6 +334,9 @@ TRAIN_PRESETS["residual"] = replace(
     # 11872 every real sample does (labels at a plane no neighbour sees: 2 % of the pixels with the best
     # N + 2, 6 % at 0.3, 13 % at 1.0; ScanNet 20 %, kinect_ch5 at N = 1 over 50 %)
     select_wide_prob=1.0,
+    # from step 12258: crops cover a frame's border rows and columns as often as its interior (uniform
+    # origins covered the outermost row 96x less often; the multi-view sets' gross errors lie there)
+    crop_position="cover",
 )
 
 
