@@ -72,6 +72,30 @@ def test_the_correction_shares_weights_along_planes_and_ignores_neighbour_order(
         assert 40 not in p.shape and 12 not in p.shape, name  # no weight is sized by the plane count
 
 
+@pytest.mark.parametrize("pad", ["zeros", "replicate"])
+def test_replicate_plane_padding_hides_the_far_end_of_the_range(pad):
+    from deepmvs_cli.learning.model_config import get_config
+
+    torch.manual_seed(0)
+    net = ResidualNet(get_config("residual", res_plane_pad=pad)).eval()
+    for p in net.out.parameters():  # a trained-like, non-zero last layer
+        torch.nn.init.normal_(p, std=0.1)
+    ref = torch.rand(1, 3, 48, 64) - 0.5
+    D = 64
+    scores = torch.full((1, D, 24, 32), 0.3)  # flat evidence: no plane is told apart by its inputs ...
+    vis = torch.ones(1, D, 24, 32)  # ... except plane 0 (the infinity indicator)
+    with torch.no_grad():
+        corr = net.correction(ref, scores, vis)[0]  # (D, h, w)
+    far = corr[32:]  # beyond the receptive field (+-11 planes) of plane 0's indicator
+    spread = float((far - far.mean(0, keepdim=True)).abs().max())
+    if pad == "replicate":
+        assert spread < 1e-4  # the last planes look like the interior: no prior at the range's end
+    else:
+        assert spread > 1e-3  # zero padding tells the last planes apart (what the network learned from)
+    with pytest.raises(ValueError, match="res_plane_pad"):
+        ResidualNet(get_config("residual", res_plane_pad="reflect"))
+
+
 def test_residual_trains_and_only_the_correction_moves():
     torch.manual_seed(0)
     net = build_model("residual").train()

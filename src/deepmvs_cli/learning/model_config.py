@@ -132,6 +132,9 @@ class ModelConfig:
     res_channels: int = 16  # residual: width of the 3D correction network
     res_pool: int = 4  # residual: the correction's grid is the matching grid pooled by this
     res_visibility: bool = False  # residual: the neighbours' visible share per plane is an input
+    # residual: how the 3D convolutions pad the plane axis: "zeros" (the range's ends are visible to
+    # the network, which learned a prior there) or "replicate" (no plane but plane 0 is told apart)
+    res_plane_pad: str = "zeros"
 
     def __post_init__(self) -> None:
         for f in fields(self):  # lists from JSON / weight files -> tuples (hashable, frozen)
@@ -248,6 +251,9 @@ MODEL_PRESETS["residual"] = ModelConfig(
     vgg_buffer=(),
     res_pool=6,
     res_visibility=True,
+    # from training step 12351: the plane axis padded by replicating the end planes (zero padding had
+    # let the correction learn a prior at both ends of the range; the parameters are the same)
+    res_plane_pad="replicate",
 )
 
 

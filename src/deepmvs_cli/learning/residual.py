@@ -8,8 +8,10 @@ only add to the classical pipeline.
 
 The correction treats all planes alike: 3D convolutions over plane x height x width (weights shared
 along the plane axis, as MVSNet / DPSNet regularise cost volumes), never a layer with per-plane-index
-weights, so a plane index carries no depth prior and any plane count D works. Its inputs per voxel of
-a coarse grid (the matching grid average-pooled by ``res_pool``): the aggregated ZNCC score, the
+weights, so a plane index carries no depth prior and any plane count D works; with ``res_plane_pad``
+"replicate" the plane axis is padded with copies of the end planes, so the range's ends look like its
+interior too (zero padding let a trained correction tell them apart and learn a prior there). Its
+inputs per voxel of a coarse grid (the matching grid average-pooled by ``res_pool``): the aggregated ZNCC score, the
 classical log-probability (how peaked the evidence is there), an indicator of plane 0 (disparity 0 is
 infinity whatever the range: the sky), with ``res_visibility`` the share of the neighbours that see
 the pixel at that plane (:meth:`ClassicalMatcher.grid_evidence`: where none does the score is a neutral
@@ -44,10 +46,31 @@ def reference_rgb(ref: Tensor) -> np.ndarray:
     return np.ascontiguousarray(rgb.astype(np.uint8))
 
 
-def _conv3(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+class PlaneConv3d(nn.Conv3d):
+    """A 3 x 3 x 3 Conv3d (padding 1) whose padding along the plane axis is ``plane_pad``: "zeros" (as
+    ``nn.Conv3d``) or "replicate" (the first and last planes repeated). Zero planes beyond the range
+    let a stack of these layers tell how far a voxel is from either end of the range, and the trained
+    correction learned a prior there (with flat evidence 6-17 lower at planes 0-10, 2-5 higher at the
+    last; docs/experiments.md "Where the gross errors are"): with "replicate" the ends look like the
+    interior. Height and width are zero-padded either way. The same parameters as ``nn.Conv3d``."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1, plane_pad: str = "zeros") -> None:
+        if plane_pad not in ("zeros", "replicate"):
+            raise ValueError(f"res_plane_pad must be 'zeros' or 'replicate', not {plane_pad!r}")
+        super().__init__(cin, cout, 3, stride, 1)
+        self.plane_pad = plane_pad
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self.plane_pad == "zeros":
+            return super().forward(x)
+        x = F.pad(x, (0, 0, 0, 0, 1, 1), mode="replicate")
+        return F.conv3d(x, self.weight, self.bias, self.stride, (0, 1, 1))
+
+
+def _conv3(cin: int, cout: int, stride: int = 1, plane_pad: str = "zeros") -> nn.Sequential:
     # no normalisation layer: statistics over the volume would couple every plane and pixel to the
     # image's size and borders (training crops vs whole images at inference)
-    return nn.Sequential(nn.Conv3d(cin, cout, 3, stride, 1), nn.ReLU(True))
+    return nn.Sequential(PlaneConv3d(cin, cout, stride, plane_pad), nn.ReLU(True))
 
 
 class ResidualNet(nn.Module):
@@ -62,13 +85,14 @@ class ResidualNet(nn.Module):
         self.mobilenet = MobileNetV2Stem()
         # the reference context enters every plane alike, as a per-pixel bias of the first 3D layer
         self.context = nn.Sequential(nn.Conv2d(24 + 32, c, 1), nn.ReLU(True), nn.Conv2d(c, c, 1))
-        self.inp = nn.Conv3d(self.num_inputs, c, 3, 1, 1)
-        self.enc1 = _conv3(c, c)
-        self.down = _conv3(c, 2 * c, stride=2)
-        self.enc2 = nn.Sequential(_conv3(2 * c, 2 * c), _conv3(2 * c, 2 * c))
+        pad = str(getattr(config, "res_plane_pad", "zeros"))
+        self.inp = PlaneConv3d(self.num_inputs, c, plane_pad=pad)
+        self.enc1 = _conv3(c, c, plane_pad=pad)
+        self.down = _conv3(c, 2 * c, stride=2, plane_pad=pad)
+        self.enc2 = nn.Sequential(_conv3(2 * c, 2 * c, plane_pad=pad), _conv3(2 * c, 2 * c, plane_pad=pad))
         self.up = nn.Conv3d(2 * c, c, 1)  # at the coarse level, then trilinear up and added to the skip
-        self.dec = _conv3(c, c)
-        self.out = nn.Conv3d(c, 1, 3, 1, 1)
+        self.dec = _conv3(c, c, plane_pad=pad)
+        self.out = PlaneConv3d(c, 1, plane_pad=pad)
         self.reset_parameters()
 
     @property
@@ -163,11 +187,14 @@ class ResidualNet(nn.Module):
 
 
 def conv3d_by_planes(conv: nn.Conv3d, x: Tensor) -> Tensor:
-    """``conv(x)`` for a 3 x 3 x 3, stride-1, padding-1 Conv3d, as three 2D convolutions over the plane
-    slices (one per kernel depth), summed. The same sums in another order (float rounding apart);
-    about 3x faster on CPU for the 3-channel input layer, where torch's conv3d is slow."""
+    """``conv(x)`` for a 3 x 3 x 3, stride-1, padding-1 Conv3d (a :class:`PlaneConv3d`: its plane
+    padding), as three 2D convolutions over the plane slices (one per kernel depth), summed. The same
+    sums in another order (float rounding apart); about 3x faster on CPU for the 3-channel input
+    layer, where torch's conv3d is slow."""
     B, C, D, H, W = x.shape
-    xp = F.pad(x, (0, 0, 0, 0, 1, 1))  # zero planes before the first and after the last
+    # the planes before the first and after the last: zeros, or copies of the end planes
+    mode = "replicate" if getattr(conv, "plane_pad", "zeros") == "replicate" else "constant"
+    xp = F.pad(x, (0, 0, 0, 0, 1, 1), mode=mode)
     out = None
     for kd in range(3):
         xs = xp[:, :, kd : kd + D].transpose(1, 2).reshape(B * D, C, H, W)
