@@ -12,13 +12,14 @@ weights, so a plane index carries no depth prior and any plane count D works; wi
 "replicate" the plane axis is padded with copies of the end planes, so the range's ends look like its
 interior too (zero padding let a trained correction tell them apart and learn a prior there). Its
 inputs per voxel of a coarse grid (the matching grid average-pooled by ``res_pool``): the aggregated
-ZNCC score, the classical log-probability (how peaked the evidence is there), an indicator of plane 0 (disparity 0 is
-infinity whatever the range: the sky), with ``res_visibility`` the share of the neighbours that see
-the pixel at that plane (:meth:`ClassicalMatcher.grid_evidence`: where none does the score is a neutral
-0 that means "unobserved", not "no match"; most gross errors on real sets fall where the true depth is
-outside the neighbours' view), and ImageNet MobileNetV2 features of the reference broadcast along the
-planes (what the pixel shows: sky, wall, thin pole). The neighbours enter only through the classical
-top-k mean and the visible share, so the network is order invariant and takes any N >= 1.
+ZNCC score, the classical log-probability (how peaked the evidence is there), an indicator of plane 0
+(disparity 0 is infinity whatever the range: the sky), with ``res_visibility`` the share of the
+neighbours that see the pixel at that plane (:meth:`ClassicalMatcher.grid_evidence`: where none does
+the score is a neutral 0 that means "unobserved", not "no match"; most gross errors on real sets fall
+where the true depth is outside the neighbours' view), and ImageNet MobileNetV2 features of the
+reference broadcast along the planes (what the pixel shows: sky, wall, thin pole). The neighbours
+enter only through the classical top-k mean and the visible share, so the network is order invariant
+and takes any N >= 1.
 Pixel convention: array-index pixel centres (see :mod:`deepmvs_cli.mvs.sweep`).
 """
 
