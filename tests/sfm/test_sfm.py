@@ -475,6 +475,65 @@ def test_auto_pairing_by_count_names_and_poses():
     assert sfm.auto_pairing(named, False)[0] == "exhaustive"
 
 
+def test_auto_pairing_orders_unnumbered_photos_by_capture_time():
+    names = [f"{('north', 'porch', 'gate', 'tree')[i % 4]}_{i}b.jpg" for i in range(40)]  # not numbered
+    times = {n: f"2026:12:22 10:{i // 60:02d}:{i % 60:02d}" for i, n in enumerate(names)}
+    assert sfm.auto_pairing(names, False)[0] == "exhaustive"
+    assert sfm.auto_pairing(names, False, times) == (
+        "sequential-time",
+        "40 images ordered by their EXIF capture time",
+    )
+    assert sfm.auto_pairing(names, False, {**times, names[3]: None})[0] == "exhaustive"  # one without
+    same = {n: "2026:12:22 10:00:00" for n in names}  # a camera whose clock was never set
+    assert sfm.auto_pairing(names, False, same)[0] == "exhaustive"
+
+
+def test_sequential_pairs_are_colmaps_next_and_quadratic_steps():
+    order = [f"p{i}" for i in range(10)]
+    got = sfm.sequential_pairs(order, 2)
+    want = {(i, i + s) for i in range(10) for s in (1, 2, 4, 8) if i + s < 10}
+    assert sorted(got) == sorted((f"p{i}", f"p{j}") for i, j in want)
+    assert len(got) == len(set(got))
+
+
+def test_capture_time_reads_exif_and_says_none_without(tmp_path):
+    from PIL import Image
+
+    from deepmvs_cli.core.images import capture_time
+
+    img = Image.new("RGB", (32, 24), (90, 120, 200))
+    exif = Image.Exif()
+    exif[0x0132] = "2026:12:22 09:00:00"  # DateTime (IFD0)
+    exif.get_ifd(0x8769)[0x9003] = "2026:12:22 10:11:12"  # DateTimeOriginal wins
+    exif.get_ifd(0x8769)[0x9291] = "25"
+    img.save(tmp_path / "a.jpg", exif=exif)
+    assert capture_time(tmp_path / "a.jpg") == "2026:12:22 10:11:12.25"
+    img.save(tmp_path / "b.jpg")
+    assert capture_time(tmp_path / "b.jpg") is None
+    (tmp_path / "c.jpg").write_bytes(b"not a jpeg")
+    assert capture_time(tmp_path / "c.jpg") is None
+
+
+@pytest.mark.realdata
+def test_unnumbered_photos_with_capture_times_match_in_time_order(tmp_path, monkeypatch):
+    """ET's 9 photos renamed out of order (their EXIF times kept), as if the set were large: auto
+    matches each with its next photos in capture time, and every photo registers without a fallback."""
+    import shutil
+
+    _need(ET)
+    monkeypatch.setattr(sfm, "AUTO_EXHAUSTIVE_MAX", 4)
+    src = sorted(ET.glob("*.jpg"))
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for i, p in enumerate(src):  # names that sort in another order than the photos were taken
+        shutil.copy(p, photos / f"{'kqbxwmzrd'[i]}_view.jpg")
+    res = run_sfm(photos, Workspace(tmp_path / "ws"), SfmOptions(max_image_size=640))
+    assert res.pairing == "sequential-time"
+    assert res.num_registered == 9 and "match_fallback" not in res.timings
+    pairs = (tmp_path / "ws" / "logs" / "sfm.json").read_text()
+    assert "sequential-time" in pairs
+
+
 @pytest.mark.realdata
 def test_auto_falls_back_to_every_pair_when_sequential_pairs_leave_photos_out(tmp_path, monkeypatch):
     """ET's 9 photos as if they were a long numbered set whose sequential pairs cover only the first

@@ -149,3 +149,30 @@ def read_exr(path: Path | str) -> np.ndarray:
     except Exception as exc:  # noqa: BLE001 - the bindings raise plain exceptions
         raise InputError(f"cannot read {path}: {exc}") from exc
     return (d[..., 0] if d.ndim == 3 else d).astype(np.float32)
+
+
+#: EXIF tags of the capture time: DateTimeOriginal / SubsecTimeOriginal (Exif IFD), DateTime (IFD0).
+_EXIF_IFD, _DATETIME_ORIGINAL, _SUBSEC_ORIGINAL, _DATETIME = 0x8769, 0x9003, 0x9291, 0x0132
+
+
+def capture_time(path: Path | str) -> str | None:
+    """The photo's EXIF capture time as a sortable string ("YYYY:MM:DD HH:MM:SS[.fff]": EXIF's own
+    fixed-width format, so string order is time order), else None (no EXIF, no time, unreadable).
+    Pillow reads only the header; OpenCV exposes no EXIF tags."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            exif = im.getexif()
+            sub = exif.get_ifd(_EXIF_IFD)
+            t = sub.get(_DATETIME_ORIGINAL) or exif.get(_DATETIME)
+            frac = sub.get(_SUBSEC_ORIGINAL)
+    except (OSError, ValueError, SyntaxError):
+        return None
+    if not isinstance(t, str) or len(t.strip()) < 19 or t.startswith("0000"):
+        return None
+    t = t.strip()[:19]
+    if isinstance(frac, str) and frac.strip().isdigit():
+        t += "." + frac.strip()
+    return t
+

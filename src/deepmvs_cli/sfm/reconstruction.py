@@ -26,7 +26,7 @@ import re
 import shutil
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +35,7 @@ from typing import Any
 from ..core import console as con
 from ..core.console import name_list, plural
 from ..core.errors import InputError, PipelineError
+from ..core.images import capture_time
 from ..core.settings import PAIR_STRATEGIES, SfmOptions
 from ..core.workspace import Workspace, locked, refuse_links
 from .colmap_log import (
@@ -81,8 +82,12 @@ def mapping_options(num_threads: int = -1) -> Any:
     return mapping
 
 
-def auto_pairing(names: Sequence[str], known_poses: bool) -> tuple[str, str]:
-    """The pair strategy ``--matcher auto`` picks for these image names: (strategy, why)."""
+def auto_pairing(
+    names: Sequence[str], known_poses: bool, times: Mapping[str, str | None] | None = None
+) -> tuple[str, str]:
+    """The pair strategy ``--matcher auto`` picks for these image names: (strategy, why). ``times``:
+    each image's EXIF capture time (:func:`deepmvs_cli.core.images.capture_time`), for photos not
+    named in order: ``sequential-time`` when every one has a time and nearly all differ."""
     n = len(names)
     if n <= AUTO_EXHAUSTIVE_MAX:
         return "exhaustive", f"{n} images (at most {AUTO_EXHAUSTIVE_MAX}: every pair)"
@@ -96,7 +101,28 @@ def auto_pairing(names: Sequence[str], known_poses: bool) -> tuple[str, str]:
         and len({Path(x).suffix.lower() for x in names}) == 1
     ):
         return "sequential", f"{n} images named as one numbered sequence (capture order)"
-    return "exhaustive", f"{n} images in no numbered order (every pair)"
+    got = [times.get(x) for x in names] if times else []
+    if got and all(got) and len(set(got)) >= 0.9 * n:
+        return "sequential-time", f"{n} images ordered by their EXIF capture time"
+    return "exhaustive", f"{n} images in no numbered or timed order (every pair)"
+
+
+def sequential_pairs(order: Sequence[str], overlap: int) -> list[tuple[str, str]]:
+    """The pairs of COLMAP's sequential matcher for images in this order: each with its next
+    ``overlap`` images and with those 2, 4, 8 ... places ahead (its quadratic overlap), each pair
+    once. For an order COLMAP cannot see (it sorts by name): the EXIF capture time."""
+    n = len(order)
+    pairs: set[tuple[int, int]] = set()
+    for i in range(n):
+        steps = set(range(1, int(overlap) + 1))
+        k = 1
+        while 2**k < n:
+            steps.add(2**k)
+            k += 1
+        for s in steps:
+            if i + s < n:
+                pairs.add((i, i + s))
+    return [(order[i], order[j]) for i, j in sorted(pairs)]
 
 
 @dataclass
@@ -458,11 +484,21 @@ def _run_colmap(
         # -- matching ------------------------------------------------------------------------------
         t0 = time.perf_counter()
         strategy = options.matcher
+        times: dict[str, str | None] = {}
         if strategy == "auto":
-            strategy, why = auto_pairing(sorted(extracted), known is not None)
+            times = (
+                {x: capture_time(images_dir / x) for x in extracted}
+                if len(extracted) > AUTO_EXHAUSTIVE_MAX and known is None
+                else {}
+            )
+            strategy, why = auto_pairing(sorted(extracted), known is not None, times)
             con.info(f"sfm: matching {strategy}: {why}")
+        order = (
+            sorted(extracted, key=lambda x: (times.get(x) or "", x)) if strategy == "sequential-time" else ()
+        )
         match = functools.partial(
             _match,
+            order=order,
             db_path=db_path,
             images_dir=images_dir,
             work=work,
@@ -591,13 +627,25 @@ def _match(
     log_path: Path,
     bar: Any,
     logp: LogProgress,
+    order: Sequence[str] = (),
 ) -> None:
-    """Match the image pairs of one strategy into the database (pycolmap's CPU matchers)."""
+    """Match the image pairs of one strategy into the database (pycolmap's CPU matchers).
+    ``order``: the images in capture-time order (``sequential-time``)."""
     import pycolmap
 
     task = bar.add_task(f"matching ({strategy})", total=None)
     with colmap_call("feature matching", log_path):
-        if strategy == "sequential":
+        if strategy == "sequential-time":
+            pairs = work / "time_pairs.txt"
+            got = sequential_pairs(order, options.overlap)
+            pairs.write_text("".join(f"{a} {b}\n" for a, b in got), encoding="utf-8")
+            con.info(f"sfm: sequential matching by capture time, {len(got)} pairs")
+            imported = pycolmap.ImportedPairingOptions()
+            imported.match_list_path = str(pairs)
+            pycolmap.match_image_pairs(
+                db_path, matching_options=matching, pairing_options=imported, device=pycolmap.Device.cpu
+            )
+        elif strategy == "sequential":
             seq = pycolmap.SequentialPairingOptions()
             seq.overlap = int(options.overlap)
             logp.watch(task, r"Processing image \[(\d+)/(\d+)\]", indexed_progress)
