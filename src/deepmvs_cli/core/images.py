@@ -175,4 +175,3 @@ def capture_time(path: Path | str) -> str | None:
     if isinstance(frac, str) and frac.strip().isdigit():
         t += "." + frac.strip()
     return t
-
