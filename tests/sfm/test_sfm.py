@@ -19,6 +19,7 @@ from deepmvs_cli.core.errors import InputError, PipelineError
 from deepmvs_cli.core.settings import SfmOptions
 from deepmvs_cli.core.workspace import Workspace
 from deepmvs_cli.io.colmap_model import read_model, write_model
+from deepmvs_cli.sfm import pairing
 from deepmvs_cli.sfm import reconstruction as sfm
 from deepmvs_cli.sfm.reconstruction import run_sfm
 
@@ -430,7 +431,7 @@ def test_spatial_pairs_are_the_nearest_cameras(tmp_path):
     write_scene(scene, tmp_path / "scene")
     model = pycolmap.Reconstruction(str(tmp_path / "scene" / "sparse"))
     names = sorted(model.images[i].name for i in model.reg_image_ids())
-    n = sfm.write_spatial_pairs(model, names, 2, tmp_path / "pairs.txt")
+    n = pairing.write_spatial_pairs(model, names, 2, tmp_path / "pairs.txt")
     lines = (tmp_path / "pairs.txt").read_text().splitlines()
     assert n == len(lines) == len(set(lines)) and 6 <= n <= 12
     by = {model.images[i].name: model.images[i].projection_center() for i in model.reg_image_ids()}
@@ -461,36 +462,36 @@ def test_spatial_matcher_without_positions_is_one_clear_error(tmp_path):
 
 
 def test_auto_pairing_by_count_names_and_poses():
-    few = [f"IMG_{i:04d}.JPG" for i in range(sfm.AUTO_EXHAUSTIVE_MAX)]
-    assert sfm.auto_pairing(few, False)[0] == "exhaustive"  # every pair while that is cheap
+    few = [f"IMG_{i:04d}.JPG" for i in range(pairing.AUTO_EXHAUSTIVE_MAX)]
+    assert pairing.auto_pairing(few, False)[0] == "exhaustive"  # every pair while that is cheap
     many = [f"IMG_{i:04d}.JPG" for i in range(40)]
-    assert sfm.auto_pairing(many, False)[0] == "sequential"  # a phone's numbered photos
-    assert sfm.auto_pairing([f"clip/frame_{i:06d}.png" for i in range(40)], False)[0] == "sequential"
-    assert sfm.auto_pairing(many, True)[0] == "spatial"  # known poses: nearest cameras
+    assert pairing.auto_pairing(many, False)[0] == "sequential"  # a phone's numbered photos
+    assert pairing.auto_pairing([f"clip/frame_{i:06d}.png" for i in range(40)], False)[0] == "sequential"
+    assert pairing.auto_pairing(many, True)[0] == "spatial"  # known poses: nearest cameras
     internet = [f"{1000 + 37 * i}_{9000 - 11 * i}.jpg" for i in range(40)]  # ids, no one sequence
-    assert sfm.auto_pairing(internet, False)[0] == "exhaustive"
+    assert pairing.auto_pairing(internet, False)[0] == "exhaustive"
     mixed = many[:20] + [f"DSC{i:05d}.JPG" for i in range(20)]  # two cameras' numbering
-    assert sfm.auto_pairing(mixed, False)[0] == "exhaustive"
+    assert pairing.auto_pairing(mixed, False)[0] == "exhaustive"
     named = many[:39] + ["cover.jpg"]
-    assert sfm.auto_pairing(named, False)[0] == "exhaustive"
+    assert pairing.auto_pairing(named, False)[0] == "exhaustive"
 
 
 def test_auto_pairing_orders_unnumbered_photos_by_capture_time():
     names = [f"{('north', 'porch', 'gate', 'tree')[i % 4]}_{i}b.jpg" for i in range(40)]  # not numbered
     times = {n: f"2026:12:22 10:{i // 60:02d}:{i % 60:02d}" for i, n in enumerate(names)}
-    assert sfm.auto_pairing(names, False)[0] == "exhaustive"
-    assert sfm.auto_pairing(names, False, times) == (
+    assert pairing.auto_pairing(names, False)[0] == "exhaustive"
+    assert pairing.auto_pairing(names, False, times) == (
         "sequential-time",
         "40 images ordered by their EXIF capture time",
     )
-    assert sfm.auto_pairing(names, False, {**times, names[3]: None})[0] == "exhaustive"  # one without
+    assert pairing.auto_pairing(names, False, {**times, names[3]: None})[0] == "exhaustive"  # one without
     same = {n: "2026:12:22 10:00:00" for n in names}  # a camera whose clock was never set
-    assert sfm.auto_pairing(names, False, same)[0] == "exhaustive"
+    assert pairing.auto_pairing(names, False, same)[0] == "exhaustive"
 
 
 def test_sequential_pairs_are_colmaps_next_and_quadratic_steps():
     order = [f"p{i}" for i in range(10)]
-    got = sfm.sequential_pairs(order, 2)
+    got = pairing.sequential_pairs(order, 2)
     want = {(i, i + s) for i in range(10) for s in (1, 2, 4, 8) if i + s < 10}
     assert sorted(got) == sorted((f"p{i}", f"p{j}") for i, j in want)
     assert len(got) == len(set(got))
@@ -521,7 +522,7 @@ def test_unnumbered_photos_with_capture_times_match_in_time_order(tmp_path, monk
     import shutil
 
     _need(ET)
-    monkeypatch.setattr(sfm, "AUTO_EXHAUSTIVE_MAX", 4)
+    monkeypatch.setattr(pairing, "AUTO_EXHAUSTIVE_MAX", 4)
     src = sorted(ET.glob("*.jpg"))
     photos = tmp_path / "photos"
     photos.mkdir()
@@ -541,7 +542,7 @@ def test_auto_falls_back_to_every_pair_when_sequential_pairs_leave_photos_out(tm
     import pycolmap
 
     _need(ET)
-    monkeypatch.setattr(sfm, "AUTO_EXHAUSTIVE_MAX", 4)
+    monkeypatch.setattr(pairing, "AUTO_EXHAUSTIVE_MAX", 4)
     names = sorted(p.name for p in ET.glob("*.jpg"))
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("".join(f"{a} {b}\n" for i, a in enumerate(names[:4]) for b in names[i + 1 : 4]))

@@ -81,7 +81,7 @@ class SfmOptions:
     """Options of :func:`deepmvs_cli.sfm.reconstruction.run_sfm`.
 
     Attributes:
-        matcher: "auto" (``sfm.reconstruction.auto_pairing``: exhaustive up to 30 images; above, spatial
+        matcher: "auto" (``sfm.pairing.auto_pairing``: exhaustive up to 30 images; above, spatial
             with known poses, sequential for names of one numbered sequence with an exhaustive pass
             if that leaves a photo unregistered, else exhaustive), "exhaustive" (every pair: N^2 / 2
             pairs), "sequential" (each image with the next
