@@ -276,3 +276,16 @@ def test_cover_crops_reach_the_frame_border_as_often_as_its_interior():
     assert cover.max() <= 2.05 * interior  # rows near the border at most twice
     with pytest.raises(InputError, match="crop_position"):
         crop_origin(rng, H, h, "edges")
+
+
+def test_held_out_samples_do_not_depend_on_the_training_draw_rules(root):
+    from deepmvs_cli.learning.streams import holdout_batches
+
+    a = holdout_batches(root, "seq_b", OPT, 3, (64, 80))  # whole frames, as the residual preset scores
+    b = holdout_batches(
+        root, "seq_b", dataclasses.replace(OPT, crop_position="cover", select_wide_prob=1.0), 3, (64, 80)
+    )
+    assert len(a) == len(b) == 3
+    for x, y in zip(a, b, strict=True):
+        for k in ("ref", "nbrs", "homographies", "label", "nbr_index", "ref_index"):
+            assert torch.equal(x[k], y[k]), k

@@ -128,6 +128,7 @@ def holdout_batches(
         photometric=False,
         fixed_range_prob=0.0,
         select_wide_prob=0.0,  # the held-out samples stay the same whatever the training draws
+        crop_position="uniform",  # (the rule's random draws differ even where the crop is the frame)
     )
     source = PosedRGBDSource(root, opt.image_size, opt, only=[sequence], seed=seed)
     seq = source.sequence(0)
