@@ -82,8 +82,25 @@ def test_camera_model_validation():
         sfm.validate_options(SfmOptions(max_image_size=0))
     with pytest.raises(InputError, match="--max-num-features must be a positive count"):
         sfm.validate_options(SfmOptions(max_num_features=0))
-    with pytest.raises(InputError, match="--first-octave must be -1, 0 or 1"):
-        sfm.validate_options(SfmOptions(first_octave=-2))
+    with pytest.raises(InputError, match="--first-octave must be auto, -1, 0 or 1"):
+        sfm.validate_options(SfmOptions(first_octave="-2"))
+
+
+def test_first_octave_auto_follows_the_photos_size():
+    """auto: 0 from 2 MP at extraction size (a 1920 x 1080 phone photo, either way round; a 12 MP
+    photo scaled to 2000 px), -1 below (640 x 480, 1 MP Internet photos); the median decides."""
+    from deepmvs_cli.sfm.reconstruction import resolve_first_octave
+
+    assert resolve_first_octave("auto", [(1920, 1080)] * 3, 2000)[0] == 0
+    assert resolve_first_octave("auto", [(1080, 1920)] * 3, 2000)[0] == 0
+    assert resolve_first_octave("auto", [(4032, 3024)], 2000)[0] == 0
+    assert resolve_first_octave("auto", [(4032, 3024)], 1600)[0] == -1  # 1600 x 1200: 1.9 MP
+    assert resolve_first_octave("auto", [(640, 480)] * 9, 2000)[0] == -1
+    assert resolve_first_octave("auto", [(1070, 700)] * 10, 2000)[0] == -1
+    assert resolve_first_octave("auto", [(640, 480)] * 2 + [(1920, 1080)] * 3, 2000)[0] == 0
+    assert resolve_first_octave("auto", [(640, 480)] * 3 + [(1920, 1080)] * 2, 2000)[0] == -1
+    octave, why = resolve_first_octave("-1", [(1920, 1080)], 2000)
+    assert (octave, why) == (-1, "--first-octave")
 
 
 def test_sift_options_reach_colmap(tmp_path, monkeypatch):
@@ -106,12 +123,20 @@ def test_sift_options_reach_colmap(tmp_path, monkeypatch):
         run_sfm(
             tmp_path / "img",
             Workspace(tmp_path / "ws"),
-            SfmOptions(max_image_size=1234, max_num_features=777, first_octave=0),
+            SfmOptions(max_image_size=1234, max_num_features=777, first_octave="0"),
         )
     assert seen == {"size": 1234, "features": 777, "octave": 0}
     with pytest.raises(PipelineError):
         run_sfm(tmp_path / "img", Workspace(tmp_path / "ws2"))
-    assert seen["octave"] == -1  # COLMAP's default unless asked
+    assert seen["octave"] == -1  # auto: these photos are small, so COLMAP's default
+    _noise_image(tmp_path / "big" / "a.png", size=1500)  # 2.25 MP each
+    _noise_image(tmp_path / "big" / "b.png", size=1500, seed=1)
+    with pytest.raises(PipelineError):
+        run_sfm(tmp_path / "big", Workspace(tmp_path / "ws3"))
+    assert seen["octave"] == 0  # auto: at least 2 MP at extraction size
+    with pytest.raises(PipelineError):
+        run_sfm(tmp_path / "big", Workspace(tmp_path / "ws4"), SfmOptions(max_image_size=1400))
+    assert seen["octave"] == -1  # scaled to 1400 x 1400 for extraction: 1.96 MP
 
 
 def test_bad_camera_model_leaves_workspace_untouched(tmp_path):
@@ -530,6 +555,7 @@ def test_unnumbered_photos_with_capture_times_match_in_time_order(tmp_path, monk
         shutil.copy(p, photos / f"{'kqbxwmzrd'[i]}_view.jpg")
     res = run_sfm(photos, Workspace(tmp_path / "ws"), SfmOptions(max_image_size=640))
     assert res.pairing == "sequential-time"
+    assert res.first_octave == -1  # 640 x 480 photos: auto keeps COLMAP's doubled first octave
     assert res.num_registered == 9 and "match_fallback" not in res.timings
     pairs = (tmp_path / "ws" / "logs" / "sfm.json").read_text()
     assert "sequential-time" in pairs

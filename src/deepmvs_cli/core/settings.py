@@ -27,6 +27,14 @@ PAIR_STRATEGIES = (
     "sequential",
     "spatial",
 )  # `sfm --matcher`: which image pairs SfM matches
+#: ``sfm --first-octave``: "auto" picks 0 or -1 by the photos' size (sfm.reconstruction.resolve_first_octave)
+FIRST_OCTAVES = ("auto", "-1", "0", "1")
+#: "auto" starts SIFT at the image's own size from this median pixel count at extraction size up
+#: (a 1920 x 1080 phone photo is 2.07 MP): on 1920 x 1080 and 1080 x 1920 phone-sized photos and
+#: on 2000 x 1503 ones every photo registered, the clouds as complete and the focal lengths as close
+#: to the true one as with -1, in 40 % less time; below 1 MP, 0 lost photos (docs/benchmarks.md,
+#: "SIFT's first octave").
+AUTO_OCTAVE0_MIN_PIXELS = 2_000_000
 MATCH_STRIDE = 2  # the classical matcher's grid (matching.ClassicalMatcher.stride)
 DEFAULT_MAX_MEGAPIXELS = 0.52  # depth maps: 960 x 540 from a 1920 x 1080 photo, 540 x 960 from a portrait one
 CRF_STRIDE = 4  # the DenseCRF iterations' grid (crf.refine; its 80 px wide messages are smooth there)
@@ -97,8 +105,10 @@ class SfmOptions:
         overlap: sequential / spatial matchers: how many other images each image is matched with.
         max_num_features: SIFT features kept per image (COLMAP's default 8192); matching costs grow
             with its square.
-        first_octave: SIFT's first octave (COLMAP's ``sift.first_octave``): -1 upsamples the image 2x
-            before the first octave, 0 starts at the extraction size.
+        first_octave: SIFT's first octave (COLMAP's ``sift.first_octave``): "-1" upsamples the image
+            2x before the first octave, "0" starts at the extraction size, "1" at half of it; "auto"
+            (``sfm.reconstruction.resolve_first_octave``): "0" when the photos' median pixel count at
+            the extraction size is at least ``AUTO_OCTAVE0_MIN_PIXELS``, else "-1".
         num_threads: CPU threads (-1: all cores).
         overwrite: recompute even if the workspace already holds a sparse model.
     """
@@ -118,13 +128,13 @@ class SfmOptions:
     max_num_features: int = cli_field(
         8192, "--max-num-features", min=64, help="SIFT features kept per image (the strongest)."
     )
-    first_octave: int = cli_field(
-        -1,
+    first_octave: str = cli_field(
+        "auto",
         "--first-octave",
-        min=-1,
-        max=1,
-        help="SIFT's first octave: -1 doubles the image first (COLMAP's default: finer features), "
-        "0 starts at the image's size (about 3x faster extraction, half the keypoints).",
+        choices=FIRST_OCTAVES,
+        help="SIFT's first octave: auto (0 when the photos are at least 2 MP at extraction size, else "
+        "-1), -1 doubles the image first (COLMAP's default: finer features), 0 starts at the image's "
+        "size (about 3x faster extraction, half the keypoints).",
     )
     known_poses: Path | None = cli_field(
         None,

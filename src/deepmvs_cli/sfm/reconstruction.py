@@ -23,6 +23,7 @@ import functools
 import math
 import os
 import shutil
+import statistics
 import tempfile
 import time
 from collections.abc import Sequence
@@ -35,7 +36,7 @@ from ..core import console as con
 from ..core.console import name_list, plural
 from ..core.errors import InputError, PipelineError
 from ..core.images import capture_time
-from ..core.settings import PAIR_STRATEGIES, SfmOptions
+from ..core.settings import AUTO_OCTAVE0_MIN_PIXELS, FIRST_OCTAVES, PAIR_STRATEGIES, SfmOptions
 from ..core.workspace import Workspace, locked, refuse_links
 from . import pairing as pair_rules
 from .colmap_log import (
@@ -85,6 +86,7 @@ class SfmResult:
     mean_reproj_error: float = float("nan")
     timings: dict[str, float] = field(default_factory=dict)
     pairing: str = ""  # the pair strategy used (``--matcher auto`` resolved; "+exhaustive": the fallback)
+    first_octave: int | None = None  # SIFT's first octave used (``--first-octave auto`` resolved)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -113,13 +115,36 @@ def validate_options(options: SfmOptions) -> SfmOptions:
         raise InputError(f"max image size must be a positive number of pixels (got {options.max_image_size})")
     if int(options.max_num_features) < 1:
         raise InputError(f"--max-num-features must be a positive count (got {options.max_num_features})")
-    if int(options.first_octave) not in (-1, 0, 1):
-        raise InputError(f"--first-octave must be -1, 0 or 1 (got {options.first_octave})")
+    if str(options.first_octave) not in FIRST_OCTAVES:
+        raise InputError(f"--first-octave must be auto, -1, 0 or 1 (got {options.first_octave})")
     if int(options.num_threads) == 0 or int(options.num_threads) < -1:
         raise InputError(
             f"num_threads must be -1 (all cores) or a positive count (got {options.num_threads})"
         )
-    return dataclasses.replace(options, camera_model=model)
+    return dataclasses.replace(options, camera_model=model, first_octave=str(options.first_octave))
+
+
+def resolve_first_octave(
+    option: str, sizes: Sequence[tuple[int, int]], max_image_size: int
+) -> tuple[int, str]:
+    """SIFT's first octave for photos of these (width, height) sizes: (octave, why). ``option`` "-1",
+    "0" or "1" is used as given; "auto" gives 0 when the median photo, scaled down to
+    ``max_image_size`` as extraction scales it, has at least ``AUTO_OCTAVE0_MIN_PIXELS`` pixels,
+    else -1 (COLMAP's default: the image doubled first, which small photos need to register)."""
+    if option != "auto":
+        return int(option), "--first-octave"
+    if not sizes:
+        return -1, "no images"
+    pixels = []
+    for w, h in sizes:
+        s = min(1.0, float(max_image_size) / float(max(w, h)))
+        pixels.append(round(w * s) * round(h * s))
+    median = float(statistics.median(pixels))
+    size = f"photos of {median / 1e6:.1f} MP at extraction size"
+    limit = f"{AUTO_OCTAVE0_MIN_PIXELS / 1e6:.0f} MP"
+    if median >= AUTO_OCTAVE0_MIN_PIXELS:
+        return 0, f"{size}, at least {limit}"
+    return -1, f"{size}, below {limit}"
 
 
 def list_images(images_dir: Path) -> list[str]:
@@ -297,6 +322,10 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
     created = [p for p in (ws.root, ws.scratch_dir) if not p.exists()]
     ws.scratch_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="sfm-", dir=ws.scratch_dir))
+    octave, why = resolve_first_octave(options.first_octave, [sizes[n] for n in use], options.max_image_size)
+    if options.first_octave == "auto":
+        con.info(f"sfm: SIFT's first octave {octave} ({why})")
+    options = dataclasses.replace(options, first_octave=str(octave))
     try:
         extracted, pairing = _run_colmap(images_dir, use, known, options, work, log_path, timings)
         skipped += [n for n in use if n not in extracted]
@@ -344,6 +373,7 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
         mean_reproj_error=float(rec.compute_mean_reprojection_error()),
         timings=timings,
         pairing=pairing,
+        first_octave=octave,
     )
     opts = {**dataclasses.asdict(options), "images_dir": str(images_dir)}
     ws.write_log("sfm", opts, timings, result=dataclasses.asdict(result), colmap_log=str(log_path))
