@@ -1,0 +1,61 @@
+"""An ablation, not a product path: the residual network's correction scaled per pixel at inference by
+a gate computed from the neighbours' visible share, then any benchmark script run in this process.
+
+Usage: GATE=none|all|frac|frac2|sqrt|cls|clssqrt|vox|voxshare \
+       .venv/bin/python benchmarks/correction_gate.py benchmarks/multiview.py --method deepmvs --model CK
+
+``seen`` = 1 where at least one neighbour sees the pixel's point at that plane. Gates g (logits =
+classical logits + g x correction): none 1; all = 1 only where every plane is seen; frac = the share
+of planes seen (frac2 its square, sqrt its square root); cls = the classical posterior's mass on the
+seen planes (clssqrt its square root); vox = seen per plane; voxshare = the visible share per plane.
+Results: docs/experiments.md "A gate on the correction where the neighbours do not see".
+"""
+
+import os
+import runpy
+import sys
+
+import torch
+
+from deepmvs_cli.learning.residual import CLASSICAL
+from deepmvs_cli.mvs.matchers import learned
+
+MODE = os.environ.get("GATE", "none")
+
+
+@torch.no_grad()
+def grid_logits(self, sweep):
+    dev = self.device or sweep.ref_image.device
+    self.net.to(dev)
+    scores, vis = self.net.sweep_evidence(sweep)
+    visible = vis.to(dev)[None]
+    ref = sweep.ref_image.to(dev)[None]
+    sc = scores.to(dev)[None]
+    corr = self.net.correction(ref, sc, visible)
+    seen = (visible > 0).float()  # (1, D, h, w)
+    if MODE == "all":
+        g = seen.amin(1, keepdim=True)
+    elif MODE == "frac":
+        g = seen.mean(1, keepdim=True)
+    elif MODE == "frac2":
+        g = seen.mean(1, keepdim=True) ** 2
+    elif MODE == "sqrt":
+        g = seen.mean(1, keepdim=True) ** 0.5
+    elif MODE == "cls":
+        g = (torch.softmax(sc / CLASSICAL.temperature, dim=1) * seen).sum(1, keepdim=True)
+    elif MODE == "clssqrt":
+        g = (torch.softmax(sc / CLASSICAL.temperature, dim=1) * seen).sum(1, keepdim=True) ** 0.5
+    elif MODE == "vox":
+        g = seen
+    elif MODE == "voxshare":
+        g = visible
+    else:
+        g = torch.ones_like(seen[:, :1])
+    logits = sc / CLASSICAL.temperature + g * corr
+    return logits[0].float().to(sweep.ref_image.device)
+
+
+learned.ResidualMatcher.grid_logits = grid_logits
+sys.argv = sys.argv[1:]
+sys.path.insert(0, os.path.dirname(os.path.abspath(sys.argv[0])))
+runpy.run_path(sys.argv[0], run_name="__main__")
