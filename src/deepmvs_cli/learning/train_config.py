@@ -337,6 +337,12 @@ TRAIN_PRESETS["residual"] = replace(
     # from step 12258: crops cover a frame's border rows and columns as often as its interior (uniform
     # origins covered the outermost row 96x less often; the multi-view sets' gross errors lie there)
     crop_position="cover",
+    # from step 16500: neighbours seeing at least 10 % of the reference's points qualify (was 30 %).
+    # `select` keeps every view that shares a sparse point, so sparse sets give neighbours that see
+    # little of the reference; with 30 % the network never met them (7-Scenes: 217 instead of 163
+    # candidate frames per reference, mean share 0.51 instead of 0.60; TartanAir 18 instead of 12;
+    # the other sequences unchanged)
+    select_min_overlap=0.1,
 )
 
 
