@@ -33,24 +33,19 @@ def grid_logits(self, sweep):
     sc = scores.to(dev)[None]
     corr = self.net.correction(ref, sc, visible)
     seen = (visible > 0).float()  # (1, D, h, w)
-    if MODE == "all":
-        g = seen.amin(1, keepdim=True)
-    elif MODE == "frac":
-        g = seen.mean(1, keepdim=True)
-    elif MODE == "frac2":
-        g = seen.mean(1, keepdim=True) ** 2
-    elif MODE == "sqrt":
-        g = seen.mean(1, keepdim=True) ** 0.5
-    elif MODE == "cls":
-        g = (torch.softmax(sc / CLASSICAL.temperature, dim=1) * seen).sum(1, keepdim=True)
-    elif MODE == "clssqrt":
-        g = (torch.softmax(sc / CLASSICAL.temperature, dim=1) * seen).sum(1, keepdim=True) ** 0.5
-    elif MODE == "vox":
-        g = seen
-    elif MODE == "voxshare":
-        g = visible
-    else:
-        g = torch.ones_like(seen[:, :1])
+    share = seen.mean(1, keepdim=True)  # of the planes, seen by some neighbour
+    posterior = (torch.softmax(sc / CLASSICAL.temperature, dim=1) * seen).sum(1, keepdim=True)
+    gates = {
+        "all": lambda: seen.amin(1, keepdim=True),
+        "frac": lambda: share,
+        "frac2": lambda: share**2,
+        "sqrt": lambda: share**0.5,
+        "cls": lambda: posterior,
+        "clssqrt": lambda: posterior**0.5,
+        "vox": lambda: seen,
+        "voxshare": lambda: visible,
+    }
+    g = gates[MODE]() if MODE in gates else torch.ones_like(share)
     logits = sc / CLASSICAL.temperature + g * corr
     return logits[0].float().to(sweep.ref_image.device)
 

@@ -148,32 +148,41 @@ def run_row(
     return cells, r
 
 
-#: sceaux's focal length in its photos' pixels (``images/K.txt``; 2832 x 2128 photos)
-SCEAUX_F = 2905.88
-PHOTO_WIDTH = {"sceaux_1920x1080": 1920, "sceaux_1080x1920": 1080}
+#: sceaux's focal length in its photos' pixels (``images/K.txt``) and the photos' width
+SCEAUX_F, SCEAUX_WIDTH = 2905.88, 2832
+PHONE_SIZES = ((1920, 1080), (1080, 1920))
 
 
-def phone_crops(src: Path, out: Path, size: tuple[int, int]) -> tuple[Path, float]:
+def phone_crops(src: Path, out: Path, size: tuple[int, int]) -> tuple[Path, int]:
     """A centred crop of each photo in ``src`` with the aspect of ``size`` (w, h), resized to it; and
-    the crops' true focal length (sceaux's, scaled by the resize)."""
+    the crops' width before the resize (of the last photo: sceaux's are all one size)."""
     import cv2
 
     out.mkdir(parents=True, exist_ok=True)
     w, h = size
-    scale = 1.0
+    cw = w
     for p in sorted(src.glob("*.[jJ][pP][gG]")):
         img = cv2.imread(str(p))
         ih, iw = img.shape[:2]
         cw, ch = (iw, round(iw * h / w)) if iw * h / w <= ih else (round(ih * w / h), ih)
         x0, y0 = (iw - cw) // 2, (ih - ch) // 2
         crop = img[y0 : y0 + ch, x0 : x0 + cw]
-        scale = w / cw
         cv2.imwrite(
             str(out / p.name),
             cv2.resize(crop, (w, h), interpolation=cv2.INTER_AREA),
             [cv2.IMWRITE_JPEG_QUALITY, 95],
         )
-    return out, SCEAUX_F * scale
+    return out, cw
+
+
+def phone_sets(tmp: Path) -> dict[str, tuple[Path, float, int]]:
+    """sceaux's photos as phone-sized sets under ``tmp``: {name: (folder, true focal length in the
+    crops' pixels, their width)} for each of :data:`PHONE_SIZES`."""
+    out = {}
+    for w, h in PHONE_SIZES:
+        folder, cw = phone_crops(SETS["sceaux"], tmp / f"{w}x{h}", (w, h))
+        out[f"sceaux_{w}x{h}"] = (folder, SCEAUX_F * w / cw, w)
+    return out
 
 
 def main() -> None:
@@ -188,11 +197,10 @@ def main() -> None:
     print(" | ".join(["set", "octave", *RUN_COLUMNS.split(), "rot", "trans", "f_err%"]))
     with tempfile.TemporaryDirectory() as tmp:
         sets = {name: SETS[name] for name in args.sets.split(",") if name}
-        true_f = {"sceaux": SCEAUX_F}
+        truth = {"sceaux": (SCEAUX_F, SCEAUX_WIDTH)}  # set -> (true focal length, photo width)
         if args.phone_crops:
-            for w, h in ((1920, 1080), (1080, 1920)):
-                name = f"sceaux_{w}x{h}"
-                sets[name], true_f[name] = phone_crops(SETS["sceaux"], Path(tmp) / f"{w}x{h}", (w, h))
+            for name, (folder, f, width) in phone_sets(Path(tmp)).items():
+                sets[name], truth[name] = folder, (f, width)
         for name, images in sets.items():
             first: dict = {}
             for octave in args.octaves.split(","):
@@ -200,9 +208,7 @@ def main() -> None:
                 cells, _ = run_row(images, ["--first-octave", octave], poses=got)
                 first = first or got
                 rot, trans = pose_difference(first, got)
-                ferr = float("nan")
-                if name in true_f:
-                    ferr = focal_error(got, true_f[name], PHOTO_WIDTH.get(name, 2832))
+                ferr = focal_error(got, *truth[name]) if name in truth else float("nan")
                 row = [name, octave, *cells, f"{rot:.3f}", f"{trans:.3f}", f"{ferr:.2f}"]
                 print(" | ".join(row), flush=True)
 

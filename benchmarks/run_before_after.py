@@ -20,7 +20,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from first_octave import RUN_COLUMNS, phone_crops, run_row
+from first_octave import RUN_COLUMNS, phone_sets, run_row
 from sfm_mapping import ALL_SETS
 from sfm_options import DATA
 
@@ -38,8 +38,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         sets = {name: ALL_SETS[name] for name in args.sets.split(",") if name}
         if args.phone_crops:
-            for w, h in ((1920, 1080), (1080, 1920)):
-                sets[f"sceaux_{w}x{h}"] = phone_crops(ALL_SETS["sceaux"], Path(tmp) / f"{w}x{h}", (w, h))[0]
+            sets.update({name: folder for name, (folder, _, _) in phone_sets(Path(tmp)).items()})
         for name, images in sets.items():
             for label, src in (("before", args.src), ("this", None)):
                 cells, result = run_row(images, [], src)

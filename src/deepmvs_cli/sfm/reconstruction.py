@@ -314,6 +314,12 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
                 "drop the single-camera option or resize the photos"
             )
     timings["validate"] = time.perf_counter() - t0
+    octave, why = resolve_first_octave(
+        options.first_octave, [sizes[n] for n in use if n in sizes], options.max_image_size
+    )
+    if options.first_octave == "auto":
+        con.info(f"sfm: SIFT's first octave {octave} ({why})")
+    options = dataclasses.replace(options, first_octave=str(octave))
 
     # -- work in scratch -----------------------------------------------------------------------------
     log_path = ws.colmap_log_path("sfm")
@@ -322,12 +328,6 @@ def run_sfm(images_dir: Path, ws: Workspace, options: SfmOptions = SfmOptions())
     created = [p for p in (ws.root, ws.scratch_dir) if not p.exists()]
     ws.scratch_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="sfm-", dir=ws.scratch_dir))
-    octave, why = resolve_first_octave(
-        options.first_octave, [sizes[n] for n in use if n in sizes], options.max_image_size
-    )
-    if options.first_octave == "auto":
-        con.info(f"sfm: SIFT's first octave {octave} ({why})")
-    options = dataclasses.replace(options, first_octave=str(octave))
     try:
         extracted, pairing = _run_colmap(images_dir, use, known, options, work, log_path, timings)
         skipped += [n for n in use if n not in extracted]
