@@ -28,10 +28,11 @@ def grid_logits(self, sweep):
     dev = self.device or sweep.ref_image.device
     self.net.to(dev)
     scores, vis = self.net.sweep_evidence(sweep)
-    visible = vis.to(dev)[None]
+    extra = vis.to(dev)[None]  # (1, E, D, h, w): the visible share first
+    visible = extra[:, 0]
     ref = sweep.ref_image.to(dev)[None]
     sc = scores.to(dev)[None]
-    corr = self.net.correction(ref, sc, visible)
+    corr = self.net.correction(ref, sc, extra)
     seen = (visible > 0).float()  # (1, D, h, w)
     share = seen.mean(1, keepdim=True)  # of the planes, seen by some neighbour
     posterior = (torch.softmax(sc / CLASSICAL.temperature, dim=1) * seen).sum(1, keepdim=True)

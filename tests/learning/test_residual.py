@@ -64,7 +64,8 @@ def test_the_correction_shares_weights_along_planes_and_ignores_neighbour_order(
         scores, vis = net.evidence(ref, nbrs, hom40)
         k = 4
         c0 = net.correction(ref, scores, vis)
-        c1 = net.correction(ref, torch.roll(scores, k, dims=1), torch.roll(vis, k, dims=1))
+        assert vis.shape == (1, 2, *scores.shape[1:])  # (B, E, D, h, w): visible share, mean score
+        c1 = net.correction(ref, torch.roll(scores, k, dims=1), torch.roll(vis, k, dims=2))
     inner = slice(16, 28)
     assert torch.allclose(c1[:, inner], torch.roll(c0, k, dims=1)[:, inner], atol=1e-4)
     assert not torch.allclose(c0[:, inner], torch.roll(c0, k, dims=1)[:, inner], atol=1e-2)  # not flat
@@ -83,7 +84,7 @@ def test_replicate_plane_padding_hides_the_far_end_of_the_range(pad):
     ref = torch.rand(1, 3, 48, 64) - 0.5
     D = 64
     scores = torch.full((1, D, 24, 32), 0.3)  # flat evidence: no plane is told apart by its inputs ...
-    vis = torch.ones(1, D, 24, 32)  # ... except plane 0 (the infinity indicator)
+    vis = torch.ones(1, 2, D, 24, 32)  # ... except plane 0 (the infinity indicator); seen, mean 1
     with torch.no_grad():
         corr = net.correction(ref, scores, vis)[0]  # (D, h, w)
     far = corr[32:]  # beyond the receptive field (+-11 planes) of plane 0's indicator
@@ -224,10 +225,10 @@ def test_a_three_input_checkpoint_resumes_widened_and_unchanged(tmp_path):
     from deepmvs_cli.learning.checkpoints import widen_state
 
     torch.manual_seed(0)
-    old = build_model("residual", res_visibility=False).eval()
+    old = build_model("residual", res_visibility=False, res_mean=False).eval()
     for p in old.out.parameters():
         torch.nn.init.normal_(p, std=0.1)
-    new = build_model("residual").eval()
+    new = build_model("residual", res_mean=False).eval()
     assert new.inp.weight.shape[1] == old.inp.weight.shape[1] + 1
     state = dict(old.state_dict())
     assert widen_state(new.state_dict(), state) == ["inp.weight"]
@@ -235,3 +236,49 @@ def test_a_three_input_checkpoint_resumes_widened_and_unchanged(tmp_path):
     ref, nbrs, hom = _batch(N=2, D=10)
     with torch.no_grad():
         assert torch.equal(new(ref, nbrs, hom), old(ref, nbrs, hom))
+
+
+def test_the_mean_score_averages_every_neighbour_that_sees_the_voxel():
+    # the same two neighbours as above, one at a time: the mean over the seeing neighbours is the sum of
+    # each one's score where it sees, over the count of those that see (0 where none does)
+    ref, nbrs, hom = _batch(N=2, D=6)
+    hom[0, 1, :, 0, 2] = torch.tensor([4.0, 8.0, 20.0, 60.0, 200.0, 400.0])
+    sweep = sweep_from_batch(ref[0], nbrs[0], hom[0])
+    for backend in ("opencv", "torch"):
+        m = ClassicalMatcher(backend=backend)
+        scores, visible, mean = m.grid_stats(sweep)
+        assert torch.equal(scores, m.grid_scores(sweep)) and torch.equal(visible, m.grid_evidence(sweep)[1])
+        one = [m.grid_evidence(sweep_from_batch(ref[0], nbrs[0, [n]], hom[0, [n]])) for n in range(2)]
+        total = sum(s * v for s, v in one)  # a single neighbour: score 0 and share 0 where unseen
+        count = sum(v for _, v in one)
+        assert torch.allclose(mean, total / count.clamp_min(1.0), atol=1e-6)
+        assert torch.equal(visible, count / 2)
+        seen_once = (count == 1) & (visible > 0)
+        assert bool(seen_once.any()) and torch.equal(mean[seen_once], scores[seen_once])  # k = 1: the max
+        both = count == 2
+        assert bool((mean[both] <= scores[both] + 1e-6).all())  # the mean of two is at most their max
+        assert bool((mean[both] < scores[both] - 1e-3).any())
+
+
+def test_the_mean_input_widens_a_visibility_checkpoint_unchanged():
+    """res_mean adds a fifth input to a trained four-input network: zeros at first, the same answers."""
+    from deepmvs_cli.learning.checkpoints import widen_state
+
+    torch.manual_seed(0)
+    old = build_model("residual", res_mean=False).eval()
+    for p in old.out.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    new = build_model("residual").eval()  # the preset takes the mean
+    assert new.num_extra == 2 and new.inp.weight.shape[1] == old.inp.weight.shape[1] + 1
+    state = dict(old.state_dict())
+    assert widen_state(new.state_dict(), state) == ["inp.weight"]
+    new.load_state_dict(state)
+    ref, nbrs, hom = _batch(N=3, D=10)
+    with torch.no_grad():
+        assert torch.equal(new(ref, nbrs, hom), old(ref, nbrs, hom))
+        scores, extra = new.evidence(ref, nbrs, hom)
+        assert extra.shape == (1, 2, *scores.shape[1:])
+        with pytest.raises(ValueError, match="2 evidence channel"):
+            new.correction(ref, scores, extra[:, :1])
+    with pytest.raises(ValueError, match="res_mean needs res_visibility"):
+        build_model("residual", res_visibility=False, res_mean=True)

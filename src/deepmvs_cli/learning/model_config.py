@@ -132,6 +132,9 @@ class ModelConfig:
     res_channels: int = 16  # residual: width of the 3D correction network
     res_pool: int = 4  # residual: the correction's grid is the matching grid pooled by this
     res_visibility: bool = False  # residual: the neighbours' visible share per plane is an input
+    # residual: the mean score over every neighbour that sees the voxel is an input (beside the top-k
+    # mean: whether the neighbours agree); needs res_visibility
+    res_mean: bool = False
     # residual: how the 3D convolutions pad the plane axis: "zeros" (the range's ends are visible to
     # the network, which learned a prior there) or "replicate" (no plane but plane 0 is told apart)
     res_plane_pad: str = "zeros"
@@ -168,6 +171,8 @@ class ModelConfig:
                 raise ValueError("the residual architecture takes a MobileNetV2 stem, no VGG, no lite ZNCC")
             if self.res_channels < 4 or self.res_channels % 4 or self.res_pool < 1:
                 raise ValueError("residual: res_channels a multiple of 4, res_pool >= 1")
+            if self.res_mean and not self.res_visibility:
+                raise ValueError("residual: res_mean needs res_visibility (the inputs come in that order)")
         elif self.arch == "paper":
             if self.use_vgg and self.aggregation == "unet" and len(self.vgg_buffer) != self.unet_levels + 1:
                 raise ValueError("ModelConfig.vgg_buffer needs one width per U-Net level (unet_levels + 1)")
@@ -254,6 +259,10 @@ MODEL_PRESETS["residual"] = ModelConfig(
     # from training step 12351: the plane axis padded by replicating the end planes (zero padding had
     # let the correction learn a prior at both ends of the range; the parameters are the same)
     res_plane_pad="replicate",
+    # from training step 18750: the mean score over every neighbour that sees the voxel is a fifth input
+    # (its weights start at zero): with the top-k mean alone a spurious match in one of two neighbours
+    # looked like a true one, and the error rose from N = 1 to 2 on both real multi-view sets
+    res_mean=True,
 )
 
 

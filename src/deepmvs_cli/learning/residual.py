@@ -17,9 +17,10 @@ ZNCC score, the classical log-probability (how peaked the evidence is there), an
 neighbours that see the pixel at that plane (:meth:`ClassicalMatcher.grid_evidence`: where none does
 the score is a neutral 0 that means "unobserved", not "no match"; most gross errors on real sets fall
 where the true depth is outside the neighbours' view), and ImageNet MobileNetV2 features of the
-reference broadcast along the planes (what the pixel shows: sky, wall, thin pole). The neighbours
-enter only through the classical top-k mean and the visible share, so the network is order invariant
-and takes any N >= 1.
+reference broadcast along the planes (what the pixel shows: sky, wall, thin pole); with ``res_mean``
+the mean score over every neighbour that sees the voxel (beside the top-k mean: do the neighbours
+agree?). The neighbours enter only through these symmetric statistics, so the network is order
+invariant and takes any N >= 1.
 Pixel convention: array-index pixel centres (see :mod:`deepmvs_cli.mvs.sweep`).
 """
 
@@ -98,12 +99,22 @@ class ResidualNet(nn.Module):
 
     @property
     def num_inputs(self) -> int:
-        """Input channels per voxel: score, log-probability, plane-0 indicator (+ visible share)."""
-        return 4 if self.uses_visibility else 3
+        """Input channels per voxel: score, log-probability, plane-0 indicator (+ visible share, + the
+        mean over the seeing neighbours)."""
+        return 3 + self.num_extra
 
     @property
     def uses_visibility(self) -> bool:
         return bool(self.config.res_visibility)
+
+    @property
+    def uses_mean(self) -> bool:
+        return bool(getattr(self.config, "res_mean", False))
+
+    @property
+    def num_extra(self) -> int:
+        """Evidence channels beside the scores (:meth:`sweep_evidence`): visible share, mean score."""
+        return int(self.uses_visibility) + int(self.uses_visibility and self.uses_mean)
 
     @property
     def classical_temperature(self) -> float:
@@ -122,9 +133,9 @@ class ResidualNet(nn.Module):
     # -- the classical evidence (never differentiated) --------------------------------------------------
     @torch.no_grad()
     def evidence(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> tuple[Tensor, Tensor | None]:
-        """(B, 3, H, W), (B, N, 3, Hn, Wn), (B, N, D, 3, 3) -> (B, D, h, w) classical grid scores and,
-        with ``res_visibility``, the (B, D, h, w) visible share (else None); cropping the neighbours
-        does not pay here: the per-plane warps and box sums dominate."""
+        """(B, 3, H, W), (B, N, 3, Hn, Wn), (B, N, D, 3, 3) -> (B, D, h, w) classical grid scores and
+        the (B, E, D, h, w) extra evidence of :meth:`sweep_evidence` (None without ``res_visibility``);
+        cropping the neighbours does not pay here: the per-plane warps and box sums dominate."""
         got = [
             self.sweep_evidence(sweep_from_batch(ref[b], nbrs[b], homographies[b]))
             for b in range(ref.shape[0])
@@ -134,19 +145,33 @@ class ResidualNet(nn.Module):
         return scores, visible
 
     def sweep_evidence(self, sweep: PlaneSweep) -> tuple[Tensor, Tensor | None]:
-        """The classical evidence of one sweep this network takes: (D, h, w) grid scores and, with
-        ``res_visibility``, the (D, h, w) visible share (else None)."""
+        """The classical evidence of one sweep this network takes: (D, h, w) grid scores and the
+        (E, D, h, w) extra channels (:attr:`num_extra`): with ``res_visibility`` the visible share, with
+        ``res_mean`` too the mean score over the seeing neighbours (None when E = 0)."""
+        if self.uses_mean:
+            scores, visible, avg = CLASSICAL.grid_stats(sweep)
+            assert avg is not None
+            return scores, torch.stack([visible, avg])
         if self.uses_visibility:
-            return CLASSICAL.grid_evidence(sweep)
+            scores, visible = CLASSICAL.grid_evidence(sweep)
+            return scores, visible[None]
         return CLASSICAL.grid_scores(sweep), None
 
     # -- the correction ----------------------------------------------------------------------------------
     def correction(self, ref: Tensor, scores: Tensor, visible: Tensor | None = None) -> Tensor:
-        """(B, 3, H, W) reference, (B, D, h, w) classical grid scores [and visible share, with
-        ``res_visibility``] -> (B, D, h, w) correction."""
+        """(B, 3, H, W) reference, (B, D, h, w) classical grid scores [and the (B, E, D, h, w) extra
+        evidence of :meth:`evidence`; a (B, D, h, w) visible share alone is taken as E = 1]
+        -> (B, D, h, w) correction."""
         B, D, h, w = scores.shape
-        if self.uses_visibility and visible is None:
-            raise ValueError("this residual network takes the visible share (ClassicalMatcher.grid_evidence)")
+        if visible is not None and visible.dim() == 4:
+            visible = visible[:, None]
+        got = 0 if visible is None else int(visible.shape[1])
+        if got < self.num_extra:
+            raise ValueError(
+                f"this residual network takes {self.num_extra} evidence channel(s) beside the scores "
+                f"(visible share{', mean score' if self.uses_mean else ''}: ClassicalMatcher.grid_stats), "
+                f"got {got}"
+            )
         p = int(self.config.res_pool)
         lp = torch.log_softmax(scores / CLASSICAL.temperature, dim=1)
         hc, wc = max(1, -(-h // p)), max(1, -(-w // p))
@@ -164,8 +189,9 @@ class ResidualNet(nn.Module):
         )
         ctx = self.context(feat)  # (B, c, hc, wc)
         chans = [s, q, inf]
-        if self.uses_visibility:
-            chans.append(F.adaptive_avg_pool2d(visible, (hc, wc)))
+        for e in range(self.num_extra):
+            assert visible is not None
+            chans.append(F.adaptive_avg_pool2d(visible[:, e], (hc, wc)))
         x = torch.relu(conv3d_by_planes(self.inp, torch.stack(chans, dim=1)) + ctx[:, :, None])
         # channels-last 3D convolutions: about 2x faster on CPU (oneDNN), the same arithmetic
         x1 = self.enc1(x.contiguous(memory_format=torch.channels_last_3d))

@@ -318,7 +318,9 @@ TRAIN_PRESETS["residual"] = replace(
     freeze=("mobilenet.features.0.", "mobilenet.features.1."),
     crop_neighbors=False,
     batch_size=8,
-    steps=20_000,
+    # 20,000 until step 18750, then a second leg to 26,000 with the fifth input (res_mean) and the
+    # classical top-k of N - 1: the cosine stretched, so the rate rises from 1.8e-5 to 6.6e-5 there
+    steps=26_000,
     lr=3e-4,
     warmup_steps=200,
     min_lr_ratio=0.05,

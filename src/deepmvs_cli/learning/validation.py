@@ -248,7 +248,7 @@ def validate_refined(
                     if visible is not None:
                         # the label rule on the GT (the batch's "label" is -1 outside the crop's valid GT)
                         lab = disparity_to_label(gt, float(b["max_disparity"][i]), logits.shape[1])
-                        out_v = unseen_mask(visible[i], lab) & valid & (gt > 0)
+                        out_v = unseen_mask(visible[i, 0], lab) & valid & (gt > 0)  # channel 0: visible share
                         scored = int((valid & (gt > 0)).sum())
                         if scored:
                             unseen.append(float(out_v.sum()) / scored)

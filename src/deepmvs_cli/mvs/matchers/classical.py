@@ -270,8 +270,8 @@ class ClassicalMatcher:
     For each neighbour and plane, ZNCC between the reference and the warped neighbour is computed
     over a ``window`` x ``window`` box using only the samples that land inside the neighbour (invisible
     samples never vote); a score needs at least ``min_valid`` of the window valid. Per pixel and plane,
-    the best ``k = ceil(N / 2)`` (at most ``top_k``) neighbour scores are averaged -- a rule that does
-    not depend on the order of the neighbours and tolerates occlusion in the others. A plane no
+    the best ``k = N - 1`` (at least 1, at most ``top_k``) neighbour scores are averaged -- a rule that
+    does not depend on the order of the neighbours and tolerates occlusion in one of them. A plane no
     neighbour can vote on gets the neutral score 0. Scores become a distribution by
     ``log_softmax(score / temperature)``.
 
@@ -300,7 +300,9 @@ class ClassicalMatcher:
         return masked_zncc(ref, warped, valid, self.window, self.min_valid, self.var_floor)
 
     def _k(self, n: int) -> int:
-        return max(1, min(self.top_k, (n + 1) // 2))
+        # all but the worst neighbour, at most top_k (one at N = 1, 2); was ceil(N / 2), which at N = 4
+        # averaged the best two: docs/experiments.md "How many neighbours the score averages"
+        return max(1, min(self.top_k, n - 1))
 
     def _use_opencv(self, sweep: PlaneSweep) -> bool:
         if self.backend not in ("auto", "opencv", "torch"):
@@ -320,21 +322,38 @@ class ClassicalMatcher:
         N neighbours that see the pixel at each plane (enough of the window inside the neighbour to be
         scored). Where no neighbour sees a plane its score is the neutral 0, which alone cannot tell
         "unobserved" from "no match"; the visibility can (the residual network's input)."""
-        scores, visible = self._grid(sweep, True)
-        assert visible is not None
+        scores, visible, _ = self.grid_stats(sweep, mean=False)
         return scores, visible
 
-    def _grid(self, sweep: PlaneSweep, visibility: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    @torch.no_grad()
+    def grid_stats(
+        self, sweep: PlaneSweep, mean: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(scores, visible, mean), each (D, h, w) on the stride grid: :meth:`grid_evidence` and, with
+        ``mean``, the mean score over *every* neighbour that sees the pixel at that plane (0 where none
+        does; else None). Next to the top-k mean it tells whether the neighbours agree: at N = 2 the
+        top-k is the better one alone, and a spurious match in either neighbour looks like a true one."""
+        scores, visible, avg = self._grid(sweep, True, mean)
+        assert visible is not None
+        return scores, visible, avg
+
+    def _grid(
+        self, sweep: PlaneSweep, visibility: bool, mean: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         if sweep.num_neighbors == 0:
             raise InputError("the classical matcher needs at least one neighbour view")
         if self._use_opencv(sweep):
-            s, v = self._scores_opencv(sweep, visibility)
-            return torch.from_numpy(s), None if v is None else torch.from_numpy(v)
-        return self._scores_torch(sweep, visibility)
+            s, v, m = self._scores_opencv(sweep, visibility, mean)
+            return (
+                torch.from_numpy(s),
+                None if v is None else torch.from_numpy(v),
+                None if m is None else torch.from_numpy(m),
+            )
+        return self._scores_torch(sweep, visibility, mean)
 
     def _scores_opencv(
-        self, sweep: PlaneSweep, visibility: bool = False
-    ) -> tuple[np.ndarray, np.ndarray | None]:
+        self, sweep: PlaneSweep, visibility: bool = False, mean: bool = False
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         D, N = sweep.num_planes, sweep.num_neighbors
         hw = grid_size(sweep.hw, self.stride)
         win = _grid_window(self.window, self.stride) if self.stride > 1 else self.window
@@ -352,7 +371,8 @@ class ClassicalMatcher:
         bounds = [valid_bounds(homs[n], hw, nbrs[n].shape) for n in range(N)]
         k = self._k(N)
         out = np.empty((D, *hw), np.float32)
-        vis = np.zeros((D, *hw), np.float32) if visibility else None
+        vis = np.zeros((D, *hw), np.float32) if visibility or mean else None
+        avg = np.zeros((D, *hw), np.float32) if mean else None
 
         def planes(d: int) -> None:
             if not hasattr(local, "kern"):
@@ -367,8 +387,12 @@ class ClassicalMatcher:
                 z = local.kern.score(nbrs[n], homs[n][d], local.z, (bounds[n][0][d], bounds[n][1][d]))
                 if vis is not None:  # before _insert_top overwrites z
                     np.add(vis[d], 1.0 / N, out=vis[d], where=np.isfinite(z, out=local.finite))
+                    if avg is not None:
+                        np.add(avg[d], z, out=avg[d], where=local.finite)
                 _insert_top(local.top, z, local.scratch)
             out[d] = _top_mean(local.top)
+            if avg is not None:  # the sum over the seeing neighbours / their count (vis x N)
+                np.divide(avg[d], np.maximum(np.rint(vis[d] * N), 1.0), out=avg[d])
 
         threads = max(1, min(self.threads or torch.get_num_threads(), D))
         if not self.threads and hw[0] * hw[1] < SMALL_GRID:
@@ -379,11 +403,11 @@ class ClassicalMatcher:
         else:
             with ThreadPoolExecutor(threads) as pool:  # OpenCV and numpy release the GIL
                 list(pool.map(planes, range(D)))
-        return out, vis
+        return out, vis if visibility else None, avg
 
     def _scores_torch(
-        self, sweep: PlaneSweep, visibility: bool = False
-    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        self, sweep: PlaneSweep, visibility: bool = False, mean: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         D = sweep.num_planes
         H, W = sweep.hw
         N = sweep.num_neighbors
@@ -394,7 +418,8 @@ class ClassicalMatcher:
         ref = _grid_luma(luma(sweep.ref_image[None]), hw)
         k = self._k(N)
         top = torch.full((k, D, *hw), float("-inf"), device=dev)
-        vis = torch.zeros((D, *hw), device=dev) if visibility else None
+        vis = torch.zeros((D, *hw), device=dev) if visibility or mean else None
+        total = torch.zeros((D, *hw), device=dev) if mean else None
         for n in range(N):
             if sweep.stored is None and s > 1:
                 img = sweep.nbr_images[n]
@@ -416,12 +441,18 @@ class ClassicalMatcher:
                 z = masked_zncc(ref, wl, valid, win, self.min_valid, self.var_floor)
                 z = torch.nan_to_num(z, nan=float("-inf"))
                 if vis is not None:
-                    vis[sl] += torch.isfinite(z).float() / N
+                    seen = torch.isfinite(z)
+                    vis[sl] += seen.float() / N
+                    if total is not None:
+                        total[sl] += torch.where(seen, z, torch.zeros_like(z))
                 for j in range(k):  # insert into the sorted top-k (cheaper than topk for small k)
                     hi = torch.maximum(top[j, sl], z)
                     z = torch.minimum(top[j, sl], z)
                     top[j, sl] = hi
-        return _top_mean(top), vis
+        avg = None
+        if total is not None and vis is not None:
+            avg = total / (vis * N).round().clamp_min(1.0)
+        return _top_mean(top), vis if visibility else None, avg
 
     def grid_log_probs(self, sweep: PlaneSweep) -> torch.Tensor:
         """(D, h, w) log-probabilities on the stride grid."""
