@@ -203,3 +203,34 @@ def test_match_stride_reaches_the_classical_matcher_and_the_cli_declares_it_once
     for cmd in ("depth", "eval"):  # one declaration, shown by every command that runs the matcher
         out = CliRunner().invoke(cli, [cmd, "--help"]).output
         assert "--match-stride" in out and "--crf-stride" in out
+
+
+def test_the_image_cache_decodes_once_and_rereads_a_rewritten_file(posed_ws, monkeypatch):
+    import os
+
+    import cv2
+
+    from deepmvs_cli.core.camera import Camera
+    from deepmvs_cli.mvs import stages
+
+    cache = stages._ImageCache()
+    reads = []
+    real = stages.workspace_rgb
+    monkeypatch.setattr(stages, "workspace_rgb", lambda *a: reads.append(a[1]) or real(*a))
+    path = posed_ws.image_path("a.png")
+    h, w = cv2.imread(str(path)).shape[:2]
+    cam = Camera(np.eye(3), np.c_[np.eye(3), np.zeros(3)], w, h)
+    a = cache.get(posed_ws, "a.png", cam)
+    assert cache.get(posed_ws, "a.png", cam) is a and reads == ["a.png"]  # the second read is a hit
+    assert not a.flags.writeable  # shared between sweeps: read-only
+    small = Camera(np.eye(3), np.c_[np.eye(3), np.zeros(3)], w // 2, h // 2)
+    assert cache.get(posed_ws, "a.png", small).shape == (h // 2, w // 2, 3)  # another size: its own entry
+    cv2.imwrite(str(path), 255 - cv2.imread(str(path)))  # the image rewritten (a rerun sfm)
+    st = path.stat()
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    b = cache.get(posed_ws, "a.png", cam)
+    assert reads == ["a.png", "a.png", "a.png"] and np.array_equal(b, 255 - a)
+    tiny = stages._ImageCache(budget=a.nbytes)  # room for one image: the older is evicted
+    tiny.get(posed_ws, "a.png", cam)
+    tiny.get(posed_ws, "b.png", cam)
+    assert len(tiny.items) == 1

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import functools
 import json
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -52,8 +54,43 @@ def map_pixels(options: DepthOptions) -> float | None:
     return options.max_megapixels * 1e6
 
 
+class _ImageCache:
+    """The last decoded workspace images at their map size, read-only, up to ``budget`` bytes: a view's
+    neighbours are the next views' neighbours and references too, so `depth --all` decodes each photo
+    about once instead of N + 1 times (a 2.8 MP JPEG read and shrunk to 0.52 MP: ~50 ms on one loaded
+    core). Keyed by path, size and the file's mtime and length, so a rewritten image is read again."""
+
+    def __init__(self, budget: int = 256 * 1024 * 1024) -> None:
+        self.budget = budget
+        self.items: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self.lock = threading.Lock()
+
+    def get(self, ws: Workspace, name: str, camera: Camera) -> np.ndarray:
+        path = ws.image_path(name)
+        try:
+            st = path.stat()
+            key: tuple | None = (str(path), camera.width, camera.height, st.st_mtime_ns, st.st_size)
+        except OSError:
+            key = None  # workspace_rgb names the unreadable file
+        with self.lock:
+            if key is not None and key in self.items:
+                self.items.move_to_end(key)
+                return self.items[key]
+        img = workspace_rgb(ws, name, camera)
+        img.flags.writeable = False  # shared between sweeps: no one may paint on it
+        if key is not None and img.nbytes <= self.budget:
+            with self.lock:
+                self.items[key] = img
+                while sum(a.nbytes for a in self.items.values()) > self.budget:
+                    self.items.popitem(last=False)
+        return img
+
+
+_IMAGES = _ImageCache()
+
+
 def _image_for(ws: Workspace, name: str, camera: Camera) -> np.ndarray:
-    return workspace_rgb(ws, name, camera)
+    return _IMAGES.get(ws, name, camera)
 
 
 def prepare_sweep(

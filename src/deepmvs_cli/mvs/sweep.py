@@ -55,7 +55,8 @@ def sweep_homographies(ref: Camera, nbr: Camera, disparities: np.ndarray) -> np.
 
 def normalize_image(image: np.ndarray) -> torch.Tensor:
     """(H, W, 3) uint8 RGB -> (3, H, W) float32 in [-0.5, 0.5]."""
-    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0).sub_(0.5)
+    # the float copy first (the image may be a read-only cached array, which torch warns about)
+    return torch.from_numpy(np.array(image, dtype=np.float32)).permute(2, 0, 1).div_(255.0).sub_(0.5)
 
 
 def resize_to_height(image: np.ndarray, camera: Camera, height: int) -> tuple[np.ndarray, Camera]:

@@ -103,8 +103,8 @@ def semi_global(
     """
     if options.paths not in (8, 16):
         raise ValueError(f"SGM paths must be 8 or 16, got {options.paths}")
-    g = image if isinstance(image, torch.Tensor) else torch.from_numpy(np.asarray(image))
-    g = g.float()
+    # a float copy of an array (the reference may be a read-only cached image)
+    g = image.float() if isinstance(image, torch.Tensor) else torch.from_numpy(np.array(image, np.float32))
     if g.ndim == 3:
         g = g @ torch.tensor(LUMA)
     g = g.to(cost.device)
