@@ -168,3 +168,18 @@ def test_capped_size_never_enlarges_and_stays_under_the_cap():
             assert ch * cw <= cap and (ch, cw) != (h, w)
             assert (ch + 1) * (cw + 1) > cap  # the largest such size, up to the rounding
             assert capped_size(w, h, cap) == (cw, ch)
+
+
+def test_normalize_image_takes_a_read_only_image_without_warning_or_writing_to_it():
+    import warnings
+
+    from deepmvs_cli.mvs.sweep import normalize_image
+
+    img = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
+    img.flags.writeable = False  # as the depth stage's image cache hands them out
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        t = normalize_image(img)
+    assert t.shape == (3, 2, 3) and t.dtype == torch.float32
+    assert torch.allclose(t, torch.from_numpy(img.copy()).permute(2, 0, 1).float() / 255.0 - 0.5)
+    assert np.array_equal(img, np.arange(18, dtype=np.uint8).reshape(2, 3, 3))
