@@ -387,8 +387,8 @@ class ClassicalMatcher:
                 z = local.kern.score(nbrs[n], homs[n][d], local.z, (bounds[n][0][d], bounds[n][1][d]))
                 if vis is not None:  # before _insert_top overwrites z
                     np.add(vis[d], 1.0 / N, out=vis[d], where=np.isfinite(z, out=local.finite))
-                    if avg is not None:
-                        np.add(avg[d], z, out=avg[d], where=local.finite)
+                    if avg is not None:  # OpenCV's masked add: half the time of numpy's ``where``
+                        cv2.add(avg[d], z, dst=avg[d], mask=local.finite.view(np.uint8))
                 _insert_top(local.top, z, local.scratch)
             out[d] = _top_mean(local.top)
             if avg is not None:  # the sum over the seeing neighbours / their count (vis x N)
