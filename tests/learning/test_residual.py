@@ -198,12 +198,18 @@ def test_validation_scores_after_the_crf_and_probes_logit_scales():
     assert cls["abs_rel"] == validate_refined(build_model("residual"), batches, dev)["abs_rel"]
 
 
+def _two_neighbours_one_leaving():
+    """Two neighbours: 0 sees every plane, 1 is shifted so far at the last planes that the window falls
+    outside it. (ref, nbrs, hom, the sweep of batch item 0)."""
+    ref, nbrs, hom = _batch(N=2, D=6)
+    hom[0, 1, :, 0, 2] = torch.tensor([4.0, 8.0, 20.0, 60.0, 200.0, 400.0])
+    return ref, nbrs, hom, sweep_from_batch(ref[0], nbrs[0], hom[0])
+
+
 def test_the_visible_share_marks_planes_no_neighbour_sees():
     # neighbour 0 sees every plane; neighbour 1 is shifted so far at the last planes that the window
     # falls outside it: there the share is 1/2, and the score is the visible neighbour's alone
-    ref, nbrs, hom = _batch(N=2, D=6)
-    hom[0, 1, :, 0, 2] = torch.tensor([4.0, 8.0, 20.0, 60.0, 200.0, 400.0])
-    sweep = sweep_from_batch(ref[0], nbrs[0], hom[0])
+    ref, nbrs, hom, sweep = _two_neighbours_one_leaving()
     for backend in ("opencv", "torch"):
         m = ClassicalMatcher(backend=backend)
         scores, visible = m.grid_evidence(sweep)
@@ -219,20 +225,27 @@ def test_the_visible_share_marks_planes_no_neighbour_sees():
         net.correction(ref, scores[None])
 
 
-def test_a_three_input_checkpoint_resumes_widened_and_unchanged(tmp_path):
-    """The visible share was added to a trained network: its checkpoint resumes with the new input's
-    weights at zero, so the resumed network answers exactly as the checkpoint did."""
+def _widened(old_settings: dict, new_settings: dict) -> tuple[ResidualNet, ResidualNet]:
+    """A trained-like residual network and one with an input more, loaded from its widened state dict
+    (the new input's weights zero)."""
     from deepmvs_cli.learning.checkpoints import widen_state
 
     torch.manual_seed(0)
-    old = build_model("residual", res_visibility=False, res_mean=False).eval()
+    old = build_model("residual", **old_settings).eval()
     for p in old.out.parameters():
         torch.nn.init.normal_(p, std=0.1)
-    new = build_model("residual", res_mean=False).eval()
+    new = build_model("residual", **new_settings).eval()
     assert new.inp.weight.shape[1] == old.inp.weight.shape[1] + 1
     state = dict(old.state_dict())
     assert widen_state(new.state_dict(), state) == ["inp.weight"]
     new.load_state_dict(state)
+    return old, new
+
+
+def test_a_three_input_checkpoint_resumes_widened_and_unchanged(tmp_path):
+    """The visible share was added to a trained network: its checkpoint resumes with the new input's
+    weights at zero, so the resumed network answers exactly as the checkpoint did."""
+    old, new = _widened(dict(res_visibility=False, res_mean=False), dict(res_mean=False))
     ref, nbrs, hom = _batch(N=2, D=10)
     with torch.no_grad():
         assert torch.equal(new(ref, nbrs, hom), old(ref, nbrs, hom))
@@ -241,9 +254,7 @@ def test_a_three_input_checkpoint_resumes_widened_and_unchanged(tmp_path):
 def test_the_mean_score_averages_every_neighbour_that_sees_the_voxel():
     # the same two neighbours as above, one at a time: the mean over the seeing neighbours is the sum of
     # each one's score where it sees, over the count of those that see (0 where none does)
-    ref, nbrs, hom = _batch(N=2, D=6)
-    hom[0, 1, :, 0, 2] = torch.tensor([4.0, 8.0, 20.0, 60.0, 200.0, 400.0])
-    sweep = sweep_from_batch(ref[0], nbrs[0], hom[0])
+    ref, nbrs, hom, sweep = _two_neighbours_one_leaving()
     for backend in ("opencv", "torch"):
         m = ClassicalMatcher(backend=backend)
         scores, visible, mean = m.grid_stats(sweep)
@@ -262,17 +273,8 @@ def test_the_mean_score_averages_every_neighbour_that_sees_the_voxel():
 
 def test_the_mean_input_widens_a_visibility_checkpoint_unchanged():
     """res_mean adds a fifth input to a trained four-input network: zeros at first, the same answers."""
-    from deepmvs_cli.learning.checkpoints import widen_state
-
-    torch.manual_seed(0)
-    old = build_model("residual", res_mean=False).eval()
-    for p in old.out.parameters():
-        torch.nn.init.normal_(p, std=0.1)
-    new = build_model("residual").eval()  # the preset takes the mean
-    assert new.num_extra == 2 and new.inp.weight.shape[1] == old.inp.weight.shape[1] + 1
-    state = dict(old.state_dict())
-    assert widen_state(new.state_dict(), state) == ["inp.weight"]
-    new.load_state_dict(state)
+    old, new = _widened(dict(res_mean=False), {})  # the preset takes the mean
+    assert new.num_extra == 2
     ref, nbrs, hom = _batch(N=3, D=10)
     with torch.no_grad():
         assert torch.equal(new(ref, nbrs, hom), old(ref, nbrs, hom))

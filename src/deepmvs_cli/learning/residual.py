@@ -109,12 +109,13 @@ class ResidualNet(nn.Module):
 
     @property
     def uses_mean(self) -> bool:
-        return bool(getattr(self.config, "res_mean", False))
+        return bool(self.config.res_mean)
 
     @property
     def num_extra(self) -> int:
-        """Evidence channels beside the scores (:meth:`sweep_evidence`): visible share, mean score."""
-        return int(self.uses_visibility) + int(self.uses_visibility and self.uses_mean)
+        """Evidence channels beside the scores (:meth:`sweep_evidence`): visible share, mean score (the
+        config checks that the mean comes with the share)."""
+        return int(self.uses_visibility) + int(self.uses_mean)
 
     @property
     def classical_temperature(self) -> float:
@@ -141,31 +142,24 @@ class ResidualNet(nn.Module):
             for b in range(ref.shape[0])
         ]
         scores = torch.stack([s.to(ref.device) for s, _ in got])
-        visible = torch.stack([v.to(ref.device) for _, v in got]) if self.uses_visibility else None
-        return scores, visible
+        extra = torch.stack([e.to(ref.device) for _, e in got]) if self.uses_visibility else None
+        return scores, extra
 
     def sweep_evidence(self, sweep: PlaneSweep) -> tuple[Tensor, Tensor | None]:
         """The classical evidence of one sweep this network takes: (D, h, w) grid scores and the
         (E, D, h, w) extra channels (:attr:`num_extra`): with ``res_visibility`` the visible share, with
         ``res_mean`` too the mean score over the seeing neighbours (None when E = 0)."""
-        if self.uses_mean:
-            scores, visible, avg = CLASSICAL.grid_stats(sweep)
-            assert avg is not None
-            return scores, torch.stack([visible, avg])
-        if self.uses_visibility:
-            scores, visible = CLASSICAL.grid_evidence(sweep)
-            return scores, visible[None]
-        return CLASSICAL.grid_scores(sweep), None
+        if not self.uses_visibility:
+            return CLASSICAL.grid_scores(sweep), None
+        scores, visible, avg = CLASSICAL.grid_stats(sweep, mean=self.uses_mean)
+        return scores, torch.stack([visible] if avg is None else [visible, avg])
 
     # -- the correction ----------------------------------------------------------------------------------
-    def correction(self, ref: Tensor, scores: Tensor, visible: Tensor | None = None) -> Tensor:
+    def correction(self, ref: Tensor, scores: Tensor, extra: Tensor | None = None) -> Tensor:
         """(B, 3, H, W) reference, (B, D, h, w) classical grid scores [and the (B, E, D, h, w) extra
-        evidence of :meth:`evidence`; a (B, D, h, w) visible share alone is taken as E = 1]
-        -> (B, D, h, w) correction."""
+        evidence of :meth:`evidence`] -> (B, D, h, w) correction."""
         B, D, h, w = scores.shape
-        if visible is not None and visible.dim() == 4:
-            visible = visible[:, None]
-        got = 0 if visible is None else int(visible.shape[1])
+        got = 0 if extra is None else int(extra.shape[1])
         if got < self.num_extra:
             raise ValueError(
                 f"this residual network takes {self.num_extra} evidence channel(s) beside the scores "
@@ -189,9 +183,8 @@ class ResidualNet(nn.Module):
         )
         ctx = self.context(feat)  # (B, c, hc, wc)
         chans = [s, q, inf]
-        for e in range(self.num_extra):
-            assert visible is not None
-            chans.append(F.adaptive_avg_pool2d(visible[:, e], (hc, wc)))
+        if extra is not None:
+            chans += [F.adaptive_avg_pool2d(extra[:, e], (hc, wc)) for e in range(self.num_extra)]
         x = torch.relu(conv3d_by_planes(self.inp, torch.stack(chans, dim=1)) + ctx[:, :, None])
         # channels-last 3D convolutions: about 2x faster on CPU (oneDNN), the same arithmetic
         x1 = self.enc1(x.contiguous(memory_format=torch.channels_last_3d))
@@ -203,13 +196,13 @@ class ResidualNet(nn.Module):
             corr = F.interpolate(corr, size=(h, w), mode="bilinear", align_corners=False)
         return corr
 
-    def grid_logits(self, ref: Tensor, scores: Tensor, visible: Tensor | None = None) -> Tensor:
+    def grid_logits(self, ref: Tensor, scores: Tensor, extra: Tensor | None = None) -> Tensor:
         """Classical logits (scores / temperature) + the correction, (B, D, h, w)."""
-        return scores / CLASSICAL.temperature + self.correction(ref, scores, visible)
+        return scores / CLASSICAL.temperature + self.correction(ref, scores, extra)
 
     def forward(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
-        scores, visible = self.evidence(ref, nbrs, homographies)
-        logits = self.grid_logits(ref, scores, visible)
+        scores, extra = self.evidence(ref, nbrs, homographies)
+        logits = self.grid_logits(ref, scores, extra)
         return F.interpolate(logits, size=tuple(ref.shape[-2:]), mode="bilinear", align_corners=False)
 
 

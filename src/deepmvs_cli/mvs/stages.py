@@ -63,6 +63,7 @@ class _ImageCache:
     def __init__(self, budget: int = 256 * 1024 * 1024) -> None:
         self.budget = budget
         self.items: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self.nbytes = 0  # of the items
         self.lock = threading.Lock()
 
     def get(self, ws: Workspace, name: str, camera: Camera) -> np.ndarray:
@@ -80,9 +81,11 @@ class _ImageCache:
         img.flags.writeable = False  # shared between sweeps: no one may paint on it
         if key is not None and img.nbytes <= self.budget:
             with self.lock:
-                self.items[key] = img
-                while sum(a.nbytes for a in self.items.values()) > self.budget:
-                    self.items.popitem(last=False)
+                if key not in self.items:  # (another thread may have read it meanwhile)
+                    self.items[key] = img
+                    self.nbytes += img.nbytes
+                while self.nbytes > self.budget:
+                    self.nbytes -= self.items.popitem(last=False)[1].nbytes
         return img
 
 

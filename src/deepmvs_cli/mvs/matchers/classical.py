@@ -340,6 +340,9 @@ class ClassicalMatcher:
     def _grid(
         self, sweep: PlaneSweep, visibility: bool, mean: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """(scores, visible share or None, mean over the seeing neighbours or None); ``mean`` needs
+        ``visibility`` (the mean divides by the share's count)."""
+        assert visibility or not mean
         if sweep.num_neighbors == 0:
             raise InputError("the classical matcher needs at least one neighbour view")
         if self._use_opencv(sweep):
@@ -371,7 +374,7 @@ class ClassicalMatcher:
         bounds = [valid_bounds(homs[n], hw, nbrs[n].shape) for n in range(N)]
         k = self._k(N)
         out = np.empty((D, *hw), np.float32)
-        vis = np.zeros((D, *hw), np.float32) if visibility or mean else None
+        vis = np.zeros((D, *hw), np.float32) if visibility else None
         avg = np.zeros((D, *hw), np.float32) if mean else None
 
         def planes(d: int) -> None:
@@ -391,7 +394,7 @@ class ClassicalMatcher:
                         cv2.add(avg[d], z, dst=avg[d], mask=local.finite.view(np.uint8))
                 _insert_top(local.top, z, local.scratch)
             out[d] = _top_mean(local.top)
-            if avg is not None:  # the sum over the seeing neighbours / their count (vis x N)
+            if avg is not None and vis is not None:  # the sum over the seeing neighbours / their count
                 np.divide(avg[d], np.maximum(np.rint(vis[d] * N), 1.0), out=avg[d])
 
         threads = max(1, min(self.threads or torch.get_num_threads(), D))
@@ -403,7 +406,7 @@ class ClassicalMatcher:
         else:
             with ThreadPoolExecutor(threads) as pool:  # OpenCV and numpy release the GIL
                 list(pool.map(planes, range(D)))
-        return out, vis if visibility else None, avg
+        return out, vis, avg
 
     def _scores_torch(
         self, sweep: PlaneSweep, visibility: bool = False, mean: bool = False
@@ -418,7 +421,7 @@ class ClassicalMatcher:
         ref = _grid_luma(luma(sweep.ref_image[None]), hw)
         k = self._k(N)
         top = torch.full((k, D, *hw), float("-inf"), device=dev)
-        vis = torch.zeros((D, *hw), device=dev) if visibility or mean else None
+        vis = torch.zeros((D, *hw), device=dev) if visibility else None
         total = torch.zeros((D, *hw), device=dev) if mean else None
         for n in range(N):
             if sweep.stored is None and s > 1:
@@ -452,7 +455,7 @@ class ClassicalMatcher:
         avg = None
         if total is not None and vis is not None:
             avg = total / (vis * N).round().clamp_min(1.0)
-        return _top_mean(top), vis if visibility else None, avg
+        return _top_mean(top), vis, avg
 
     def grid_log_probs(self, sweep: PlaneSweep) -> torch.Tensor:
         """(D, h, w) log-probabilities on the stride grid."""
