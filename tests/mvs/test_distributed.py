@@ -257,3 +257,69 @@ def test_shards_share_the_lock_and_exclude_other_writers(three):
             run_depth(ws, [], True, OPTS)  # a whole-workspace writer waits for the parts
     finally:
         holder.communicate("")
+
+
+def test_two_views_at_once_equal_one_at_a_time(three):
+    one, two, _ = three
+    names = ["a.png", "b.png", "c.png"]
+    run_depth(one, [], True, dataclasses.replace(OPTS, jobs=1))
+    rep = run_depth(two, [], True, dataclasses.replace(OPTS, jobs=2))
+    assert sorted(rep.done) == names
+    _same_maps(one, two, names)
+
+
+def test_views_at_once_keep_order_share_the_threads_and_report_a_failing_view():
+    import threading
+
+    import torch
+
+    from deepmvs_cli.mvs import stages
+
+    seen = []
+
+    def work(model, entry, rep):  # noqa: ANN001, ANN202 - a stand-in for the per-view function
+        seen.append((threading.get_ident(), torch.get_num_threads()))
+        if entry.name == "b":
+            raise InputError("b: unreadable")
+        rep.add_time("t", 1.0)
+
+    entries = [dataclasses.make_dataclass("E", ["name"])(n) for n in "abcd"]
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(4)
+        out = list(stages._local_views(work, None, entries, False, 2))
+        assert torch.get_num_threads() == 4  # the caller's count is back
+    finally:
+        torch.set_num_threads(threads)
+    assert [o[0] for o in out] == ["a", "b", "c", "d"]
+    assert out[1][2:] == ("b: unreadable", True) and all(o[2] is None for o in out if o[0] != "b")
+    assert {t for _, t in seen} == {2} and len({i for i, _ in seen}) <= 2  # two workers of 2 threads
+    assert threading.get_ident() not in {i for i, _ in seen}
+
+
+def test_views_at_once_rule(posed_ws, monkeypatch):
+    import torch
+
+    from deepmvs_cli.io.colmap_model import read_model
+    from deepmvs_cli.io.views import load_views, resolve_refs
+    from deepmvs_cli.mvs import stages
+
+    run_select(posed_ws, SelectOptions())
+    model = read_model(posed_ws.sparse_dir)
+    todo = resolve_refs(load_views(posed_ws), [], True)
+    opts = DepthOptions(device="cpu")
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert stages.views_at_once(opts, model, todo) == 2
+        assert stages.views_at_once(opts, model, todo[:1]) == 1  # one view: nothing to overlap
+        assert stages.views_at_once(dataclasses.replace(opts, jobs=1), model, todo) == 1
+        assert stages.views_at_once(dataclasses.replace(opts, jobs=8), model, todo) == 3  # <= views
+        monkeypatch.setattr(stages, "available_memory", lambda: 10 * 2**20)  # two maps would not fit
+        assert stages.views_at_once(opts, model, todo) == 1
+        monkeypatch.setattr(stages, "available_memory", lambda: 64 * 2**30)
+        assert stages.views_at_once(opts, model, todo) == 2
+        torch.set_num_threads(1)
+        assert stages.views_at_once(opts, model, todo) == 1  # one thread: one view
+    finally:
+        torch.set_num_threads(threads)

@@ -233,6 +233,16 @@ class DepthOptions:
         4, "--neighbors", min=1, max=16, help="Neighbours used per reference (best ranked first)."
     )
     device: str = cli_field("auto", "--device", choices=DEVICES, help="Where the dense stages run.")
+    # views computed at once by one process (issue 25): the per-view work is threaded over planes, but
+    # its serial parts (the CRF, loading, writing) leave a core idle; two views in flight on a CPU with
+    # half the threads each fill it (docs/benchmarks.md "Two views at once")
+    jobs: int = cli_field(
+        0,
+        "--jobs",
+        min=0,
+        help="Views computed at once in this process, each on 1/N of torch's threads (0: auto, 2 on a "
+        "CPU with 2 or more threads and the memory for two, else 1). Maps are the same either way.",
+    )
     # cost aggregation before the refinement: guided (cost filter, the default: it wins on every
     # measured set, docs/experiments.md), sgm (semi-global, 8 paths) or none
     aggregate: str = cli_field(

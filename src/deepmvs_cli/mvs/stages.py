@@ -35,12 +35,12 @@ from ..io.depthmap import map_problem, restore_preview, write_depth
 from ..io.views import ViewEntry, check_views, load_views, parse_shard, resolve_refs, shard_entries
 from .consistency import update_consistency
 from .matchers import get_matcher
-from .memory import check_memory
+from .memory import available_memory, check_memory, estimated_bytes
 from .posecheck import checked_cameras, poses_from_mapping
 from .ranges import narrowed_range, view_max_disparity
 from .refine.crf import aggregate_and_refine
 from .status import consistency_pending
-from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, normalize_image
+from .sweep import PlaneSweep, build_sweep, capped_size, decode_volume, encode_volume, normalize_image
 
 SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
 MIN_IMAGE_HEIGHT = 16  # --image-height below this gives maps no later step can use (1 x 1: mesh died)
@@ -182,6 +182,48 @@ def _local_view(work, model: SparseModel, entry: Any, single: bool = False):  # 
     return entry.name, rep.timings, None, False
 
 
+def views_at_once(options: DepthOptions, model: SparseModel, todo: list[ViewEntry]) -> int:
+    """How many views one process computes at once: ``--jobs``, else (0) 2 on a CPU with at least two
+    torch threads when the first view's estimated peak (``memory.estimated_bytes``) fits twice in
+    half the available memory, else 1. One view's plane loops keep about 1.7 of 2 cores busy; its
+    serial parts (the DenseCRF's iterations, decoding, writing) leave the rest."""
+    n = len(todo)
+    if options.jobs:
+        return max(1, min(options.jobs, n))
+    if n < 2 or resolve_device(options.device).type != "cpu" or torch.get_num_threads() < 2:
+        return 1
+    avail = available_memory()
+    if avail is not None and options.memory_guard:
+        cam = model.view(todo[0].id).camera
+        h, w = cam.height, cam.width
+        if options.image_height and h > options.image_height:  # never enlarged
+            h, w = options.image_height, max(1, round(w * options.image_height / h))
+        elif (pixels := map_pixels(options)) is not None:
+            h, w = capped_size(h, w, pixels)
+        if 2 * estimated_bytes(h, w, options.num_disparities, options) > 0.5 * avail:
+            return 1
+    return 2
+
+
+def _local_views(work, model: SparseModel, todo: list[ViewEntry], single: bool, jobs: int):  # noqa: ANN001, ANN201
+    """:func:`_local_view` of each view, in order; ``jobs`` > 1: that many at once in threads, each with
+    1/jobs of torch's threads (its plane loops size their pools from it; the plane chunks do not
+    depend on the thread count, so the maps equal a one-at-a-time run bit for bit)."""
+    if jobs <= 1:
+        yield from (_local_view(work, model, e, single) for e in todo)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    threads = torch.get_num_threads()
+    per = max(1, threads // jobs)
+    pool = ThreadPoolExecutor(jobs, initializer=torch.set_num_threads, initargs=(per,))
+    try:
+        yield from pool.map(functools.partial(_local_view, work, model, single=False), todo)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # Ctrl-C: the running views finish, no new ones
+        torch.set_num_threads(threads)
+
+
 def _run_per_ref(
     ws: Workspace,
     step: str,
@@ -244,7 +286,7 @@ def _run_per_ref(
             view = functools.partial(_local_view, work, model, single=False)
             results = run_views_on_ray(view, todo, options.ray, options.ray_cpus, options.ray_gpus)
         else:
-            results = (_local_view(work, model, e, len(entries) == 1) for e in todo)
+            results = _local_views(work, model, todo, len(entries) == 1, views_at_once(options, model, todo))
         for name, timings, error, input_error in results:
             for k, v in timings.items():
                 rep.add_time(k, v)
