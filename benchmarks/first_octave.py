@@ -123,7 +123,8 @@ def run_row(
         t, r = sfm["timings_s"], sfm["result"]
         t["match"] = t.get("match", 0.0) + t.get("match_fallback", 0.0)
         t["map"] = t.get("map", 0.0) + t.get("map_fallback", 0.0)
-        dep = json.loads((ws / "logs" / "depth.json").read_text())["timings_s"]
+        dep_log = json.loads((ws / "logs" / "depth.json").read_text())
+        dep = {"wall": dep_log["wall_s"]} if "wall_s" in dep_log else dep_log["timings_s"]  # older: summed
         fus = json.loads((ws / "logs" / "fuse.json").read_text())["timings_s"]
         n, fl = floaters(cloud)
         first = sorted(e.name for e in load_views(Workspace(ws)))[0]

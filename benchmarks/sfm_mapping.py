@@ -9,8 +9,10 @@ same matches. Variants: ``colmap`` = COLMAP's defaults (global bundle adjustment
 grows by 10 %), ``ratio1.3`` / ``ratio1.5`` = every 30 / 50 % (``ba_global_frames_ratio`` /
 ``ba_global_points_ratio``),
 ``redundant`` = global BA ignoring redundant points (``mapper.ba_global_ignore_redundant_points3D``),
-``deepmvs`` = what ``deepmvs sfm`` uses (``sfm.reconstruction.mapping_options``). ``tabletop50`` is a
-50-frame training sequence, used here only as SfM input. The load average is printed per row.
+``deepmvs`` = what ``deepmvs sfm`` uses (``sfm.reconstruction.mapping_options``), ``deepmvs+...`` =
+that with one change to the local bundle adjustments (fewer images, one refinement, 10 iterations).
+``tabletop50`` is a 50-frame training sequence, used here only as SfM input. The load average is
+printed per row.
 """
 
 from __future__ import annotations
@@ -28,11 +30,19 @@ from sfm_options import SETS
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 ALL_SETS = {**SETS, "tabletop50": DATA / "train" / "tsdf_tabletop" / "rgb"}
+if os.environ.get("EXTRA_SET"):  # NAME=FOLDER: another photo folder (a stand-in made outside the project)
+    _n, _, _p = os.environ["EXTRA_SET"].partition("=")
+    ALL_SETS[_n] = Path(_p)
 VARIANTS: dict[str, dict[str, object]] = {
     "colmap": {},
     "ratio1.3": {"ba_global_frames_ratio": 1.3, "ba_global_points_ratio": 1.3},
     "ratio1.5": {"ba_global_frames_ratio": 1.5, "ba_global_points_ratio": 1.5},
     "redundant": {"mapper.ba_global_ignore_redundant_points3D": True},
+    # on top of deepmvs's options: the local bundle adjustments (COLMAP: the 6 images most connected to
+    # the new one, 2 refinements, Ceres's iteration limit)
+    "deepmvs+local4": {"mapper.ba_local_num_images": 4},
+    "deepmvs+refine1": {"ba_local_max_refinements": 1},
+    "deepmvs+iter10": {"ba_local_max_num_iterations": 10},
 }
 
 
@@ -43,7 +53,8 @@ def _options(name: str):  # noqa: ANN202 - pycolmap.IncrementalPipelineOptions
 
     if name == "deepmvs":
         return mapping_options(num_threads=-1)
-    o = pycolmap.IncrementalPipelineOptions()
+    plus = name.startswith("deepmvs+")
+    o = mapping_options(num_threads=-1) if plus else pycolmap.IncrementalPipelineOptions()
     for key, value in VARIANTS[name].items():
         obj = o
         *path, last = key.split(".")
@@ -75,8 +86,8 @@ def main() -> None:
             )
             with pycolmap.Database.open(ws / "database.db") as db:
                 n = db.num_images()
-            for variant in args.variants.split(","):
-                run = Path(tmp) / variant
+            for i, variant in enumerate(args.variants.split(",")):  # a variant may come twice
+                run = Path(tmp) / f"{i}-{variant}"
                 run.mkdir()
                 shutil.copy(ws / "database.db", run / "db.db")
                 t0 = time.perf_counter()

@@ -266,6 +266,9 @@ def test_two_views_at_once_equal_one_at_a_time(three):
     rep = run_depth(two, [], True, dataclasses.replace(OPTS, jobs=2))
     assert sorted(rep.done) == names
     _same_maps(one, two, names)
+    log = json.loads(two.log_path("depth").read_text())
+    assert log["jobs"] == 2 and 0 < log["wall_s"]  # the stage's wall time beside its view-seconds
+    assert json.loads(one.log_path("depth").read_text())["jobs"] == 1
 
 
 def test_views_at_once_keep_order_share_the_threads_and_report_a_failing_view():

@@ -253,6 +253,7 @@ def _run_per_ref(
             f"--max-megapixels {options.max_megapixels:g} is too small for a depth map: give at least "
             f"{MIN_IMAGE_HEIGHT**2 / 1e6:g}, or 0 to keep the images' size"
         )
+    t_start = time.perf_counter()
     views = load_views(ws)
     entries = resolve_refs(views, refs, all_views)
     shard = parse_shard(options.shard) if options.shard else None
@@ -280,13 +281,15 @@ def _run_per_ref(
             else:
                 refuse_links(out_path(entry.name).parent)  # before computing, not when writing
                 todo.append(entry)
+        jobs = 1
         if options.ray:
             from .distributed import run_views_on_ray
 
             view = functools.partial(_local_view, work, model, single=False)
             results = run_views_on_ray(view, todo, options.ray, options.ray_cpus, options.ray_gpus)
         else:
-            results = _local_views(work, model, todo, len(entries) == 1, views_at_once(options, model, todo))
+            jobs = views_at_once(options, model, todo)
+            results = _local_views(work, model, todo, len(entries) == 1, jobs)
         for name, timings, error, input_error in results:
             for k, v in timings.items():
                 rep.add_time(k, v)
@@ -311,6 +314,8 @@ def _run_per_ref(
         done=rep.done,
         skipped=rep.skipped,
         failed=rep.failed,
+        jobs=jobs,
+        wall_s=time.perf_counter() - t_start,  # timings_s are view-seconds: with jobs > 1 they add up to more
     )
     if errors:
         kind = InputError if all(inp for _, inp in errors) else PipelineError
