@@ -237,7 +237,8 @@ def _widened(old_settings: dict, new_settings: dict) -> tuple[ResidualNet, Resid
     new = build_model("residual", **new_settings).eval()
     assert new.inp.weight.shape[1] == old.inp.weight.shape[1] + 1
     state = dict(old.state_dict())
-    assert widen_state(new.state_dict(), state) == ["inp.weight"]
+    added = ["seen_gate.slope"] if new.uses_seen_mass and not old.uses_seen_mass else []
+    assert widen_state(new.state_dict(), state) == ["inp.weight", *added]
     new.load_state_dict(state)
     return old, new
 
@@ -245,7 +246,10 @@ def _widened(old_settings: dict, new_settings: dict) -> tuple[ResidualNet, Resid
 def test_a_three_input_checkpoint_resumes_widened_and_unchanged(tmp_path):
     """The visible share was added to a trained network: its checkpoint resumes with the new input's
     weights at zero, so the resumed network answers exactly as the checkpoint did."""
-    old, new = _widened(dict(res_visibility=False, res_mean=False), dict(res_mean=False))
+    old, new = _widened(
+        dict(res_visibility=False, res_mean=False, res_seen_mass=False),
+        dict(res_mean=False, res_seen_mass=False),
+    )
     ref, nbrs, hom = _batch(N=2, D=10)
     with torch.no_grad():
         assert torch.equal(new(ref, nbrs, hom), old(ref, nbrs, hom))
@@ -273,7 +277,7 @@ def test_the_mean_score_averages_every_neighbour_that_sees_the_voxel():
 
 def test_the_mean_input_widens_a_visibility_checkpoint_unchanged():
     """res_mean adds a fifth input to a trained four-input network: zeros at first, the same answers."""
-    old, new = _widened(dict(res_mean=False), {})  # the preset takes the mean
+    old, new = _widened(dict(res_mean=False, res_seen_mass=False), dict(res_seen_mass=False))
     assert new.num_extra == 2
     ref, nbrs, hom = _batch(N=3, D=10)
     with torch.no_grad():
@@ -284,3 +288,31 @@ def test_the_mean_input_widens_a_visibility_checkpoint_unchanged():
             new.correction(ref, scores, extra[:, :1])
     with pytest.raises(ValueError, match="res_mean needs res_visibility"):
         build_model("residual", res_visibility=False, res_mean=True)
+
+
+def test_the_seen_mass_input_and_gate_widen_a_five_input_checkpoint_unchanged():
+    """res_seen_mass adds a sixth input (zeros at first) and a gate that starts open: the same answers;
+    a closed gate (slope 1) scales the correction by the classical mass on seen planes."""
+    from deepmvs_cli.learning.residual import seen_mass
+
+    old, new = _widened(dict(res_seen_mass=False), {})  # the preset takes the mass
+    assert new.num_inputs == 6 and old.num_inputs == 5
+    ref, nbrs, hom = _batch(N=2, D=10)
+    with torch.no_grad():
+        assert torch.equal(new(ref, nbrs, hom), old(ref, nbrs, hom))
+        scores, extra = new.evidence(ref, nbrs, hom)
+        lp = torch.log_softmax(scores / new.classical_temperature, dim=1)
+        mass = seen_mass(lp, extra[:, 0])
+        assert mass.shape == (1, *scores.shape[2:]) and bool(((mass >= 0) & (mass <= 1)).all())
+        open_corr = new.correction(ref, scores, extra)
+        new.seen_gate.slope.fill_(1.0)
+        closed = new.correction(ref, scores, extra)
+        assert torch.allclose(closed, open_corr * mass[:, None], atol=1e-6)
+    lp = torch.log_softmax(torch.randn(1, 4, 2, 3), dim=1)
+    seen = torch.zeros(1, 4, 2, 3)
+    assert torch.equal(seen_mass(lp, seen), torch.zeros(1, 2, 3))  # nothing seen: no mass
+    assert torch.allclose(seen_mass(lp, seen + 0.5), torch.ones(1, 2, 3))  # all seen: all of it
+    seen[:, :2] = 1.0
+    assert torch.allclose(seen_mass(lp, seen), lp.exp()[:, :2].sum(1))
+    with pytest.raises(ValueError, match="res_seen_mass needs res_visibility"):
+        build_model("residual", res_visibility=False, res_mean=False, res_seen_mass=True)

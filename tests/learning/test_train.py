@@ -570,7 +570,7 @@ def test_resuming_a_checkpoint_without_the_visible_share_widens_it(tmp_path, cap
     torch.manual_seed(0)
     out = tmp_path / "run"
     cfg = _cfg(model="residual", steps=3, checkpoint_every=1, ema_decay=0.9)
-    old = build_model("residual", res_visibility=False, res_mean=False)
+    old = build_model("residual", res_visibility=False, res_mean=False, res_seen_mass=False)
     opt = torch.optim.Adam([p for p in old.parameters() if p.requires_grad])
     x = sum((p**2).sum() for p in old.parameters() if p.requires_grad)
     x.backward()
@@ -580,9 +580,12 @@ def test_resuming_a_checkpoint_without_the_visible_share_widens_it(tmp_path, cap
     err = capsys.readouterr().err
     assert res.resumed_from == 2
     assert "res_visibility False -> True" in err and "res_mean False -> True" in err
-    assert "inp.weight widened" in err
+    assert "res_seen_mass False -> True" in err and "inp.weight, seen_gate.slope widened" in err
     ck = load_checkpoint(out / "checkpoints" / "step_00000003.pt")
-    assert ck["model"]["inp.weight"].shape[1] == 5 and ck["ema"]["inp.weight"].shape[1] == 5
+    assert ck["model"]["inp.weight"].shape[1] == 6 and ck["ema"]["inp.weight"].shape[1] == 6
+    assert "seen_gate.slope" in ck["model"] and "seen_gate.slope" in ck["ema"]
+    groups = ck["optimizer"]["param_groups"]
+    assert len(groups[0]["params"]) == len([p for p in old.parameters() if p.requires_grad]) + 1
 
 
 def test_gross_share_counts_pixels_off_by_more_than_half_their_depth():

@@ -267,7 +267,7 @@ def test_two_views_at_once_equal_one_at_a_time(three):
     assert sorted(rep.done) == names
     _same_maps(one, two, names)
     log = json.loads(two.log_path("depth").read_text())
-    assert log["jobs"] == 2 and 0 < log["wall_s"]  # the stage's wall time beside its view-seconds
+    assert log["jobs"] == 2 and log["wall_s"] > 0  # the stage's wall time beside its view-seconds
     assert json.loads(one.log_path("depth").read_text())["jobs"] == 1
 
 

@@ -54,7 +54,8 @@ def widen_state(own: dict[str, torch.Tensor], src: dict[str, torch.Tensor]) -> l
     """Zero-pad, in place in ``src``, the tensors that a network setting widened along the input
     channels (dim 1: e.g. the residual's ``res_visibility`` input): ``src[k]`` becomes a tensor of
     ``own[k]``'s shape with the old weights in the leading channels and zeros in the new ones, so the
-    widened network computes exactly what the checkpoint did. Returns the names widened."""
+    widened network computes exactly what the checkpoint did; a scalar parameter added since with a
+    zero start (a gate that starts open) is added at zero. Returns the names widened or added."""
     widened = []
     for k, v in list(src.items()):
         o = own.get(k)
@@ -64,6 +65,10 @@ def widen_state(own: dict[str, torch.Tensor], src: dict[str, torch.Tensor]) -> l
             w = torch.zeros_like(o)
             w[:, : v.shape[1]] = v
             src[k] = w
+            widened.append(k)
+    for k, o in own.items():  # a parameter added since, at its zero start (e.g. the residual's gate)
+        if k not in src and o.dim() == 0 and not bool(o.any()):
+            src[k] = o.clone()
             widened.append(k)
     return widened
 

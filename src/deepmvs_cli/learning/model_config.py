@@ -135,6 +135,10 @@ class ModelConfig:
     # residual: the mean score over every neighbour that sees the voxel is an input (beside the top-k
     # mean: whether the neighbours agree); needs res_visibility
     res_mean: bool = False
+    # residual: the classical posterior's mass on the planes some neighbour sees, per pixel, is an input
+    # (broadcast along the planes) and scales the correction through a learned gate that starts open
+    # (1 - a (1 - mass), a = 0); needs res_visibility
+    res_seen_mass: bool = False
     # residual: how the 3D convolutions pad the plane axis: "zeros" (the range's ends are visible to
     # the network, which learned a prior there) or "replicate" (no plane but plane 0 is told apart)
     res_plane_pad: str = "zeros"
@@ -173,6 +177,8 @@ class ModelConfig:
                 raise ValueError("residual: res_channels a multiple of 4, res_pool >= 1")
             if self.res_mean and not self.res_visibility:
                 raise ValueError("residual: res_mean needs res_visibility (the inputs come in that order)")
+            if self.res_seen_mass and not self.res_visibility:
+                raise ValueError("residual: res_seen_mass needs res_visibility (a mass over seen planes)")
         elif self.arch == "paper":
             if self.use_vgg and self.aggregation == "unet" and len(self.vgg_buffer) != self.unet_levels + 1:
                 raise ValueError("ModelConfig.vgg_buffer needs one width per U-Net level (unet_levels + 1)")
@@ -263,6 +269,11 @@ MODEL_PRESETS["residual"] = ModelConfig(
     # (its weights start at zero): with the top-k mean alone a spurious match in one of two neighbours
     # looked like a true one, and the error rose from N = 1 to 2 on both real multi-view sets
     res_mean=True,
+    # from training step 22,4xx: the classical posterior's mass on the planes some neighbour sees is a
+    # sixth input and gates the correction (a learned gate starting open; the input's weights start at
+    # zero): at inference alone that gate cut kinect_ch5's error at N = 2 from 0.543 to 0.426
+    # (docs/experiments.md "A gate on the correction where the neighbours do not see")
+    res_seen_mass=True,
 )
 
 

@@ -19,7 +19,9 @@ the score is a neutral 0 that means "unobserved", not "no match"; most gross err
 where the true depth is outside the neighbours' view), and ImageNet MobileNetV2 features of the
 reference broadcast along the planes (what the pixel shows: sky, wall, thin pole); with ``res_mean``
 the mean score over every neighbour that sees the voxel (beside the top-k mean: do the neighbours
-agree?). The neighbours enter only through these symmetric statistics, so the network is order
+agree?); with ``res_seen_mass`` the classical posterior's mass on the planes some neighbour sees
+(per pixel, along every plane), which also scales the correction through a learned gate that
+starts open. The neighbours enter only through these symmetric statistics, so the network is order
 invariant and takes any N >= 1.
 Pixel convention: array-index pixel centres (see :mod:`deepmvs_cli.mvs.sweep`).
 """
@@ -95,13 +97,19 @@ class ResidualNet(nn.Module):
         self.up = nn.Conv3d(2 * c, c, 1)  # at the coarse level, then trilinear up and added to the skip
         self.dec = _conv3(c, c, plane_pad=pad)
         self.out = PlaneConv3d(c, 1, plane_pad=pad)
+        if self.uses_seen_mass:  # registered last: its parameter follows every older one
+            self.seen_gate = SeenGate()
         self.reset_parameters()
 
     @property
     def num_inputs(self) -> int:
         """Input channels per voxel: score, log-probability, plane-0 indicator (+ visible share, + the
         mean over the seeing neighbours)."""
-        return 3 + self.num_extra
+        return 3 + self.num_extra + int(self.uses_seen_mass)
+
+    @property
+    def uses_seen_mass(self) -> bool:
+        return bool(getattr(self.config, "res_seen_mass", False))
 
     @property
     def uses_visibility(self) -> bool:
@@ -130,6 +138,8 @@ class ResidualNet(nn.Module):
         self.mobilenet.reset_parameters()
         nn.init.zeros_(self.out.weight)  # the untrained correction is exactly zero: classical maps
         nn.init.zeros_(self.out.bias)
+        if self.uses_seen_mass:
+            nn.init.zeros_(self.seen_gate.slope)
 
     # -- the classical evidence (never differentiated) --------------------------------------------------
     @torch.no_grad()
@@ -185,6 +195,11 @@ class ResidualNet(nn.Module):
         chans = [s, q, inf]
         if extra is not None:
             chans += [F.adaptive_avg_pool2d(extra[:, e], (hc, wc)) for e in range(self.num_extra)]
+        mass = None
+        if self.uses_seen_mass:
+            assert extra is not None  # (checked above: the visible share comes with it)
+            mass = seen_mass(lp, extra[:, 0])  # (B, h, w)
+            chans.append(F.adaptive_avg_pool2d(mass[:, None], (hc, wc)).expand(-1, D, -1, -1))
         x = torch.relu(conv3d_by_planes(self.inp, torch.stack(chans, dim=1)) + ctx[:, :, None])
         # channels-last 3D convolutions: about 2x faster on CPU (oneDNN), the same arithmetic
         x1 = self.enc1(x.contiguous(memory_format=torch.channels_last_3d))
@@ -194,6 +209,8 @@ class ResidualNet(nn.Module):
         corr = self.out(y)[:, 0].contiguous()  # (B, D, hc, wc)
         if (hc, wc) != (h, w):
             corr = F.interpolate(corr, size=(h, w), mode="bilinear", align_corners=False)
+        if mass is not None:
+            corr = self.seen_gate(corr, mass)
         return corr
 
     def grid_logits(self, ref: Tensor, scores: Tensor, extra: Tensor | None = None) -> Tensor:
@@ -204,6 +221,25 @@ class ResidualNet(nn.Module):
         scores, extra = self.evidence(ref, nbrs, homographies)
         logits = self.grid_logits(ref, scores, extra)
         return F.interpolate(logits, size=tuple(ref.shape[-2:]), mode="bilinear", align_corners=False)
+
+
+class SeenGate(nn.Module):
+    """correction x (1 - a (1 - mass)) per pixel, ``a`` learned from 0: open at first (the correction
+    as it is); at a = 1 the correction is scaled by the classical posterior's mass on seen planes."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.slope = nn.Parameter(torch.zeros(()))
+
+    def forward(self, corr: Tensor, mass: Tensor) -> Tensor:
+        return corr * (1.0 - self.slope * (1.0 - mass[:, None]))
+
+
+def seen_mass(log_probs: Tensor, visible: Tensor) -> Tensor:
+    """(B, D, h, w) classical log-probabilities and visible shares -> (B, h, w) the posterior's mass on
+    the planes at least one neighbour sees: near 1 where the classical answer rests on observed planes,
+    near 0 where it rests on planes no neighbour sees (its score there is the neutral 0)."""
+    return (log_probs.exp() * (visible > 0)).sum(dim=1).clamp(0.0, 1.0)
 
 
 def conv3d_by_planes(conv: nn.Conv3d, x: Tensor) -> Tensor:

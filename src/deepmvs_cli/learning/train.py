@@ -304,6 +304,12 @@ class _Run:
             names = [n for n, p in self.model.named_parameters() if p.requires_grad]
             drop = {i for i, n in enumerate(names) if n in widened}
             opt_state = {**opt_state, "state": {i: v for i, v in opt_state["state"].items() if i not in drop}}
+            groups = opt_state["param_groups"]
+            added = len(names) - sum(len(g["params"]) for g in groups)
+            if added > 0 and len(groups) == 1:  # parameters registered after the old ones: appended
+                g = dict(groups[0])
+                g["params"] = [*g["params"], *range(max(g["params"], default=-1) + 1, len(names))]
+                opt_state = {**opt_state, "param_groups": [g]}
             console.warn(
                 f"train: {', '.join(widened)} widened for the new inputs (zeros: the network is unchanged "
                 "at this step; their optimizer moments start afresh)"

@@ -319,8 +319,10 @@ TRAIN_PRESETS["residual"] = replace(
     crop_neighbors=False,
     batch_size=8,
     # 20,000 until step 18750, then a second leg to 26,000 with the fifth input (res_mean) and the
-    # classical top-k of N - 1: the cosine stretched, so the rate rises from 1.8e-5 to 6.6e-5 there
-    steps=26_000,
+    # classical top-k of N - 1: the cosine stretched, so the rate rises from 1.8e-5 to 6.6e-5 there;
+    # from step 22,4xx a third leg to 28,000 with the sixth input and the gate (res_seen_mass): the rate
+    # rises from 2.9e-5 to 6.6e-5 again
+    steps=28_000,
     lr=3e-4,
     warmup_steps=200,
     min_lr_ratio=0.05,
