@@ -259,9 +259,12 @@ def test_shards_share_the_lock_and_exclude_other_writers(three):
         holder.communicate("")
 
 
-def test_two_views_at_once_equal_one_at_a_time(three):
+def test_two_views_at_once_equal_one_at_a_time(three, monkeypatch):
+    from deepmvs_cli.mvs import consistency
+
     one, two, _ = three
     names = ["a.png", "b.png", "c.png"]
+    monkeypatch.setattr(consistency, "CONSISTENCY_MIN_PER_THREAD", 1)  # the consistency on 2 threads too
     run_depth(one, [], True, dataclasses.replace(OPTS, jobs=1))
     rep = run_depth(two, [], True, dataclasses.replace(OPTS, jobs=2))
     assert sorted(rep.done) == names

@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from ..core.camera import Camera
 from ..core.devices import single_threaded_blas
@@ -229,6 +230,7 @@ CONSISTENCY_SCALE = 0.05  # relative depth disagreement at which the confidence 
 
 
 CONSISTENCY_CHUNK = 25  # views per Ray task of the consistency pass (each task reads a map once)
+CONSISTENCY_MIN_PER_THREAD = 4  # fewer views than this per thread: one thread (the pool costs more)
 
 
 def consistency_plan(ws: Workspace, names: list[str], num_neighbors: int) -> list[tuple[str, list[str]]]:
@@ -294,13 +296,22 @@ def update_consistency(
     the pixels has 0.66x the abs_rel of all pixels, against 0.86x for the CRF marginal alone.
     """
     plan = consistency_plan(ws, names, num_neighbors)
+    fn = functools.partial(apply_consistency, ws)
     if options is None or not options.ray or len(plan) < 2:
-        return apply_consistency(ws, plan)
+        # the per-view work is numpy / OpenCV that releases the GIL: contiguous halves on two threads
+        # where depth computes two views at once (each half reads the maps it needs; the same result)
+        jobs = 1 if options is None else (options.jobs or (2 if torch.get_num_threads() >= 2 else 1))
+        if jobs < 2 or len(plan) < 2 * CONSISTENCY_MIN_PER_THREAD:
+            return fn(plan)
+        from concurrent.futures import ThreadPoolExecutor
+
+        parts = [plan[r.start : r.stop] for r in contiguous_chunks(len(plan), min(jobs, 2))]
+        with ThreadPoolExecutor(len(parts)) as pool:
+            return sorted(n for part in pool.map(fn, parts) for n in part)
     from .distributed import map_on_ray
 
     n = min(len(plan), max(2, math.ceil(len(plan) / CONSISTENCY_CHUNK)))
     chunks = [plan[r.start : r.stop] for r in contiguous_chunks(len(plan), n)]
-    fn = functools.partial(apply_consistency, ws)
     done: list[str] = []
     for part in map_on_ray(fn, chunks, options.ray, options.ray_cpus, 0.0, "consistency"):
         done += part
