@@ -295,12 +295,12 @@ def test_the_seen_mass_input_and_gate_widen_a_five_input_checkpoint_unchanged():
     a closed gate (slope 1) scales the correction by the classical mass on seen planes."""
     from deepmvs_cli.learning.residual import seen_mass
 
-    old, new = _widened(dict(res_seen_mass=False), {})  # the preset takes the mass
+    old, new = _widened(dict(res_seen_mass=False, res_pool=1), dict(res_pool=1))  # the preset takes the mass
     assert new.num_inputs == 6 and old.num_inputs == 5
     ref, nbrs, hom = _batch(N=2, D=10)
     with torch.no_grad():
         assert torch.equal(new(ref, nbrs, hom), old(ref, nbrs, hom))
-        scores, extra = new.evidence(ref, nbrs, hom)
+        scores, extra = new.evidence(ref, nbrs, hom)  # res_pool 1: the mass's grid is the scores' grid
         lp = torch.log_softmax(scores / new.classical_temperature, dim=1)
         mass = seen_mass(lp, extra[:, 0])
         assert mass.shape == (1, *scores.shape[2:]) and bool(((mass >= 0) & (mass <= 1)).all())

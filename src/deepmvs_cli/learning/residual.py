@@ -20,9 +20,9 @@ where the true depth is outside the neighbours' view), and ImageNet MobileNetV2 
 reference broadcast along the planes (what the pixel shows: sky, wall, thin pole); with ``res_mean``
 the mean score over every neighbour that sees the voxel (beside the top-k mean: do the neighbours
 agree?); with ``res_seen_mass`` the classical posterior's mass on the planes some neighbour sees
-(per pixel, along every plane), which also scales the correction through a learned gate that
-starts open. The neighbours enter only through these symmetric statistics, so the network is order
-invariant and takes any N >= 1.
+(per pooled pixel, from the pooled scores and visible shares, along every plane), which also scales
+the correction through a learned gate that starts open. The neighbours enter only through these
+symmetric statistics, so the network is order invariant and takes any N >= 1.
 Pixel convention: array-index pixel centres (see :mod:`deepmvs_cli.mvs.sweep`).
 """
 
@@ -196,10 +196,10 @@ class ResidualNet(nn.Module):
         if extra is not None:
             chans += [F.adaptive_avg_pool2d(extra[:, e], (hc, wc)) for e in range(self.num_extra)]
         mass = None
-        if self.uses_seen_mass:
-            assert extra is not None  # (checked above: the visible share comes with it)
-            mass = seen_mass(lp, extra[:, 0])  # (B, h, w)
-            chans.append(F.adaptive_avg_pool2d(mass[:, None], (hc, wc)).expand(-1, D, -1, -1))
+        if self.uses_seen_mass:  # on the pooled grid: the posterior of the pooled scores (a full-grid
+            # softmax over every plane cost 0.2 s a view on one core, the pooled one 1 %)
+            mass = seen_mass(torch.log_softmax(s / CLASSICAL.temperature, dim=1), chans[3])  # (B, hc, wc)
+            chans.append(mass[:, None].expand(-1, D, -1, -1))
         x = torch.relu(conv3d_by_planes(self.inp, torch.stack(chans, dim=1)) + ctx[:, :, None])
         # channels-last 3D convolutions: about 2x faster on CPU (oneDNN), the same arithmetic
         x1 = self.enc1(x.contiguous(memory_format=torch.channels_last_3d))
@@ -207,10 +207,10 @@ class ResidualNet(nn.Module):
         u = F.interpolate(self.up(x2), size=x1.shape[-3:], mode="trilinear", align_corners=False)
         y = self.dec(x1 + u)
         corr = self.out(y)[:, 0].contiguous()  # (B, D, hc, wc)
-        if (hc, wc) != (h, w):
-            corr = F.interpolate(corr, size=(h, w), mode="bilinear", align_corners=False)
         if mass is not None:
             corr = self.seen_gate(corr, mass)
+        if (hc, wc) != (h, w):
+            corr = F.interpolate(corr, size=(h, w), mode="bilinear", align_corners=False)
         return corr
 
     def grid_logits(self, ref: Tensor, scores: Tensor, extra: Tensor | None = None) -> Tensor:
