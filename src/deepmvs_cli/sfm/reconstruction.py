@@ -1,9 +1,10 @@
-"""Structure from motion: photos -> undistorted PINHOLE model, entirely through pycolmap 4.x.
+"""Structure from motion: photos -> undistorted PINHOLE model through pycolmap 4.x.
 
 Steps: validate the photos, extract SIFT features (CPU), match them (exhaustive or sequential), run
 incremental mapping (or, with known poses, triangulate points with the poses held fixed), undistort
-to PINHOLE, then move the results into the workspace (:class:`~deepmvs_cli.core.workspace.Workspace`):
-``database.db``, ``images/`` (undistorted, same names as in the model) and ``sparse/`` (binary).
+to PINHOLE (COLMAP's cameras, OpenCV's warp: :mod:`.undistort`), then move the results into the
+workspace (:class:`~deepmvs_cli.core.workspace.Workspace`): ``database.db``, ``images/``
+(undistorted, same names as in the model) and ``sparse/`` (binary).
 
 Everything is built in a fresh folder under ``ws.scratch_dir`` and only renamed into place at the
 end, so a failure leaves an existing workspace as it was (old results survive a failed overwrite).
@@ -49,6 +50,7 @@ from .colmap_log import (
     muted_fds,
 )
 from .known_poses import database_image_names, load_known_poses, write_database_layout
+from .undistort import undistort_model
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 #: Minimum triangulation angle (degrees) with known poses: small-baseline pairs (video frames, DeMoN-style
@@ -581,17 +583,26 @@ def _run_colmap(
         t0 = time.perf_counter()
         task = bar.add_task("undistorting", total=rec.num_reg_images())
         logp.watch(task, r"Undistorting image \[(\d+)/(\d+)\]", indexed_progress)
-        undistort = pycolmap.UndistortCameraOptions()
-        undistort.max_image_size = int(options.max_image_size)
         with colmap_call("image undistortion", log_path):
-            pycolmap.undistort_images(
-                work / "undistorted",
+            fast = undistort_model(
                 raw,
                 images_dir,
-                output_type="COLMAP",
-                undistort_options=undistort,
-                num_threads=nthreads,
+                work / "undistorted",
+                int(options.max_image_size),
+                nthreads,
+                progress=lambda k: bar.update(task, completed=k),
             )
+            if not fast:  # a camera model OpenCV does not express (fisheye, FOV, thin prism): COLMAP's own
+                undistort = pycolmap.UndistortCameraOptions()
+                undistort.max_image_size = int(options.max_image_size)
+                pycolmap.undistort_images(
+                    work / "undistorted",
+                    raw,
+                    images_dir,
+                    output_type="COLMAP",
+                    undistort_options=undistort,
+                    num_threads=nthreads,
+                )
         logp.unwatch()
         bar.update(task, completed=rec.num_reg_images())
         timings["undistort"] = time.perf_counter() - t0
