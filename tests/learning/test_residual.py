@@ -237,7 +237,7 @@ def _widened(old_settings: dict, new_settings: dict) -> tuple[ResidualNet, Resid
     new = build_model("residual", **new_settings).eval()
     assert new.inp.weight.shape[1] == old.inp.weight.shape[1] + 1
     state = dict(old.state_dict())
-    added = ["seen_gate.slope"] if new.uses_seen_mass and not old.uses_seen_mass else []
+    added = ["seen_gate.raw"] if new.uses_seen_mass and not old.uses_seen_mass else []
     assert widen_state(new.state_dict(), state) == ["inp.weight", *added]
     new.load_state_dict(state)
     return old, new
@@ -305,7 +305,7 @@ def test_the_seen_mass_input_and_gate_widen_a_five_input_checkpoint_unchanged():
         mass = seen_mass(lp, extra[:, 0])
         assert mass.shape == (1, *scores.shape[2:]) and bool(((mass >= 0) & (mass <= 1)).all())
         open_corr = new.correction(ref, scores, extra)
-        new.seen_gate.slope.fill_(1.0)
+        new.seen_gate.raw.fill_(1.0 / new.seen_gate.GAIN)
         closed = new.correction(ref, scores, extra)
         assert torch.allclose(closed, open_corr * mass[:, None], atol=1e-6)
     lp = torch.log_softmax(torch.randn(1, 4, 2, 3), dim=1)

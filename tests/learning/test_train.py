@@ -580,10 +580,10 @@ def test_resuming_a_checkpoint_without_the_visible_share_widens_it(tmp_path, cap
     err = capsys.readouterr().err
     assert res.resumed_from == 2
     assert "res_visibility False -> True" in err and "res_mean False -> True" in err
-    assert "res_seen_mass False -> True" in err and "inp.weight, seen_gate.slope widened" in err
+    assert "res_seen_mass False -> True" in err and "inp.weight, seen_gate.raw widened" in err
     ck = load_checkpoint(out / "checkpoints" / "step_00000003.pt")
     assert ck["model"]["inp.weight"].shape[1] == 6 and ck["ema"]["inp.weight"].shape[1] == 6
-    assert "seen_gate.slope" in ck["model"] and "seen_gate.slope" in ck["ema"]
+    assert "seen_gate.raw" in ck["model"] and "seen_gate.raw" in ck["ema"]
     groups = ck["optimizer"]["param_groups"]
     assert len(groups[0]["params"]) == len([p for p in old.parameters() if p.requires_grad]) + 1
 

@@ -139,7 +139,7 @@ class ResidualNet(nn.Module):
         nn.init.zeros_(self.out.weight)  # the untrained correction is exactly zero: classical maps
         nn.init.zeros_(self.out.bias)
         if self.uses_seen_mass:
-            nn.init.zeros_(self.seen_gate.slope)
+            nn.init.zeros_(self.seen_gate.raw)
 
     # -- the classical evidence (never differentiated) --------------------------------------------------
     @torch.no_grad()
@@ -224,12 +224,26 @@ class ResidualNet(nn.Module):
 
 
 class SeenGate(nn.Module):
-    """correction x (1 - a (1 - mass)) per pixel, ``a`` learned from 0: open at first (the correction
-    as it is); at a = 1 the correction is scaled by the classical posterior's mass on seen planes."""
+    """correction x (1 - a (1 - mass)) per pixel, ``a = GAIN x raw`` learned from 0: open at first (the
+    correction as it is); at a = 1 the correction is scaled by the classical posterior's mass on seen
+    planes.
+
+    Adam moves every parameter by about the learning rate per step, whatever its gradient's size: a
+    convolution weight needs no more, but this one scalar must travel O(1) to matter, and at the
+    residual preset's rates (5e-5 -> 1.5e-5) ``a`` itself crept 0.0016 in 1,000 steps (steps
+    21927-22983). The gain gives it the step of ``GAIN`` ordinary weights (the same as a learning rate
+    GAIN times higher for this parameter, without a second parameter group)."""
+
+    GAIN = 100.0
 
     def __init__(self) -> None:
         super().__init__()
-        self.slope = nn.Parameter(torch.zeros(()))
+        self.raw = nn.Parameter(torch.zeros(()))
+
+    @property
+    def slope(self) -> Tensor:
+        """The gate's a (``GAIN x raw``)."""
+        return self.GAIN * self.raw
 
     def forward(self, corr: Tensor, mass: Tensor) -> Tensor:
         return corr * (1.0 - self.slope * (1.0 - mass[:, None]))
