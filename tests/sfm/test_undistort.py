@@ -143,3 +143,12 @@ def test_photo_of_another_size_is_one_clear_error(tmp_path: Path) -> None:
     cv2.imwrite(str(images / "img1.jpg"), np.zeros((H + 8, W, 3), np.uint8))
     with pytest.raises(InputError, match=r"img1\.jpg is 96 x 80 pixels but its camera is 96 x 72"):
         undistort_model(raw, images, tmp_path / "out", 2000)
+
+
+def test_an_unwritable_image_is_one_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from deepmvs_cli.core.errors import PipelineError
+
+    raw, images = _model(tmp_path, "SIMPLE_RADIAL", n_images=1)
+    monkeypatch.setattr(cv2, "imwrite", lambda *a, **k: False)  # what a full disk gives
+    with pytest.raises(PipelineError, match=r"cannot write the undistorted image .*img1.jpg; check the"):
+        undistort_model(raw, images, tmp_path / "out", 2000)

@@ -32,7 +32,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..core.errors import InputError
+from ..core.errors import InputError, PipelineError
 from ..core.images import read_bgr
 
 #: COLMAP camera model -> the OpenCV distortion vector (k1, k2, p1, p2[, k3, k4, k5, k6]) built from
@@ -74,7 +74,7 @@ def _write(path: Path, img: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY] if path.suffix.lower() in (".jpg", ".jpeg") else []
     if not cv2.imwrite(str(path), img, params):
-        raise InputError(f"cannot write the undistorted image {path}; check the disk space and permissions")
+        raise PipelineError(f"cannot write the undistorted image {path}; check the free disk space")
 
 
 def undistort_model(
