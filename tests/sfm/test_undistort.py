@@ -49,15 +49,19 @@ def test_opencv_map_is_colmaps_camera_model(model: str, max_size: int) -> None:
     assert np.abs(my.ravel() - d[:, 1]).max() <= 1 / 32 + 1e-3
 
 
-def _model(tmp: Path, model: str, n_images: int = 2, ext: str = ".jpg") -> tuple[Path, Path]:
+def _model(
+    tmp: Path, model: str, n_images: int = 2, ext: str = ".jpg", shared: bool = False
+) -> tuple[Path, Path]:
     rng = np.random.default_rng(3)
     rec = pycolmap.Reconstruction()
     images = tmp / "photos"
     images.mkdir()
     for i in range(1, n_images + 1):
-        rec.add_camera_with_trivial_rig(_camera(model, i))
+        cid = 1 if shared else i
+        if cid not in rec.cameras:
+            rec.add_camera_with_trivial_rig(_camera(model, cid))
         pts = pycolmap.Point2DList([pycolmap.Point2D(rng.uniform([0, 0], [W, H])) for _ in range(20)])
-        im = pycolmap.Image(name=f"img{i}{ext}", camera_id=i, image_id=i, points2D=pts)
+        im = pycolmap.Image(name=f"img{i}{ext}", camera_id=cid, image_id=i, points2D=pts)
         rec.add_image_with_trivial_frame(
             im, pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)), [0.1 * i, 0, 0])
         )
@@ -69,10 +73,11 @@ def _model(tmp: Path, model: str, n_images: int = 2, ext: str = ".jpg") -> tuple
     return raw, images
 
 
-@pytest.mark.parametrize("model", ["SIMPLE_RADIAL", "OPENCV"])
-def test_matches_colmaps_undistorter(tmp_path: Path, model: str) -> None:
-    """Cameras and keypoints exactly, pixels within interpolation and JPEG noise of COLMAP's output."""
-    raw, images = _model(tmp_path, model)
+@pytest.mark.parametrize(("model", "shared"), [("SIMPLE_RADIAL", False), ("OPENCV", False), ("RADIAL", True)])
+def test_matches_colmaps_undistorter(tmp_path: Path, model: str, shared: bool) -> None:
+    """Cameras and keypoints exactly, pixels within interpolation and JPEG noise of COLMAP's output
+    (one camera per photo, or one camera for all)."""
+    raw, images = _model(tmp_path, model, n_images=3 if shared else 2, shared=shared)
     ours, theirs = tmp_path / "ours", tmp_path / "theirs"
     assert undistort_model(raw, images, ours, 2000, 1)
     o = pycolmap.UndistortCameraOptions()

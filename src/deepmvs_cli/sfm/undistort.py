@@ -125,14 +125,17 @@ def undistort_model(
                 f"{images_dir / image.name} is {src.shape[1]} x {src.shape[0]} pixels but its camera is "
                 f"{cam.width} x {cam.height}: the photo changed since SfM; rerun `deepmvs sfm`"
             )
-        m1, m2 = maps[cid] if cid in maps else maps.setdefault(cid, undistort_maps(cam, undistorted[cid]))
+        # a camera of its own (the usual case): its map is built here and dropped (17 MB at 2.8 MP)
+        m1, m2 = maps[cid] if cid in maps else undistort_maps(cam, undistorted[cid])
         _write(out_dir / "images" / image.name, cv2.remap(src, m1, m2, cv2.INTER_LINEAR))
 
     threads = max(1, (cv2.getNumberOfCPUs() if num_threads <= 0 else num_threads))
     # one camera per photo is the usual case (CameraMode.AUTO); a shared camera's map is built once
-    shared = {i.camera_id for i in images}
-    if len(shared) < len(images):
-        for cid in shared:
+    users: dict[int, int] = {}
+    for i in images:
+        users[i.camera_id] = users.get(i.camera_id, 0) + 1
+    for cid, n in users.items():
+        if n > 1:
             maps[cid] = undistort_maps(distorted[cid], undistorted[cid])
     with ThreadPoolExecutor(threads) as pool:
         for done, _ in enumerate(pool.map(warp, images), 1):
