@@ -269,7 +269,7 @@ MODEL_PRESETS["residual"] = ModelConfig(
     # (its weights start at zero): with the top-k mean alone a spurious match in one of two neighbours
     # looked like a true one, and the error rose from N = 1 to 2 on both real multi-view sets
     res_mean=True,
-    # from training step 22,4xx: the classical posterior's mass on the planes some neighbour sees is a
+    # from training step 21,927: the classical posterior's mass on the planes some neighbour sees is a
     # sixth input and gates the correction (a learned gate starting open; the input's weights start at
     # zero): at inference alone that gate cut kinect_ch5's error at N = 2 from 0.543 to 0.426
     # (docs/experiments.md "A gate on the correction where the neighbours do not see")

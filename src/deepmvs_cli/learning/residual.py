@@ -109,7 +109,7 @@ class ResidualNet(nn.Module):
 
     @property
     def uses_seen_mass(self) -> bool:
-        return bool(getattr(self.config, "res_seen_mass", False))
+        return bool(self.config.res_seen_mass)
 
     @property
     def uses_visibility(self) -> bool:
