@@ -30,7 +30,7 @@ from deepmvs_cli.learning.streams import TrainStream, validation_batches
 from deepmvs_cli.learning.synth_source import SynthOptions, SynthSource, synth_sequence
 from deepmvs_cli.learning.train import lr_at, train
 from deepmvs_cli.learning.train_config import TRAIN_PRESETS, TrainConfig
-from deepmvs_cli.learning.validation import forward, label_loss
+from deepmvs_cli.learning.validation import forward, label_loss, unseen_labels
 from deepmvs_cli.mvs.sweep import disparity_to_label, warp_planes
 from helpers import pinhole, render_plane, rot_y, texture
 
@@ -369,6 +369,40 @@ def test_loss_ignores_invalid_pixels():
     assert torch.isclose(label_loss(logits, lab), F.cross_entropy(logits[:, :, 0, 0], lab[:, 0, 0]))
 
 
+def test_weighted_loss_is_the_weighted_mean_over_labelled_pixels():
+    logits = torch.randn(2, D, 3, 5)
+    lab = torch.randint(0, D, (2, 3, 5))
+    lab[0, 0, 0] = -1
+    w = torch.rand(2, 3, 5) + 0.1
+    per = F.cross_entropy(logits, lab.clamp_min(0), reduction="none")
+    ok = (lab >= 0).float()
+    want = (per * w * ok).sum() / (w * ok).sum()
+    assert torch.isclose(label_loss(logits, lab, w), want)
+    assert torch.isclose(label_loss(logits, lab, torch.ones_like(w)), label_loss(logits, lab))
+
+
+def test_unseen_labels_follow_the_label_plane_homography():
+    # neighbour 0: identity at every plane (sees everything); neighbour 1: shifts by 10 x plane pixels
+    B, H, W, Dp = 1, 4, 8, 3
+    hom = torch.eye(3).repeat(B, 2, Dp, 1, 1)
+    for d in range(Dp):
+        hom[0, 1, d, 0, 2] = 10.0 * d
+    lab = torch.tensor([[[0, 1, 2, -1, 0, 1, 2, 0]] * H])
+    assert not unseen_labels(lab, hom, (H, W)).any()  # neighbour 0 sees every label
+    only_shift = hom[:, 1:]
+    got = unseen_labels(lab, only_shift, (H, W))
+    # x + 10 d inside [-0.5, W - 0.5] only at plane 0; unlabelled pixels are never "unseen"
+    assert got.tolist() == [[[False, True, True, False, False, True, True, False]] * H]
+    behind = only_shift.clone()
+    behind[0, 0, :, 2, 2] = -1.0  # the point lands behind the neighbour: not seen
+    assert unseen_labels(lab, behind, (H, W))[0, :, [0, 4, 7]].all()
+
+
+def test_unseen_weight_must_be_positive():
+    with pytest.raises(InputError, match="unseen_weight"):
+        TrainConfig(unseen_weight=0.0).validate()
+
+
 def _cfg(**kw):
     base = TrainConfig(
         name="test",
@@ -398,6 +432,18 @@ def _cfg(**kw):
 def _tiny(seed=0):
     torch.manual_seed(seed)
     return TinyNet()
+
+
+def test_unseen_weight_changes_the_update_and_logs_the_unseen_share(tmp_path):
+    plain = train(_cfg(steps=2), tmp_path / "plain", model=_tiny())
+    weighted = train(_cfg(steps=2, unseen_weight=5.0), tmp_path / "weighted", model=_tiny())
+    rows = [json.loads(line) for line in (tmp_path / "weighted" / "log.jsonl").read_text().splitlines()]
+    shares = [r["unseen"] for r in rows if "unseen" in r]
+    assert shares and all(0.0 <= v <= 1.0 for v in shares)
+    plain_rows = (tmp_path / "plain" / "log.jsonl").read_text().splitlines()
+    assert not any("unseen" in json.loads(line) for line in plain_rows)
+    assert max(shares) > 0  # the tiny synthetic samples have border pixels no neighbour sees
+    assert weighted.final_loss != pytest.approx(plain.final_loss, rel=1e-9)  # the same samples
 
 
 def test_checkpoint_resume_reproduces_the_uninterrupted_run(tmp_path):

@@ -60,6 +60,7 @@ from .validation import (
     holdout_names,
     label_loss,
     to_device,
+    unseen_labels,
     validate,
     validate_refined,
 )
@@ -184,7 +185,7 @@ class _Run:
         self.best_path = out / "best.pt"
         self.classical_score: dict[str, float] | None = None
         self.window: dict[str, list[float]] = {
-            k: [] for k in ("loss", "acc", "within2", "grad_norm", "data_s", "step_s")
+            k: [] for k in ("loss", "acc", "within2", "grad_norm", "data_s", "step_s", "unseen")
         }
 
     # -- set-up ------------------------------------------------------------------------------------
@@ -388,7 +389,13 @@ class _Run:
         use_amp = config.amp and self.device.type == "cuda"
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=use_amp):
             logits = forward(self.model, batch, crop=config.crop_neighbors)
-        loss = label_loss(logits, batch["label"])
+        weight = None
+        if config.unseen_weight != 1.0:  # the pixels whose answer no neighbour sees count more (or less)
+            unseen = unseen_labels(batch["label"], batch["homographies"], tuple(batch["nbrs"].shape[-2:]))
+            weight = 1.0 + (config.unseen_weight - 1.0) * unseen.float()
+            labelled = int((batch["label"] >= 0).sum())
+            self.window["unseen"].append(float(unseen.sum()) / max(labelled, 1))  # log.jsonl only
+        loss = label_loss(logits, batch["label"], weight)
         if not torch.isfinite(loss):
             console.warn(f"train: non-finite loss at step {self.step}; update skipped")
             self.step += 1

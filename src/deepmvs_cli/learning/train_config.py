@@ -52,6 +52,9 @@ class TrainConfig:
     warmup_steps: int = 0
     min_lr_ratio: float = 0.1
     grad_clip: float = 1.0  # max gradient norm (0: no clipping)
+    # loss weight of the pixels whose label plane no neighbour sees (1: every pixel alike); the
+    # cross-entropy stays a weighted mean (:func:`deepmvs_cli.learning.validation.label_loss`)
+    unseen_weight: float = 1.0
     # exponential moving average of the weights (0: none); validation, best.pt and the final weights
     # use the average, the optimiser the live weights (decay min(d, (1 + step) / (10 + step)))
     ema_decay: float = 0.0
@@ -164,6 +167,8 @@ class TrainConfig:
             raise InputError("optimizer must be adam|adamw and schedule constant|cosine")
         if not 0.0 <= self.ema_decay < 1.0:
             raise InputError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if not self.unseen_weight > 0.0:
+            raise InputError(f"unseen_weight must be > 0, got {self.unseen_weight}")
         if self.crop_position not in ("uniform", "cover"):
             raise InputError(f"crop_position must be uniform or cover, got {self.crop_position!r}")
         if self.num_planes < 2 or min(self.patch) < 8:
@@ -321,8 +326,8 @@ TRAIN_PRESETS["residual"] = replace(
     # 20,000 until step 18750, then a second leg to 26,000 with the fifth input (res_mean) and the
     # classical top-k of N - 1: the cosine stretched, so the rate rises from 1.8e-5 to 6.6e-5 there;
     # from step 22,4xx a third leg to 28,000 with the sixth input and the gate (res_seen_mass): the rate
-    # rises from 2.9e-5 to 6.6e-5 again
-    steps=28_000,
+    # rises from 2.9e-5 to 6.6e-5 again; from step 28000 (a fourth leg to 34,000) the unseen weight
+    steps=34_000,
     lr=3e-4,
     warmup_steps=200,
     min_lr_ratio=0.05,
@@ -347,6 +352,10 @@ TRAIN_PRESETS["residual"] = replace(
     # candidate frames per reference, mean share 0.51 instead of 0.60; TartanAir 18 instead of 12;
     # the other sequences unchanged)
     select_min_overlap=0.1,
+    # from step 28000: pixels whose label plane no neighbour sees weigh 3x in the loss. The remaining
+    # gross errors on the multi-view sets are such pixels (kinect_ch5 N = 2: 96 % of them), sent too
+    # far; the seen-mass gate (a global scalar) ended at zero, so the signal goes into the loss itself
+    unseen_weight=3.0,
 )
 
 

@@ -46,9 +46,39 @@ def forward(model: nn.Module, batch: dict[str, torch.Tensor], crop: bool = False
     return model(batch["ref"], nbrs, hom)
 
 
-def label_loss(logits: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy over the planes; label -1 ignored."""
-    return F.cross_entropy(logits.float(), label, ignore_index=-1)
+def label_loss(logits: torch.Tensor, label: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Cross-entropy over the planes; label -1 ignored. With a (B, H, W) per-pixel ``weight``, the
+    weighted mean over the labelled pixels."""
+    if weight is None:
+        return F.cross_entropy(logits.float(), label, ignore_index=-1)
+    per_pixel = F.cross_entropy(logits.float(), label, ignore_index=-1, reduction="none")
+    w = weight * (label >= 0)
+    return (per_pixel * w).sum() / w.sum().clamp_min(1e-12)
+
+
+def unseen_labels(label: torch.Tensor, homographies: torch.Tensor, nbr_hw: tuple[int, int]) -> torch.Tensor:
+    """(B, H, W) labels, (B, N, D, 3, 3) homographies (reference pixel -> neighbour pixel, array-index
+    pixel centres) -> (B, H, W) bool: the pixel's point at its label plane falls outside every
+    neighbour (behind it or off its image), so no neighbour sees the answer. Unlabelled pixels: False."""
+    B, H, W = label.shape
+    hn, wn = nbr_hw
+    ok = label >= 0
+    lab = label.clamp_min(0)
+    ys, xs = torch.meshgrid(
+        torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij"
+    )
+    pix = torch.stack([xs, ys, torch.ones_like(xs)], dim=-1).to(label.device)  # (H, W, 3)
+    seen = torch.zeros_like(ok)
+    for n in range(homographies.shape[1]):
+        hom = homographies[:, n].double()  # (B, D, 3, 3)
+        h = hom[torch.arange(B, device=label.device)[:, None, None], lab]  # (B, H, W, 3, 3)
+        q = (h @ pix[None, ..., None])[..., 0]  # (B, H, W, 3)
+        z = q[..., 2]
+        front = z > 1e-9
+        x = q[..., 0] / torch.where(front, z, torch.ones_like(z))
+        y = q[..., 1] / torch.where(front, z, torch.ones_like(z))
+        seen |= front & (x >= -0.5) & (x <= wn - 0.5) & (y >= -0.5) & (y <= hn - 0.5)
+    return ok & ~seen
 
 
 def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
