@@ -289,3 +289,23 @@ def test_held_out_samples_do_not_depend_on_the_training_draw_rules(root):
     for x, y in zip(a, b, strict=True):
         for k in ("ref", "nbrs", "homographies", "label", "nbr_index", "ref_index"):
             assert torch.equal(x[k], y[k]), k
+
+
+def test_wide_held_out_samples_draw_beyond_the_best_neighbours(root):
+    from deepmvs_cli.learning.streams import holdout_batches
+
+    seq = PosedRGBDSource(root / "seq_b", size=(64, 80), options=OPT).sequence(0)
+    opt = dataclasses.replace(OPT, min_neighbors=1, max_neighbors=1, select_pool=0)
+    best = holdout_batches(root, "seq_b", opt, 8, (64, 80))
+    wide = holdout_batches(root, "seq_b", opt, 8, (64, 80), wide=True)
+    again = holdout_batches(root, "seq_b", opt, 8, (64, 80), wide=True)
+    for x, y in zip(wide, again, strict=True):  # fixed samples in either mode
+        assert torch.equal(x["nbr_index"], y["nbr_index"]) and torch.equal(x["ref"], y["ref"])
+
+    def first(b):
+        r = int(b["ref_index"][0])
+        return r, int(b["nbr_index"][0, 0]), seq.selector.neighbors(r, seq.frame(r))
+
+    assert all(n == ranked[0] for _, n, ranked in map(first, best))
+    assert all(n in ranked for _, n, ranked in map(first, wide))
+    assert any(n != ranked[0] for _, n, ranked in map(first, wide))

@@ -116,10 +116,13 @@ def holdout_batches(
     count: int,
     patch: tuple[int, int] | None = None,
     seed: int = 0,
+    wide: bool = False,
 ) -> list[dict[str, torch.Tensor]]:
     """``count`` fixed single-sample batches from the posed-rgbd ``sequence`` under ``root`` (held out of
     training): no photometric augmentation, the sparse-point range rule only, N cycling through the
-    neighbour range."""
+    neighbour range. The neighbours are the best N by ``select``'s rules, or with ``wide`` N drawn from
+    every frame that passes the overlap rule (as the residual preset trains: far more pixels whose
+    true point no neighbour sees, as on the multi-view sets)."""
     import dataclasses
 
     opt = dataclasses.replace(
@@ -127,7 +130,7 @@ def holdout_batches(
         patch=tuple(patch) if patch else options.patch,
         photometric=False,
         fixed_range_prob=0.0,
-        select_wide_prob=0.0,  # the held-out samples stay the same whatever the training draws
+        select_wide_prob=1.0 if wide else 0.0,  # fixed whatever the training draws
         crop_position="uniform",  # (the rule's random draws differ even where the crop is the frame)
     )
     source = PosedRGBDSource(root, opt.image_size, opt, only=[sequence], seed=seed)

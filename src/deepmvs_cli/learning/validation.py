@@ -166,16 +166,19 @@ def holdout_names(config: TrainConfig) -> tuple[str, ...]:
     return tuple(n.strip() for n in (config.holdout or "").split(",") if n.strip())
 
 
-def config_holdout_batches(config: TrainConfig, sample_opt: SampleOptions) -> list[dict[str, torch.Tensor]]:
-    """Validation batches cut from each held-out posed-rgbd sequence (``holdout_samples`` per sequence)."""
+def config_holdout_batches(
+    config: TrainConfig, sample_opt: SampleOptions, wide: bool = False
+) -> list[dict[str, torch.Tensor]]:
+    """Validation batches cut from each held-out posed-rgbd sequence (``holdout_samples`` per sequence;
+    ``wide``: neighbours drawn from every overlapping frame, :func:`streams.holdout_batches`)."""
     out: list[dict[str, torch.Tensor]] = []
     for name in holdout_names(config):
-        out += _holdout_sequence(config, sample_opt, name)
+        out += _holdout_sequence(config, sample_opt, name, wide)
     return out
 
 
 def _holdout_sequence(
-    config: TrainConfig, sample_opt: SampleOptions, name: str
+    config: TrainConfig, sample_opt: SampleOptions, name: str, wide: bool = False
 ) -> list[dict[str, torch.Tensor]]:
     for spec in config.data:
         kind, _, rest = spec.partition(":")
@@ -193,6 +196,7 @@ def _holdout_sequence(
                 config.holdout_samples,
                 config.holdout_patch or config.val_patch,
                 config.seed,
+                wide=wide,
             )
     raise InputError(f"holdout {name!r}: no posed-rgbd data source holds a sequence folder of that name")
 
