@@ -322,11 +322,10 @@ TRAIN_PRESETS["residual"] = replace(
     synth_size=(360, 480),
     freeze=("mobilenet.features.0.", "mobilenet.features.1."),
     crop_neighbors=False,
-    batch_size=8,
     # 20,000 until step 18750, then a second leg to 26,000 with the fifth input (res_mean) and the
     # classical top-k of N - 1: the cosine stretched, so the rate rises from 1.8e-5 to 6.6e-5 there;
     # from step 22,4xx a third leg to 28,000 with the sixth input and the gate (res_seen_mass): the rate
-    # rises from 2.9e-5 to 6.6e-5 again; from step 28000 (a fourth leg to 34,000) the unseen weight
+    # rises from 2.9e-5 to 6.6e-5 again; from step 28000 a fourth leg to 34,000 with larger crops
     steps=34_000,
     lr=3e-4,
     warmup_steps=200,
@@ -352,10 +351,15 @@ TRAIN_PRESETS["residual"] = replace(
     # candidate frames per reference, mean share 0.51 instead of 0.60; TartanAir 18 instead of 12;
     # the other sequences unchanged)
     select_min_overlap=0.1,
-    # from step 28000: pixels whose label plane no neighbour sees weigh 3x in the loss. The remaining
-    # gross errors on the multi-view sets are such pixels (kinect_ch5 N = 2: 96 % of them), sent too
-    # far; the seen-mass gate (a global scalar) ended at zero, so the signal goes into the loss itself
-    unseen_weight=3.0,
+    # from step 28000: crops of 192 x 256 in batches of 4 (was 96 x 128 in batches of 8: twice the
+    # pixels per step). With the correction on the matching grid pooled 6x, a 96 x 128 crop gave the
+    # 3D network an 8 x 11 grid, every cell within two of its zero-padded border, while the product
+    # runs it on whole frames (40 x 53 at 480 x 640); now 16 x 22. (28000 -> 28500 tried
+    # ``unseen_weight=3``: held-out 0.2209 against 0.2176 at 28000; the held-out pixels no neighbour
+    # sees were already answered better than classical's, the excess gross errors lie where some
+    # neighbour sees: benchmarks/holdout_wide.py, docs/experiments.md)
+    patch=(192, 256),
+    batch_size=4,
 )
 
 
