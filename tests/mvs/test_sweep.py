@@ -11,6 +11,7 @@ from deepmvs_cli.mvs.sweep import (
     decode_volume,
     disparity_to_label,
     encode_volume,
+    map_size,
     plane_disparities,
     sweep_homographies,
     warp_planes,
@@ -158,6 +159,19 @@ def test_portrait_and_landscape_photos_give_maps_of_the_same_size():
     # 0 keeps the size, whichever option says it
     assert _phone_sweep(1080, 1920, DepthOptions(image_height=0)).hw == (1920, 1080)
     assert _phone_sweep(1080, 1920, DepthOptions(max_megapixels=None)).hw == (1920, 1080)
+
+
+def test_map_size_is_the_size_build_sweep_gives():
+    """One rule: the sizes ``depth`` estimates its memory from are the sweep's (views_at_once)."""
+    for w, h in [(1080, 1920), (1920, 1080), (640, 480), (2832, 2128), (300, 200)]:
+        for opts in (DepthOptions(), DepthOptions(image_height=540), DepthOptions(image_height=0)):
+            want = map_size(h, w, opts.image_height or None, map_pixels(opts))
+            assert _phone_sweep(w, h, opts).hw == want
+            assert want[0] <= h and want[1] <= w  # never enlarged
+    assert map_size(400, 600, image_height=540) == (400, 600)
+    assert map_size(1080, 1920, image_height=540) == (540, 960)
+    assert map_size(1920, 1080, max_pixels=0.52e6) == capped_size(1920, 1080, 0.52e6)
+    assert map_size(1920, 1080) == (1920, 1080)
 
 
 def test_capped_size_never_enlarges_and_stays_under_the_cap():

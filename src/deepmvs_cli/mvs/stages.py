@@ -40,7 +40,7 @@ from .posecheck import checked_cameras, poses_from_mapping
 from .ranges import narrowed_range, view_max_disparity
 from .refine.crf import aggregate_and_refine
 from .status import consistency_pending
-from .sweep import PlaneSweep, build_sweep, capped_size, decode_volume, encode_volume, normalize_image
+from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, map_size, normalize_image
 
 SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
 MIN_IMAGE_HEIGHT = 16  # --image-height below this gives maps no later step can use (1 x 1: mesh died)
@@ -195,11 +195,7 @@ def views_at_once(options: DepthOptions, model: SparseModel, todo: list[ViewEntr
     avail = available_memory()
     if avail is not None and options.memory_guard:
         cam = model.view(todo[0].id).camera
-        h, w = cam.height, cam.width
-        if options.image_height and h > options.image_height:  # never enlarged
-            h, w = options.image_height, max(1, round(w * options.image_height / h))
-        elif (pixels := map_pixels(options)) is not None:
-            h, w = capped_size(h, w, pixels)
+        h, w = map_size(cam.height, cam.width, options.image_height or None, map_pixels(options))
         if 2 * estimated_bytes(h, w, options.num_disparities, options) > 0.5 * avail:
             return 1
     return 2

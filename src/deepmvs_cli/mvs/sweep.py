@@ -59,17 +59,6 @@ def normalize_image(image: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.array(image, dtype=np.float32)).permute(2, 0, 1).div_(255.0).sub_(0.5)
 
 
-def resize_to_height(image: np.ndarray, camera: Camera, height: int) -> tuple[np.ndarray, Camera]:
-    """Resize so the height is ``height`` (INTER_AREA when shrinking), scaling intrinsics per axis."""
-    h, w = image.shape[:2]
-    if height == h:
-        return image, camera
-    new_w = max(1, int(round(w * height / h)))
-    interp = cv2.INTER_AREA if height < h else cv2.INTER_LINEAR
-    out = cv2.resize(image, (new_w, height), interpolation=interp)
-    return out, camera.resized(new_w, height)
-
-
 def capped_size(height: int, width: int, max_pixels: float) -> tuple[int, int]:
     """(h, w) of an image of ``height`` x ``width`` shrunk to at most ``max_pixels`` pixels, aspect
     kept (never enlarged). Symmetric in the two sides: a portrait and a landscape photo of the same
@@ -80,11 +69,29 @@ def capped_size(height: int, width: int, max_pixels: float) -> tuple[int, int]:
     return max(1, int(height * s)), max(1, int(width * s))
 
 
-def resize_to_pixels(image: np.ndarray, camera: Camera, max_pixels: float) -> tuple[np.ndarray, Camera]:
-    """Shrink to at most ``max_pixels`` pixels (:func:`capped_size`, INTER_AREA), intrinsics scaled
-    per axis; an image that already fits is returned as it is."""
+def map_size(
+    height: int, width: int, image_height: int | None = None, max_pixels: float | None = None
+) -> tuple[int, int]:
+    """(h, w) of the map of an image of ``height`` x ``width``: at most ``image_height`` rows (aspect
+    kept), else (``image_height`` None or 0) at most ``max_pixels`` pixels (:func:`capped_size`);
+    neither: the image's own size. Never enlarged (that adds work and no information). The one rule
+    :func:`build_sweep` sizes images by and ``depth`` estimates its memory from."""
+    if image_height:
+        if height <= image_height:
+            return height, width
+        return image_height, max(1, int(round(width * image_height / height)))
+    if max_pixels:
+        return capped_size(height, width, max_pixels)
+    return height, width
+
+
+def fit_image(
+    image: np.ndarray, camera: Camera, image_height: int | None = None, max_pixels: float | None = None
+) -> tuple[np.ndarray, Camera]:
+    """``image`` shrunk to its :func:`map_size` (INTER_AREA), intrinsics scaled per axis; an image that
+    already fits is returned as it is."""
     h, w = image.shape[:2]
-    nh, nw = capped_size(h, w, max_pixels)
+    nh, nw = map_size(h, w, image_height, max_pixels)
     if (nh, nw) == (h, w):
         return image, camera
     out = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
@@ -243,21 +250,12 @@ def build_sweep(
         ref_rgb, nbr_rgbs: (H, W, 3) uint8 RGB images at the resolution of their cameras.
         max_disparity: the largest plane's inverse depth (model units); planes span [0, max].
     """
-    if image_height:
-        ref_rgb, ref_camera = resize_to_height(ref_rgb, ref_camera, min(image_height, ref_rgb.shape[0]))
-        resized = [
-            resize_to_height(im, cam, min(image_height, im.shape[0]))
-            for im, cam in zip(nbr_rgbs, nbr_cameras, strict=True)
-        ]
-        nbr_rgbs = [r[0] for r in resized]
-        nbr_cameras = [r[1] for r in resized]
-    elif max_pixels:
-        ref_rgb, ref_camera = resize_to_pixels(ref_rgb, ref_camera, max_pixels)
-        resized = [
-            resize_to_pixels(im, cam, max_pixels) for im, cam in zip(nbr_rgbs, nbr_cameras, strict=True)
-        ]
-        nbr_rgbs = [r[0] for r in resized]
-        nbr_cameras = [r[1] for r in resized]
+    ref_rgb, ref_camera = fit_image(ref_rgb, ref_camera, image_height, max_pixels)
+    fitted = [
+        fit_image(im, cam, image_height, max_pixels) for im, cam in zip(nbr_rgbs, nbr_cameras, strict=True)
+    ]
+    nbr_rgbs = [r[0] for r in fitted]
+    nbr_cameras = [r[1] for r in fitted]
     disp = plane_disparities(max_disparity, num_planes)
     hs = _homographies(ref_camera, nbr_cameras, disp)
     dev = torch.device(device)
