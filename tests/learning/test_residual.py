@@ -137,6 +137,38 @@ def test_an_untrained_residual_model_gives_the_classical_maps_bit_for_bit(posed_
     assert res["meta"]["method"] == "deepmvs"
 
 
+def test_the_correction_scale_applies_at_inference_only_and_travels_with_the_weights(tmp_path):
+    import dataclasses
+
+    from deepmvs_cli.learning.weights import load_weights
+
+    torch.manual_seed(0)
+    net = build_model("residual")
+    torch.nn.init.normal_(net.out.weight, std=0.1)
+    ref, nbrs, hom = _batch()
+    with torch.no_grad():
+        scores, visible = net.evidence(ref, nbrs, hom)
+        net.eval()
+        full = net.grid_logits(ref, scores, visible)
+        corr = net.correction(ref, scores, visible)
+        assert float(corr.abs().max()) > 0
+        net.config = dataclasses.replace(net.config, res_correction_scale=0.25)
+        scaled = net.grid_logits(ref, scores, visible)
+        assert torch.allclose(scaled, scores / net.classical_temperature + 0.25 * corr, atol=1e-5)
+        assert not torch.allclose(scaled, full)
+        net.train()  # training always runs at 1: the loss sees the correction as it is
+        assert torch.equal(net.grid_logits(ref, scores, visible), full)
+    net.eval()
+    save_weights(net, tmp_path / "w.pt", {})
+    loaded, _ = load_weights(tmp_path / "w.pt")
+    assert loaded.config.res_correction_scale == 0.25
+    m = get_matcher("deepmvs", model=str(tmp_path / "w.pt"))
+    sweep = sweep_from_batch(ref[0], nbrs[0], hom[0])
+    assert torch.allclose(m.grid_logits(sweep), scaled[0], atol=1e-4)
+    with pytest.raises(ValueError, match="res_correction_scale"):
+        dataclasses.replace(net.config, res_correction_scale=1.5)
+
+
 def test_a_train_checkpoint_loads_as_weights(tmp_path):
     from deepmvs_cli.learning.checkpoints import save_checkpoint
     from deepmvs_cli.learning.train_config import TRAIN_PRESETS

@@ -142,6 +142,10 @@ class ModelConfig:
     # residual: how the 3D convolutions pad the plane axis: "zeros" (the range's ends are visible to
     # the network, which learned a prior there) or "replicate" (no plane but plane 0 is told apart)
     res_plane_pad: str = "zeros"
+    # residual: the correction's scale at inference (eval mode): 1 as trained; a value below 1 is a
+    # calibration chosen after training on held-out data after the CRF (the label loss rewards a
+    # peaked correction the CRF cannot smooth; benchmarks/correction_scale.py). Training runs at 1
+    res_correction_scale: float = 1.0
 
     def __post_init__(self) -> None:
         for f in fields(self):  # lists from JSON / weight files -> tuples (hashable, frozen)
@@ -179,6 +183,8 @@ class ModelConfig:
                 raise ValueError("residual: res_mean needs res_visibility (the inputs come in that order)")
             if self.res_seen_mass and not self.res_visibility:
                 raise ValueError("residual: res_seen_mass needs res_visibility (a mass over seen planes)")
+            if not 0.0 <= self.res_correction_scale <= 1.0:
+                raise ValueError(f"residual: res_correction_scale in [0, 1], got {self.res_correction_scale}")
         elif self.arch == "paper":
             if self.use_vgg and self.aggregation == "unet" and len(self.vgg_buffer) != self.unet_levels + 1:
                 raise ValueError("ModelConfig.vgg_buffer needs one width per U-Net level (unet_levels + 1)")

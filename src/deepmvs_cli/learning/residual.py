@@ -214,8 +214,13 @@ class ResidualNet(nn.Module):
         return corr
 
     def grid_logits(self, ref: Tensor, scores: Tensor, extra: Tensor | None = None) -> Tensor:
-        """Classical logits (scores / temperature) + the correction, (B, D, h, w)."""
-        return scores / CLASSICAL.temperature + self.correction(ref, scores, extra)
+        """Classical logits (scores / temperature) + the correction, (B, D, h, w); in eval mode the
+        correction times ``res_correction_scale`` (the calibration; training always runs at 1)."""
+        corr = self.correction(ref, scores, extra)
+        scale = 1.0 if self.training else float(getattr(self.config, "res_correction_scale", 1.0))
+        if scale != 1.0:
+            corr = corr * scale
+        return scores / CLASSICAL.temperature + corr
 
     def forward(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
         scores, extra = self.evidence(ref, nbrs, homographies)
