@@ -63,6 +63,7 @@ def main() -> None:
     ap.add_argument("--sets", default="ET,kermit")
     ap.add_argument("--src", type=Path, default=None, help="run the deepmvs of this checkout")
     ap.add_argument("--label", default="now")
+    ap.add_argument("--method", default=None, help="`run --method` (default: the checkout's default matcher)")
     ap.add_argument("--renders", type=Path, default=Path("docs/img/clouds"))
     args = ap.parse_args()
     if not DATA.is_dir():
@@ -74,7 +75,8 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             ws, cloud = Path(tmp) / "ws", Path(tmp) / "cloud.ply"
             t0 = time.perf_counter()
-            deepmvs(["-q", "run", str(DATA / name), "-w", str(ws), "-o", str(cloud)], args.src)
+            extra = ["--method", args.method] if args.method else []
+            deepmvs(["-q", "run", str(DATA / name), "-w", str(ws), "-o", str(cloud), *extra], args.src)
             seconds = time.perf_counter() - t0
             n, fl = floaters(cloud)
             first = sorted(e.name for e in load_views(Workspace(ws)))[0]

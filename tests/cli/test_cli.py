@@ -106,7 +106,13 @@ def test_staged_commands_chain(posed_ws):
         assert res.exit_code == 0, (step, res.output)
     assert posed_ws.sweep_path("a.png").exists() and posed_ws.probs_path("a.png").exists()
     z = np.load(posed_ws.depth_path("a.png"))
-    assert np.median(np.abs(z["disparity"][20:-20, 20:-20] - 1 / 3.0)) < 0.6 / 31
+    staged = z["disparity"][20:-20, 20:-20]
+    assert np.median(np.abs(staged - 1 / 3.0)) < 0.6 / 31
+    # the default network on the stored sweep's volumes answers as `depth` does on the fly (its
+    # evidence comes from the warped volumes there: within float rounding of the OpenCV kernel)
+    assert _run("depth", *common, "--overwrite").exit_code == 0
+    direct = np.load(posed_ws.depth_path("a.png"))["disparity"][20:-20, 20:-20]
+    assert np.median(np.abs(staged - direct)) < 0.6 / 31 / 4
 
 
 def test_stdout_is_data_only(posed_ws):

@@ -21,7 +21,10 @@ from deepmvs_cli.mvs.stages import run_depth
 from deepmvs_cli.mvs.status import workspace_status
 from deepmvs_cli.sfm.select import run_select
 
-OPTS = DepthOptions(max_disparity=1.0, num_disparities=24, image_height=0)
+# the scheduling tests compare maps bit for bit: the classical matcher's plane chunks do not depend
+# on the thread count; the network's convolutions do (oneDNN splits its sums by threads), so the
+# default matcher gets a tolerance test of its own below
+OPTS = DepthOptions(method="classical", max_disparity=1.0, num_disparities=24, image_height=0)
 
 
 def _arrays(ws: Workspace, name: str) -> dict[str, np.ndarray]:
@@ -272,6 +275,22 @@ def test_two_views_at_once_equal_one_at_a_time(three, monkeypatch):
     log = json.loads(two.log_path("depth").read_text())
     assert log["jobs"] == 2 and log["wall_s"] > 0  # the stage's wall time beside its view-seconds
     assert json.loads(one.log_path("depth").read_text())["jobs"] == 1
+
+
+def test_the_default_network_two_views_at_once_agree_with_one_at_a_time(three):
+    one, two, _ = three
+    names = ["a.png", "b.png", "c.png"]
+    net = DepthOptions(max_disparity=1.0, num_disparities=24, image_height=0)
+    assert net.method == "deepmvs"
+    run_depth(one, [], True, dataclasses.replace(net, jobs=1))
+    run_depth(two, [], True, dataclasses.replace(net, jobs=2))
+    for n in names:
+        x, y = _arrays(one, n), _arrays(two, n)
+        assert sorted(x) == sorted(y), n
+        step = 1.0 / 23
+        # float rounding of the correction may flip a pixel's plane where two are near-equal: rare
+        assert np.mean(np.abs(x["disparity"] - y["disparity"]) > 0.5 * step) < 0.01, n
+        assert np.median(np.abs(x["disparity"] - y["disparity"])) < 1e-4, n
 
 
 def test_views_at_once_keep_order_share_the_threads_and_report_a_failing_view():

@@ -198,8 +198,12 @@ def test_match_stride_reaches_the_classical_matcher_and_the_cli_declares_it_once
     from deepmvs_cli.cli.main import cli
     from deepmvs_cli.mvs.matchers import get_matcher
 
-    assert get_matcher("classical", **DepthOptions().matcher_kwargs()).stride == 2
-    assert get_matcher("classical", **DepthOptions(match_stride=1).matcher_kwargs()).stride == 1
+    classical = DepthOptions(method="classical")
+    assert get_matcher("classical", **classical.matcher_kwargs()).stride == 2
+    assert (
+        get_matcher("classical", **DepthOptions(method="classical", match_stride=1).matcher_kwargs()).stride
+        == 1
+    )
     for cmd in ("depth", "eval"):  # one declaration, shown by every command that runs the matcher
         out = CliRunner().invoke(cli, [cmd, "--help"]).output
         assert "--match-stride" in out and "--crf-stride" in out

@@ -12,7 +12,7 @@ import click
 
 from ..core import console
 from ..core.errors import InputError
-from ..core.settings import DepthOptions
+from ..core.settings import DEFAULT_METHOD, DepthOptions
 from .base import command
 from .options import settings_options, to_settings
 
@@ -136,7 +136,7 @@ def eval_cmd(
             raise InputError("--thresholds needs at least one value")
     dopt = to_settings(DepthOptions, kw)
     opts = EvalOptions(
-        methods=tuple(methods) or ("classical",),
+        methods=tuple(methods) or (DEFAULT_METHOD,),
         models=tuple(models),
         depth=dopt,
         min_depth=kw["min_depth"],

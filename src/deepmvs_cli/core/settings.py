@@ -15,9 +15,12 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-#: The matcher ``deepmvs depth`` uses unless ``--method`` says otherwise. It becomes the DeepMVS
-#: network once shipped weights beat classical matching on the dev data (docs/experiments.md).
-DEFAULT_METHOD = "classical"
+#: The matcher ``deepmvs depth`` uses unless ``--method`` says otherwise: the DeepMVS network with
+#: the shipped ``residual`` weights (a learned correction on top of the classical evidence; they won
+#: issue 23's bar: docs/benchmarks.md, docs/model-card.md). ``--method classical`` is the ZNCC alone.
+DEFAULT_METHOD = "deepmvs"
+#: The network ``--method deepmvs`` uses unless ``--model`` says otherwise.
+DEFAULT_MODEL = "residual"
 METHODS = ("classical", "deepmvs")
 DEVICES = ("auto", "cpu", "cuda")
 AGGREGATIONS = ("none", "sgm", "guided")
@@ -184,7 +187,10 @@ class DepthOptions:
         DEFAULT_METHOD, "--method", choices=METHODS, help="Matcher: the DeepMVS network or classical ZNCC."
     )
     model: str = cli_field(
-        "lite", "--model", help="deepmvs: preset (lite, lite2, paper, paper-stage1) or a weights file PATH."
+        DEFAULT_MODEL,
+        "--model",
+        help="deepmvs: preset (residual: the shipped default; lite, lite2, paper, paper-stage1) or a weights "
+        "file PATH.",
     )
     mode: str = cli_field(
         "full",

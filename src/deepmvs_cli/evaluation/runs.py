@@ -36,7 +36,7 @@ import numpy as np
 from ..core import console
 from ..core.camera import Camera
 from ..core.errors import InputError, WorkspaceError
-from ..core.settings import DepthOptions, SelectOptions
+from ..core.settings import DEFAULT_METHOD, DepthOptions, SelectOptions
 from ..core.workspace import Workspace, atomic_path, write_json
 from .metrics import (
     SPARSIFICATION_FRACTIONS,
@@ -253,7 +253,7 @@ def plot_lines(
 # --------------------------------------------------------------------------------------------------
 @dataclass
 class EvalOptions:
-    methods: tuple[str, ...] = ("classical",)
+    methods: tuple[str, ...] = (DEFAULT_METHOD,)
     models: tuple[str, ...] = ()  # deepmvs: "lite" | "paper" | weights paths (one column each)
     depth: DepthOptions = field(default_factory=DepthOptions)
     min_depth: float | None = None

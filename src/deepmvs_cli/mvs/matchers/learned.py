@@ -343,11 +343,9 @@ class ResidualMatcher:
         """(D, h, w) classical logits + correction on the classical grid, on the sweep's device."""
         if sweep.num_neighbors == 0:
             raise InputError("DeepMVS needs at least one neighbour view")
-        if sweep.stored is not None:
-            raise InputError(
-                "the residual DeepMVS model reads the neighbour images (a stored sweep volume holds warped "
-                "RGB only); run `deepmvs depth` (sweeps on the fly) or delete the stored sweep"
-            )
+        # a stored sweep (``deepmvs sweep``, then ``infer``): the evidence from its warped volumes,
+        # as ``--method classical`` scores them there (the torch path; within float rounding of the
+        # on-the-fly OpenCV kernel the network was trained on)
         dev = self.device or sweep.ref_image.device
         self.net.to(dev)
         scores, vis = self.net.sweep_evidence(sweep)
