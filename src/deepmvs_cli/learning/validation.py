@@ -59,7 +59,10 @@ def label_loss(logits: torch.Tensor, label: torch.Tensor, weight: torch.Tensor |
 def unseen_labels(label: torch.Tensor, homographies: torch.Tensor, nbr_hw: tuple[int, int]) -> torch.Tensor:
     """(B, H, W) labels, (B, N, D, 3, 3) homographies (reference pixel -> neighbour pixel, array-index
     pixel centres) -> (B, H, W) bool: the pixel's point at its label plane falls outside every
-    neighbour (behind it or off its image), so no neighbour sees the answer. Unlabelled pixels: False."""
+    neighbour (behind it or off its image), so no neighbour sees the answer. Unlabelled pixels: False.
+    The training loss's test, from the batch alone (any network); :func:`unseen_mask` is the
+    validation's, from the classical matcher's visible share (which also needs half a ZNCC window
+    inside the neighbour), so the two differ along the neighbours' frame edges."""
     B, H, W = label.shape
     hn, wn = nbr_hw
     ok = label >= 0
