@@ -217,7 +217,7 @@ class ResidualNet(nn.Module):
         """Classical logits (scores / temperature) + the correction, (B, D, h, w); in eval mode the
         correction times ``res_correction_scale`` (the calibration; training always runs at 1)."""
         corr = self.correction(ref, scores, extra)
-        scale = 1.0 if self.training else float(getattr(self.config, "res_correction_scale", 1.0))
+        scale = 1.0 if self.training else float(self.config.res_correction_scale)
         if scale != 1.0:
             corr = corr * scale
         return scores / CLASSICAL.temperature + corr
