@@ -57,6 +57,16 @@ def main() -> None:
     cfg = dataclasses.replace(cfg, data=(f"posed-rgbd:{DATA}",), holdout_samples=args.samples)
     model, meta = load_weights(args.checkpoint)
     base = model.config
+    # the classical evidence does not depend on the scale: computed once per sample, not per scale
+    # (validate_refined gets the same tensor objects on the CPU each time it reads a batch)
+    evidence, seen = model.evidence, {}
+
+    def evidence_once(ref, nbrs, homographies):  # noqa: ANN001, ANN202
+        if id(ref) not in seen:
+            seen[id(ref)] = (ref, evidence(ref, nbrs, homographies))  # ref kept: its id stays unique
+        return seen[id(ref)][1]
+
+    model.evidence = evidence_once
     dev = torch.device("cpu")
     sets = {
         "real-best": config_holdout_batches(cfg, cfg.sample_options()),
