@@ -17,6 +17,7 @@ from torch import nn
 from deepmvs_cli.core.camera import Camera, K_to_colmap
 from deepmvs_cli.core.errors import InputError
 from deepmvs_cli.learning.checkpoints import init_from, list_checkpoints
+from deepmvs_cli.learning.network import build_model
 from deepmvs_cli.learning.sampling import (
     Frame,
     FrameSequence,
@@ -444,6 +445,27 @@ def test_unseen_weight_changes_the_update_and_logs_the_unseen_share(tmp_path):
     assert not any("unseen" in json.loads(line) for line in plain_rows)
     assert max(shares) > 0  # the tiny synthetic samples have border pixels no neighbour sees
     assert weighted.final_loss != pytest.approx(plain.final_loss, rel=1e-9)  # the same samples
+
+
+def test_correction_l2_must_not_be_negative():
+    with pytest.raises(InputError, match="correction_l2"):
+        TrainConfig(correction_l2=-1.0).validate()
+
+
+def test_correction_l2_penalises_the_residual_correction_and_logs_its_mean_square(tmp_path):
+    def residual():
+        torch.manual_seed(0)
+        return build_model("residual")
+
+    plain = train(_cfg(steps=3), tmp_path / "plain", model=residual())
+    penalised = train(_cfg(steps=3, correction_l2=10.0), tmp_path / "l2", model=residual())
+    rows = [json.loads(line) for line in (tmp_path / "l2" / "log.jsonl").read_text().splitlines()]
+    ms = [r["corr_ms"] for r in rows if "corr_ms" in r]
+    assert len(ms) == 3 and ms[0] == 0.0 and ms[-1] > 0.0  # the correction starts at exactly zero
+    # from step 2 on the penalty's gradient is not zero: the same samples, another update
+    assert penalised.final_loss != pytest.approx(plain.final_loss, rel=1e-9)
+    plain_rows = [json.loads(line) for line in (tmp_path / "plain" / "log.jsonl").read_text().splitlines()]
+    assert all("corr_ms" in r for r in plain_rows if "loss" in r)  # logged with the penalty off too
 
 
 def test_checkpoint_resume_reproduces_the_uninterrupted_run(tmp_path):

@@ -209,6 +209,8 @@ class ResidualNet(nn.Module):
         corr = self.out(y)[:, 0].contiguous()  # (B, D, hc, wc)
         if mass is not None:
             corr = self.seen_gate(corr, mass)
+        if self.training:  # the pooled correction, for the training loss's ``correction_l2`` penalty
+            self.last_correction = corr
         if (hc, wc) != (h, w):
             corr = F.interpolate(corr, size=(h, w), mode="bilinear", align_corners=False)
         return corr

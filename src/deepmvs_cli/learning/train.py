@@ -185,7 +185,7 @@ class _Run:
         self.best_path = out / "best.pt"
         self.classical_score: dict[str, float] | None = None
         self.window: dict[str, list[float]] = {
-            k: [] for k in ("loss", "acc", "within2", "grad_norm", "data_s", "step_s", "unseen")
+            k: [] for k in ("loss", "acc", "within2", "grad_norm", "data_s", "step_s", "unseen", "corr_ms")
         }
 
     # -- set-up ------------------------------------------------------------------------------------
@@ -396,6 +396,13 @@ class _Run:
             labelled = int((batch["label"] >= 0).sum())
             self.window["unseen"].append(float(unseen.sum()) / max(labelled, 1))  # log.jsonl only
         loss = label_loss(logits, batch["label"], weight)
+        corr = getattr(self.model, "last_correction", None)
+        if corr is not None:  # the residual network's pooled correction of this forward pass
+            self.model.last_correction = None  # no graph kept past the step (nor in an EMA deepcopy)
+            corr_ms = corr.float().square().mean()
+            self.window["corr_ms"].append(float(corr_ms.detach()))  # log.jsonl only
+            if config.correction_l2 > 0.0:
+                loss = loss + config.correction_l2 * corr_ms
         if not torch.isfinite(loss):
             console.warn(f"train: non-finite loss at step {self.step}; update skipped")
             self.step += 1

@@ -55,6 +55,10 @@ class TrainConfig:
     # loss weight of the pixels whose label plane no neighbour sees (1: every pixel alike); the
     # cross-entropy stays a weighted mean (:func:`deepmvs_cli.learning.validation.label_loss`)
     unseen_weight: float = 1.0
+    # weight of the mean squared correction logit in the loss (``residual`` only; 0: off): a penalty
+    # that keeps the learned correction from replacing the classical evidence (it spanned ~28 logits
+    # against the evidence's 4-10, and the shipped weights scale it by 0.7 at inference)
+    correction_l2: float = 0.0
     # exponential moving average of the weights (0: none); validation, best.pt and the final weights
     # use the average, the optimiser the live weights (decay min(d, (1 + step) / (10 + step)))
     ema_decay: float = 0.0
@@ -169,6 +173,8 @@ class TrainConfig:
             raise InputError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if not self.unseen_weight > 0.0:
             raise InputError(f"unseen_weight must be > 0, got {self.unseen_weight}")
+        if not self.correction_l2 >= 0.0:
+            raise InputError(f"correction_l2 must be >= 0, got {self.correction_l2}")
         if self.crop_position not in ("uniform", "cover"):
             raise InputError(f"crop_position must be uniform or cover, got {self.crop_position!r}")
         if self.num_planes < 2 or min(self.patch) < 8:
