@@ -34,6 +34,7 @@ def main() -> None:
     ap.add_argument("--no-pose-check", action="store_true", help="sweep with the given poses as they are")
     ap.add_argument("--model", default=None, help="--method deepmvs: a preset or a weights/checkpoint file")
     ap.add_argument("--auto-range", action="store_true", help="the product's range rule, not 1 / 0.5 m")
+    ap.add_argument("--num-disparities", type=int, default=None, help="sweep planes D (default: depth's)")
     ap.add_argument("--samples", default=None, help="comma-separated subset of samples.txt")
     args = ap.parse_args()
     if not DATA.is_dir():
@@ -41,6 +42,7 @@ def main() -> None:
     opts = DepthOptions(
         method=args.method,
         image_height=args.image_height,
+        **({"num_disparities": args.num_disparities} if args.num_disparities else {}),
         use_crf=not args.no_crf,
         subplane=not args.no_subplane,
         aggregate=args.aggregate,

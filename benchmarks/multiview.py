@@ -65,6 +65,7 @@ def main() -> None:
     ap.add_argument("--method", default="classical")
     ap.add_argument("--model", default=None)
     ap.add_argument("--image-height", type=int, default=480)
+    ap.add_argument("--num-disparities", type=int, default=None, help="sweep planes D (default: depth's)")
     ap.add_argument("--aggregate", default="guided", choices=["none", "sgm", "guided"])
     args = ap.parse_args()
     print(f"method {args.method} {args.model or ''} aggregate {args.aggregate}")
@@ -83,6 +84,7 @@ def main() -> None:
                     method=args.method,
                     image_height=min(args.image_height, sample.images[0].shape[0]),
                     num_neighbors=N,
+                    **({"num_disparities": args.num_disparities} if args.num_disparities else {}),
                     max_disparity=rng["max_disparity"],
                     aggregate=args.aggregate,
                 )

@@ -39,7 +39,15 @@ FIRST_OCTAVES = ("auto", "-1", "0", "1")
 #: "SIFT's first octave").
 AUTO_OCTAVE0_MIN_PIXELS = 2_000_000
 MATCH_STRIDE = 2  # the classical matcher's grid (matching.ClassicalMatcher.stride)
-DEFAULT_MAX_MEGAPIXELS = 0.52  # depth maps: 960 x 540 from a 1920 x 1080 photo, 540 x 960 from a portrait one
+#: depth maps of at most this many million pixels: 877 x 478 from a 1920 x 1080 photo, 480 x 873 from a
+#: portrait one, 748 x 561 from a 4:3 one (issue 25 asks for at least 0.4 MP; 0.52 until 2026-12-24:
+#: with the network as the matcher, 0.42 MP and 64 planes cost about half as much per view,
+#: docs/benchmarks.md "Planes and map size with the network")
+DEFAULT_MAX_MEGAPIXELS = 0.42
+#: sweep planes D (100 until 2026-12-24, as in the paper): with the shipped network, 64 planes gave
+#: lower multi-view error (ScanNet, kinect_ch5 N = 1 / 2, synthetic) and ET's cloud its old coverage,
+#: at +4 % abs_rel on the two-view DeMoN dev pairs (docs/benchmarks.md "Planes and map size")
+DEFAULT_NUM_DISPARITIES = 64
 CRF_STRIDE = 4  # the DenseCRF iterations' grid (crf.refine; its 80 px wide messages are smooth there)
 
 
@@ -212,7 +220,9 @@ class DepthOptions:
         help="deepmvs: VGG input normalisation (raw for the authors' released checkpoint).",
     )
     method_options: dict[str, Any] = field(default_factory=dict)  # more matcher parameters (e.g. window)
-    num_disparities: int = cli_field(100, "--num-disparities", min=2, help="Sweep planes D.")
+    num_disparities: int = cli_field(
+        DEFAULT_NUM_DISPARITIES, "--num-disparities", min=2, help="Sweep planes D."
+    )
     # the map size: at most max_megapixels pixels whichever way the photo was held (issue 25,
     # docs/benchmarks.md "Map size"); an explicit --image-height wins (the height cap of old)
     max_megapixels: float | None = cli_field(
