@@ -103,8 +103,8 @@ def main() -> None:
                 )
                 cov = json.loads(out.stdout).get("coverage", float("nan"))
                 print(
-                    f"| {name} | {label} | {t_depth:.1f} | {t_fuse:.1f} | {w} x {h} | {n:,} | {100 * fl:.1f} % | "
-                    f"{cov:.3f} |",
+                    f"| {name} | {label} | {t_depth:.1f} | {t_fuse:.1f} | {w} x {h} | {n:,} | "
+                    f"{100 * fl:.1f} % | {cov:.3f} |",
                     flush=True,
                 )
             shutil.rmtree(Path(tmp) / name, ignore_errors=True)
