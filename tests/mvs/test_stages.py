@@ -238,3 +238,15 @@ def test_the_image_cache_decodes_once_and_rereads_a_rewritten_file(posed_ws, mon
     tiny.get(posed_ws, "a.png", cam)
     tiny.get(posed_ws, "b.png", cam)
     assert len(tiny.items) == 1
+
+
+def test_the_plane_count_defaults_per_matcher_and_an_explicit_one_wins(posed_ws):
+    assert DepthOptions().planes == 64 and DepthOptions().method == "deepmvs"
+    assert DepthOptions(method="classical").planes == 100
+    assert DepthOptions(method="classical", num_disparities=12).planes == 12
+    assert dataclasses.replace(DepthOptions(), method="classical").planes == 100  # resolved at use
+    run_select(posed_ws, SelectOptions())
+    run_depth(posed_ws, ["a.png"], False, DepthOptions(method="classical", num_neighbors=1))
+    with np.load(posed_ws.depth_path("a.png")) as z:
+        assert json.loads(str(z["meta"]))["num_disparities"] == 100
+        assert int(z["disparity_label"].max()) <= 99

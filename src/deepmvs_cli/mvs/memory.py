@@ -34,12 +34,12 @@ def check_memory(name: str, hw: tuple[int, int], options: DepthOptions) -> None:
     if avail is None or not options.memory_guard:
         return
     H, W = hw
-    need = estimated_bytes(H, W, options.num_disparities, options)
+    need = estimated_bytes(H, W, options.planes, options)
     if need <= 0.9 * avail:
         return
     fit = int(H * math.sqrt(0.9 * avail / need)) // 8 * 8
     raise InputError(
-        f"{name}: a {W} x {H} map with {options.num_disparities} planes needs about {need / 2**30:.1f} GiB, "
+        f"{name}: a {W} x {H} map with {options.planes} planes needs about {need / 2**30:.1f} GiB, "
         f"more than the {avail / 2**30:.1f} GiB available; use --image-height {max(fit, 8)} "
         "(or fewer --num-disparities)"
     )

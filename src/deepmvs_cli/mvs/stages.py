@@ -136,7 +136,7 @@ def prepare_sweep(
         nbr_rgbs,
         cams,
         view_max_disparity(entry, options, ref.camera, cams, matched),
-        options.num_disparities,
+        options.planes,
         options.image_height or None,
         resolve_device(options.device),
         map_pixels(options),
@@ -196,7 +196,7 @@ def views_at_once(options: DepthOptions, model: SparseModel, todo: list[ViewEntr
     if avail is not None and options.memory_guard:
         cam = model.view(todo[0].id).camera
         h, w = map_size(cam.height, cam.width, options.image_height or None, map_pixels(options))
-        if 2 * estimated_bytes(h, w, options.num_disparities, options) > 0.5 * avail:
+        if 2 * estimated_bytes(h, w, options.planes, options) > 0.5 * avail:
             return 1
     return 2
 
