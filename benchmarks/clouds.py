@@ -1,7 +1,7 @@
 """Fused clouds of the bundled photo sets: time, completeness and floating points, with renders.
 
 Usage: .venv/bin/python benchmarks/clouds.py [--sets ET,kermit] [--src DIR] [--label now]
-       [--renders docs/img/clouds]
+       [--method M] [--run-args "MORE RUN OPTIONS"] [--renders docs/img/clouds]
 
 For each set of ``../shared/data/bundler_examples``: ``deepmvs run SET`` (SfM to fused cloud, default
 settings) in a temporary workspace, timed; then, on the fused cloud:
@@ -64,6 +64,7 @@ def main() -> None:
     ap.add_argument("--src", type=Path, default=None, help="run the deepmvs of this checkout")
     ap.add_argument("--label", default="now")
     ap.add_argument("--method", default=None, help="`run --method` (default: the checkout's default matcher)")
+    ap.add_argument("--run-args", default="", help='more `run` options, e.g. "--num-disparities 80"')
     ap.add_argument("--renders", type=Path, default=Path("docs/img/clouds"))
     args = ap.parse_args()
     if not DATA.is_dir():
@@ -75,7 +76,7 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             ws, cloud = Path(tmp) / "ws", Path(tmp) / "cloud.ply"
             t0 = time.perf_counter()
-            extra = ["--method", args.method] if args.method else []
+            extra = (["--method", args.method] if args.method else []) + args.run_args.split()
             deepmvs(["-q", "run", str(DATA / name), "-w", str(ws), "-o", str(cloud), *extra], args.src)
             seconds = time.perf_counter() - t0
             n, fl = floaters(cloud)

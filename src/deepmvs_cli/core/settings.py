@@ -39,7 +39,7 @@ FIRST_OCTAVES = ("auto", "-1", "0", "1")
 #: "SIFT's first octave").
 AUTO_OCTAVE0_MIN_PIXELS = 2_000_000
 MATCH_STRIDE = 2  # the classical matcher's grid (matching.ClassicalMatcher.stride)
-#: depth maps of at most this many million pixels: 877 x 478 from a 1920 x 1080 photo, 480 x 873 from a
+#: depth maps of at most this many million pixels: 864 x 486 from a 1920 x 1080 photo, 486 x 864 from a
 #: portrait one, 748 x 561 from a 4:3 one (issue 25 asks for at least 0.4 MP; 0.52 until 2026-12-24:
 #: with the network as the matcher, 0.42 MP and 64 planes cost about half as much per view,
 #: docs/benchmarks.md "Planes and map size with the network")
