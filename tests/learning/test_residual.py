@@ -348,3 +348,23 @@ def test_the_seen_mass_input_and_gate_widen_a_five_input_checkpoint_unchanged():
     assert torch.allclose(seen_mass(lp, seen), lp.exp()[:, :2].sum(1))
     with pytest.raises(ValueError, match="res_seen_mass needs res_visibility"):
         build_model("residual", res_visibility=False, res_mean=False, res_seen_mass=True)
+
+
+def test_the_mobilenet_stem_runs_channels_last_and_returns_the_plain_layout_and_values():
+    from deepmvs_cli.learning.backbones import MobileNetV2Stem
+
+    torch.manual_seed(0)
+    stem = MobileNetV2Stem().eval()
+    x = torch.rand(1, 3, 64, 96) - 0.5
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.no_grad():
+            y = (x + 0.5 - stem.mean) / stem.std
+            want4 = stem.features[:4](y)
+            want8 = stem.features[4:](want4)
+            got4, got8 = stem(x)
+    finally:
+        torch.set_num_threads(threads)
+    assert got4.is_contiguous() and got8.is_contiguous()
+    assert torch.allclose(got4, want4, atol=1e-5) and torch.allclose(got8, want8, atol=1e-5)
