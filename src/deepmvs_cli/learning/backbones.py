@@ -54,9 +54,9 @@ class MobileNetV2Stem(nn.Module):
         return self
 
     def forward(self, images: Tensor) -> tuple[Tensor, Tensor]:
-        # channels-last activations: oneDNN's depthwise and 1x1 convolutions run 30-50 % faster on CPU
-        # (0.147 -> 0.110 s for a 486 x 864 image on one thread), the outputs bit for bit the same here on
-        # one thread (to float rounding on two); returned in the default layout for the layers after it
+        # channels-last activations: oneDNN's depthwise and 1x1 convolutions run about 25 % faster on
+        # CPU (0.147 -> 0.110 s for a 486 x 864 image on one thread), the outputs bit for bit the same
+        # here on one thread (to float rounding on two); returned in the default layout
         x = ((images + 0.5 - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
         f4 = self.features[:4](x)
         f8 = self.features[4:](f4)
