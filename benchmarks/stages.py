@@ -116,7 +116,9 @@ def main() -> None:
         run_select(ws)
         entry = load_views(ws).by_name()["view_002.png"]
         model = read_model(ws.sparse_dir)
-        opts = DepthOptions(image_height=480, device=args.device, num_neighbors=4, consistency=False)
+        opts = DepthOptions(
+            image_height=480, device=args.device, num_neighbors=4, num_disparities=100, consistency=False
+        )
         matcher = ClassicalMatcher()
         t: dict[str, list[float]] = {}
 

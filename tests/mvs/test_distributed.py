@@ -332,7 +332,7 @@ def test_views_at_once_rule(posed_ws, monkeypatch):
     run_select(posed_ws, SelectOptions())
     model = read_model(posed_ws.sparse_dir)
     todo = resolve_refs(load_views(posed_ws), [], True)
-    opts = DepthOptions(device="cpu")
+    opts = DepthOptions(device="cpu", num_disparities=64)
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(2)

@@ -241,10 +241,15 @@ def test_the_image_cache_decodes_once_and_rereads_a_rewritten_file(posed_ws, mon
 
 
 def test_the_plane_count_defaults_per_matcher_and_an_explicit_one_wins(posed_ws):
-    assert DepthOptions().planes == 64 and DepthOptions().method == "deepmvs"
-    assert DepthOptions(method="classical").planes == 100
-    assert DepthOptions(method="classical", num_disparities=12).planes == 12
-    assert dataclasses.replace(DepthOptions(), method="classical").planes == 100  # resolved at use
+    from deepmvs_cli.mvs.stages import with_default_planes
+
+    assert DepthOptions().method == "deepmvs" and DepthOptions().num_disparities is None
+    assert with_default_planes(DepthOptions()).planes == 64  # the residual network takes any count
+    assert with_default_planes(DepthOptions(model="lite")).planes == 100  # trained for 100, takes only 100
+    assert with_default_planes(DepthOptions(method="classical")).planes == 100
+    assert with_default_planes(DepthOptions(method="classical", num_disparities=12)).planes == 12
+    with pytest.raises(ValueError, match="not resolved"):
+        _ = DepthOptions().planes
     run_select(posed_ws, SelectOptions())
     run_depth(posed_ws, ["a.png"], False, DepthOptions(method="classical", num_neighbors=1))
     with np.load(posed_ws.depth_path("a.png")) as z:

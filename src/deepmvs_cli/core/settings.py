@@ -44,12 +44,6 @@ MATCH_STRIDE = 2  # the classical matcher's grid (matching.ClassicalMatcher.stri
 #: with the network as the matcher, 0.42 MP and 64 planes cost about half as much per view,
 #: docs/benchmarks.md "Planes and map size with the network")
 DEFAULT_MAX_MEGAPIXELS = 0.42
-#: sweep planes D per matcher (100 for both until 2026-12-24, as in the paper): with the shipped
-#: network, 64 planes gave lower multi-view error (ScanNet, kinect_ch5 at N = 1 / 2, synthetic) and
-#: ET's cloud its old coverage in about half the time, at +4 % abs_rel on the two-view DeMoN dev pairs;
-#: the classical matcher is much worse with 64 (multi-view ScanNet 0.235 -> 0.337), so it keeps 100
-#: (docs/benchmarks.md "Planes and map size with the network")
-DEFAULT_NUM_DISPARITIES = {"deepmvs": 64, "classical": 100}
 CRF_STRIDE = 4  # the DenseCRF iterations' grid (crf.refine; its 80 px wide messages are smooth there)
 
 
@@ -222,13 +216,15 @@ class DepthOptions:
         help="deepmvs: VGG input normalisation (raw for the authors' released checkpoint).",
     )
     method_options: dict[str, Any] = field(default_factory=dict)  # more matcher parameters (e.g. window)
-    # None: the matcher's own default (:data:`DEFAULT_NUM_DISPARITIES`); read it through :attr:`planes`
+    # None: the matcher's own default (its ``default_planes``: 64 for the residual network, the trained
+    # count for the other networks, 100 classical), filled in by ``mvs.stages.with_default_planes``
     num_disparities: int | None = cli_field(
         None,
         "--num-disparities",
         type="int",
         min=2,
-        help="Sweep planes D (default: 64 with --method deepmvs, 100 with classical).",
+        help="Sweep planes D (default: the matcher's: 64 with the residual network, 100 with classical "
+        "and the other networks).",
     )
     # the map size: at most max_megapixels pixels whichever way the photo was held (issue 25,
     # docs/benchmarks.md "Map size"); an explicit --image-height wins (the height cap of old)
@@ -339,10 +335,10 @@ class DepthOptions:
 
     @property
     def planes(self) -> int:
-        """The sweep's plane count D: ``num_disparities``, else the matcher's default."""
-        if self.num_disparities is not None:
-            return int(self.num_disparities)
-        return DEFAULT_NUM_DISPARITIES.get(self.method, 100)
+        """The sweep's plane count D, once ``mvs.stages.with_default_planes`` filled it in."""
+        if self.num_disparities is None:
+            raise ValueError("num_disparities not resolved: mvs.stages.with_default_planes(options, matcher)")
+        return int(self.num_disparities)
 
     def matcher_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``matchers.get_matcher(self.method, ...)``."""

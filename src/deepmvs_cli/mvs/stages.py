@@ -17,7 +17,7 @@ import json
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -333,12 +333,23 @@ def _meta(entry: ViewEntry, sweep: PlaneSweep, options: DepthOptions, method: st
     }
 
 
+def with_default_planes(options: DepthOptions, matcher: Any = None) -> DepthOptions:
+    """``options`` with ``num_disparities`` filled in where it is None: the matcher's ``default_planes``
+    (built from ``options`` when not given)."""
+    if options.num_disparities is not None:
+        return options
+    if matcher is None:
+        matcher = get_matcher(options.method, **options.matcher_kwargs())
+    return replace(options, num_disparities=int(matcher.default_planes))
+
+
 @locked("depth")
 def run_depth(
     ws: Workspace, refs: list[str], all_views: bool = False, options: DepthOptions = DepthOptions()
 ) -> StageReport:
     """Sweep, infer and refine each reference in one process (no stored intermediates)."""
     matcher = get_matcher(options.method, **options.matcher_kwargs())
+    options = with_default_planes(options, matcher)
 
     def work(model: SparseModel, entry: dict[str, Any], rep: StageReport) -> None:
         t0 = time.perf_counter()
@@ -398,6 +409,7 @@ def run_sweep(
     ws: Workspace, refs: list[str], all_views: bool = False, options: DepthOptions = DepthOptions()
 ) -> StageReport:
     """Compute and store the plane-sweep volumes (uint8, compressed) in ``WS/sweep``."""
+    options = with_default_planes(options)  # the plane count the matcher that will read them takes
 
     def work(model: SparseModel, entry: ViewEntry, rep: StageReport) -> None:
         t0 = time.perf_counter()
@@ -457,6 +469,7 @@ def run_infer(
     Uses the stored sweep volume when ``deepmvs sweep`` wrote one, else sweeps on the fly.
     """
     matcher = get_matcher(options.method, **options.matcher_kwargs())
+    options = with_default_planes(options, matcher)
     device = resolve_device(options.device)
 
     def work(model: SparseModel, entry: ViewEntry, rep: StageReport) -> None:

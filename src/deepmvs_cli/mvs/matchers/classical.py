@@ -294,6 +294,9 @@ class ClassicalMatcher:
     backend: str = "auto"
     threads: int = 0  # CPU threads of the OpenCV kernel (0: torch's thread count, as a Ray task sets it)
     name: str = "classical"
+    #: the plane count when ``--num-disparities`` is not given: with 64 the ZNCC evidence is much worse
+    #: (multi-view ScanNet abs_rel 0.235 -> 0.337; docs/benchmarks.md "Planes and map size with the network")
+    default_planes: int = 100
 
     def zncc(self, ref: torch.Tensor, warped: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """ref (1, 1, H, W), warped (P, 1, H, W), valid (P, 1, H, W) -> (P, H, W), NaN where not scored."""

@@ -173,6 +173,12 @@ class DeepMVSMatcher:
     def config(self):  # noqa: ANN201 - ModelConfig
         return self.net.config
 
+    @property
+    def default_planes(self) -> int:
+        """The plane count when ``--num-disparities`` is not given: the one the network was trained for
+        (these networks take no other, see :meth:`logits`)."""
+        return int(self.net.config.num_planes)
+
     # ------------------------------------------------------------------------------------------------------
     @torch.no_grad()
     def __call__(self, sweep: PlaneSweep) -> torch.Tensor:
@@ -330,6 +336,12 @@ class ResidualMatcher:
     untrained model) the maps equal ``--method classical``'s bit for bit. Any plane count, any N >= 1."""
 
     name = "deepmvs"
+
+    #: the plane count when ``--num-disparities`` is not given (100 until 2026-12-24): with the shipped
+    #: weights, 64 planes gave lower multi-view error in 7 of 10 rows and ET's cloud its old coverage in
+    #: about half the time, at +4 % abs_rel on the two-view DeMoN pairs (docs/benchmarks.md "Planes and
+    #: map size with the network")
+    default_planes: int = 64
 
     def __init__(self, loaded: DeepMVSMatcher) -> None:
         self.net, self.meta, self.device = loaded.net, loaded.meta, loaded.device
