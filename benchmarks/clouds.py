@@ -58,6 +58,16 @@ def floaters(path: Path) -> tuple[int, float]:
     return n, 1.0 - len(kept) / n
 
 
+def first_view_coverage(cloud: Path, ws: Path, render: Path) -> tuple[str, float]:
+    """(name, coverage) of the workspace's first view: ``deepmvs preview --view``'s share of its pixels
+    the cloud covers (this checkout's renderer), its render written to ``render``."""
+    first = sorted(e.name for e in load_views(Workspace(ws)))[0]
+    summary = deepmvs(
+        ["preview", str(cloud), "-w", str(ws), "--view", first, "-o", str(render), "--json"], None
+    )
+    return first, json.loads(summary.stdout).get("coverage", float("nan"))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sets", default="ET,kermit")
@@ -80,15 +90,10 @@ def main() -> None:
             deepmvs(["-q", "run", str(DATA / name), "-w", str(ws), "-o", str(cloud), *extra], args.src)
             seconds = time.perf_counter() - t0
             n, fl = floaters(cloud)
-            first = sorted(e.name for e in load_views(Workspace(ws)))[0]
             out = args.renders / f"{name}-{args.label}"
             # renders with this checkout's preview (the same renderer for before and after)
-            summary = deepmvs(
-                ["preview", str(cloud), "-w", str(ws), "--view", first, "-o", f"{out}-view.png", "--json"],
-                None,
-            )
+            _, cov = first_view_coverage(cloud, ws, Path(f"{out}-view.png"))
             deepmvs(["preview", str(cloud), "-w", str(ws), "-o", f"{out}-orbit.png", "--width", "800"], None)
-            cov = json.loads(summary.stdout).get("coverage", float("nan"))
         print(f"{name:8s} {seconds:8.1f} {n:9d} {fl:9.3f} {np.float64(cov):9.3f}", flush=True)
 
 

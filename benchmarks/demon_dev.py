@@ -42,7 +42,7 @@ def main() -> None:
     opts = DepthOptions(
         method=args.method,
         image_height=args.image_height,
-        **({"num_disparities": args.num_disparities} if args.num_disparities else {}),
+        num_disparities=args.num_disparities,  # None: the matcher's own count
         use_crf=not args.no_crf,
         subplane=not args.no_subplane,
         aggregate=args.aggregate,

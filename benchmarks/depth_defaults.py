@@ -17,27 +17,18 @@ SfM model, so the rows of a set differ only by the depth options. Skips with a r
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from clouds import DATA, floaters
+from clouds import DATA, deepmvs, first_view_coverage, floaters
 from run_before_after import upscaled
 
 from deepmvs_cli.core.workspace import Workspace
-from deepmvs_cli.io.views import load_views
-
-
-def deepmvs(args: list[str]) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "deepmvs_cli", "-q", *args], check=True, capture_output=True, text=True
-    )
 
 
 def main() -> None:
@@ -72,36 +63,22 @@ def main() -> None:
             sets["tabletop50_up3"] = upscaled(ALL_SETS["tabletop50"], Path(tmp) / "tabletop50_up3", 3)
         for name, images in sets.items():
             base = Path(tmp) / name / "base"
-            deepmvs(["sfm", str(images), "-w", str(base)])
-            deepmvs(["select", "-w", str(base)])
+            deepmvs(["-q", "sfm", str(images), "-w", str(base)], None)
+            deepmvs(["-q", "select", "-w", str(base)], None)
             for label, extra in variants:
                 ws = Path(tmp) / name / "ws"
                 shutil.rmtree(ws, ignore_errors=True)
                 shutil.copytree(base, ws, symlinks=True)
                 t0 = time.perf_counter()
-                deepmvs(["depth", "--all", "-w", str(ws), "--jobs", args.jobs, *extra.split()])
+                deepmvs(["-q", "depth", "--all", "-w", str(ws), "--jobs", args.jobs, *extra.split()], None)
                 t_depth = time.perf_counter() - t0
                 t0 = time.perf_counter()
-                deepmvs(["fuse", "-w", str(ws), "-o", str(ws / "cloud.ply")])
+                deepmvs(["-q", "fuse", "-w", str(ws), "-o", str(ws / "cloud.ply")], None)
                 t_fuse = time.perf_counter() - t0
                 n, fl = floaters(ws / "cloud.ply")
-                first = sorted(e.name for e in load_views(Workspace(ws)))[0]
+                first, cov = first_view_coverage(ws / "cloud.ply", ws, ws / "v.png")
                 with np.load(Workspace(ws).depth_path(first)) as z:
                     h, w = z["disparity"].shape[:2]
-                out = deepmvs(
-                    [
-                        "preview",
-                        str(ws / "cloud.ply"),
-                        "-w",
-                        str(ws),
-                        "--view",
-                        first,
-                        "-o",
-                        str(ws / "v.png"),
-                        "--json",
-                    ]
-                )
-                cov = json.loads(out.stdout).get("coverage", float("nan"))
                 print(
                     f"| {name} | {label} | {t_depth:.1f} | {t_fuse:.1f} | {w} x {h} | {n:,} | "
                     f"{100 * fl:.1f} % | {cov:.3f} |",

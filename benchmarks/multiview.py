@@ -84,7 +84,7 @@ def main() -> None:
                     method=args.method,
                     image_height=min(args.image_height, sample.images[0].shape[0]),
                     num_neighbors=N,
-                    **({"num_disparities": args.num_disparities} if args.num_disparities else {}),
+                    num_disparities=args.num_disparities,  # None: the matcher's own count
                     max_disparity=rng["max_disparity"],
                     aggregate=args.aggregate,
                 )
