@@ -43,6 +43,11 @@ VARIANTS: dict[str, dict[str, object]] = {
     "deepmvs+local4": {"mapper.ba_local_num_images": 4},
     "deepmvs+refine1": {"ba_local_max_refinements": 1},
     "deepmvs+iter10": {"ba_local_max_num_iterations": 10},
+    # the global adjustments: every 100 % growth instead of 50 %, at most 2 refinements (COLMAP: 5),
+    # and no colour read-back of the photos at the end
+    "deepmvs+ratio2": {"ba_global_frames_ratio": 2.0, "ba_global_points_ratio": 2.0},
+    "deepmvs+grefine2": {"ba_global_max_refinements": 2},
+    "deepmvs+nocolor": {"extract_colors": False},
 }
 
 

@@ -3,6 +3,8 @@ as input, grids and weight files (small random models; no trained weights needed
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -106,6 +108,30 @@ def test_frozen_batch_norm_keeps_its_statistics():
     assert torch.equal(before, bns[0].running_mean)
 
 
+def test_folded_batch_norm_is_the_same_function():
+    """The inference matcher folds the stem's batch norms into its convolutions: the same outputs to
+    float rounding, one pass fewer per layer, and no batch norm left."""
+    torch.manual_seed(0)
+    stem = MobileNetV2Stem().eval()
+    for m in stem.modules():  # statistics and affine parameters unlike the identity
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            torch.nn.init.uniform_(m.weight, 0.5, 1.5)
+            torch.nn.init.uniform_(m.bias, -0.2, 0.2)
+    x = torch.rand(1, 3, 64, 96) - 0.5
+    with torch.no_grad():
+        want = stem(x)
+        folded = copy.deepcopy(stem).fold_batch_norm()
+        got = folded(x)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    for g, w in zip(got, want, strict=True):
+        assert g.shape == w.shape and w.abs().max() > 0.1
+        torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
+    matcher = DeepMVSMatcher("residual")  # the shipped inference path folds them
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in matcher.net.modules())
+
+
 def test_mobilenet_weights_load_from_local_files_only(tmp_path, monkeypatch):
     net = build_model("lite2", num_planes=4)
     monkeypatch.setenv("DEEPMVS_MOBILENET_V2", str(tmp_path / "missing.pth"))
@@ -138,7 +164,10 @@ def test_lite2_weights_round_trip_and_match(tmp_path):
     hs = torch.stack(sw.homographies)[None]  # float64, as the matcher uses them
     with torch.no_grad():
         diff = (torch.log_softmax(net(ref, nb, hs)[0], 0) - lp).abs()
-        assert diff.max() < 1e-3 * lp.abs().max()
+        # the matcher's stem has its batch norms folded into the convolutions: the same function, but
+        # this random stem amplifies float32 rounding (its float32 and float64 outputs differ by 3e-4
+        # relative), so the two agree to about 1e-3 of the largest log-probability
+        assert diff.max() < 3e-3 * lp.abs().max()
     assert np.isfinite(lp.numpy()).all()
 
 

@@ -46,7 +46,7 @@ def test_opencv_zncc_kernel_matches_masked_zncc():
     for d in (0, 9, 23):
         got = kern.score(nbr, sw.homographies[0][d].numpy(), np.empty((H, W), np.float32))
         warped, valid = sw.warp(0, slice(d, d + 1))
-        assert np.array_equal(kern.mask > 0, valid[0, 0].numpy())  # the same validity, exactly
+        assert np.array_equal(kern.valid(), valid[0, 0].numpy())  # the same validity, exactly
         want = torch.nan_to_num(masked_zncc(ref, luma(warped), valid, 15)[0], nan=-np.inf).numpy()
         assert np.array_equal(np.isfinite(got), np.isfinite(want))
         ok = np.isfinite(want)

@@ -315,6 +315,10 @@ def test_sfm_et(et_ws):
     assert len(model.views) == res.num_registered
     for v in model.views:
         assert ws.image_path(v.name).is_file()
+    import pycolmap
+
+    colours = np.array([p.color for p in pycolmap.Reconstruction(str(ws.sparse_dir)).points3D.values()])
+    assert (colours.max(1) > 0).mean() > 0.99 and colours.std() > 10  # coloured from the photos
     assert ws.database_path.is_file() and ws.log_path("sfm").is_file()
     assert GLOG_LINE.search(ws.colmap_log_path("sfm").read_text())
     assert not [p for p in ws.scratch_dir.iterdir() if p.name.startswith("sfm-")]  # work folder removed
@@ -592,7 +596,8 @@ def test_auto_falls_back_to_every_pair_when_sequential_pairs_leave_photos_out(tm
 def test_mapping_runs_global_bundle_adjustment_less_often(tmp_path, monkeypatch):
     o = sfm.mapping_options(3)
     assert o.num_threads == 3
-    assert o.ba_global_frames_ratio == o.ba_global_points_ratio == sfm.BA_GLOBAL_RATIO == 1.5  # COLMAP 1.1
+    assert o.ba_global_frames_ratio == o.ba_global_points_ratio == sfm.BA_GLOBAL_RATIO == 2.0  # COLMAP 1.1
+    assert not o.extract_colors  # the undistortion colours the points from the photos it decodes
     seen = []
 
     def spy(num_threads=-1):

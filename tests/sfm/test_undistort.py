@@ -157,3 +157,24 @@ def test_an_unwritable_image_is_one_clear_error(tmp_path: Path, monkeypatch: pyt
     monkeypatch.setattr(cv2, "imwrite", lambda *a, **k: False)  # what a full disk gives
     with pytest.raises(PipelineError, match=r"cannot write the undistorted image .*img1.jpg; check the"):
         undistort_model(raw, images, tmp_path / "out", 2000)
+
+
+def test_point_colours_are_colmaps_mean_over_the_observations(tmp_path: Path) -> None:
+    """The mapper no longer reads the photos back for colours: the undistortion samples them, the same
+    bilinear mean over each point's observations as COLMAP's ``ExtractColorsForAllImages``."""
+    raw, images = _model(tmp_path, "SIMPLE_RADIAL", n_images=2)
+    rec = pycolmap.Reconstruction(str(raw))
+    for k in range(12):  # points seen by both photos (keypoint k of each), and some by one only
+        pid = rec.add_point3D(np.array([0.0, 0.0, 2.0 + k]), pycolmap.Track(), np.zeros(3, np.uint8))
+        for iid in (1, 2) if k < 8 else (1 + k % 2,):
+            rec.add_observation(pid, pycolmap.TrackElement(iid, k))
+    rec.write_binary(str(raw))
+    assert undistort_model(raw, images, tmp_path / "out", 2000, 2)
+    ours = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse"))
+    theirs = pycolmap.Reconstruction(str(raw))
+    theirs.extract_colors_for_all_images(str(images))
+    assert sorted(ours.points3D) == sorted(theirs.points3D)
+    got = np.array([ours.points3D[p].color for p in sorted(ours.points3D)], dtype=int)
+    want = np.array([theirs.points3D[p].color for p in sorted(theirs.points3D)], dtype=int)
+    assert want.std() > 10  # a textured photo: the colours differ between points
+    assert np.abs(got - want).max() <= 1  # rounding of the mean

@@ -53,6 +53,20 @@ class MobileNetV2Stem(nn.Module):
                 m.eval()
         return self
 
+    def fold_batch_norm(self) -> MobileNetV2Stem:
+        """For inference: each (frozen) batch norm folded into the convolution before it, so a layer
+        is one pass over its activations instead of two (torch's ``fuse_conv_bn_eval``; the same
+        function to float rounding). Afterwards the module neither trains nor loads a state_dict:
+        call it on an inference copy only, after the weights are in."""
+        from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+        for seq in [m for m in self.modules() if isinstance(m, nn.Sequential)]:
+            for i in range(len(seq) - 1):
+                if isinstance(seq[i], nn.Conv2d) and isinstance(seq[i + 1], nn.BatchNorm2d):
+                    seq[i] = fuse_conv_bn_eval(seq[i].eval(), seq[i + 1].eval())
+                    seq[i + 1] = nn.Identity()
+        return self
+
     def forward(self, images: Tensor) -> tuple[Tensor, Tensor]:
         # channels-last activations: oneDNN's depthwise and 1x1 convolutions run about 25 % faster on
         # CPU (0.147 -> 0.110 s for a 486 x 864 image on one thread), the outputs bit for bit the same

@@ -161,8 +161,7 @@ class ResidualNet(nn.Module):
         ``res_mean`` too the mean score over the seeing neighbours (None when E = 0)."""
         if not self.uses_visibility:
             return CLASSICAL.grid_scores(sweep), None
-        scores, visible, avg = CLASSICAL.grid_stats(sweep, mean=self.uses_mean)
-        return scores, torch.stack([visible] if avg is None else [visible, avg])
+        return CLASSICAL.grid_stats_stacked(sweep, mean=self.uses_mean)
 
     # -- the correction ----------------------------------------------------------------------------------
     def correction(self, ref: Tensor, scores: Tensor, extra: Tensor | None = None) -> Tensor:

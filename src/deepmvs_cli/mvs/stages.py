@@ -17,6 +17,7 @@ import json
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
@@ -40,7 +41,7 @@ from .posecheck import checked_cameras, poses_from_mapping
 from .ranges import narrowed_range, view_max_disparity
 from .refine.crf import aggregate_and_refine
 from .status import consistency_pending
-from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, map_size, normalize_image
+from .sweep import PlaneSweep, build_sweep, decode_volume, encode_volume, fit_image, map_size, normalize_image
 
 SWEEP_SIZE_WARNING_BYTES = 200 * 1024 * 1024
 MIN_IMAGE_HEIGHT = 16  # --image-height below this gives maps no later step can use (1 x 1: mesh died)
@@ -55,38 +56,62 @@ def map_pixels(options: DepthOptions) -> float | None:
 
 
 class _ImageCache:
-    """The last decoded workspace images at their map size, read-only, up to ``budget`` bytes: a view's
-    neighbours are the next views' neighbours and references too, so `depth --all` decodes each photo
-    about once instead of N + 1 times (a 2.8 MP JPEG read and shrunk to 0.52 MP: ~50 ms on one loaded
-    core). Keyed by path, size and the file's mtime and length, so a rewritten image is read again."""
+    """The last decoded workspace images, read-only, up to ``budget`` bytes: a view's neighbours are
+    the next views' neighbours and references too, so `depth --all` decodes each photo about once
+    instead of N + 1 times (a 2.8 MP JPEG read and shrunk to 0.52 MP: ~50 ms on one loaded core), and
+    shrinks it to the map size once (an INTER_AREA resize of a 1080 x 1920 photo: ~8 ms). Keyed by
+    path, size and the file's mtime and length, so a rewritten image is read again."""
 
     def __init__(self, budget: int = 256 * 1024 * 1024) -> None:
         self.budget = budget
-        self.items: OrderedDict[tuple, np.ndarray] = OrderedDict()
-        self.nbytes = 0  # of the items
+        self.items: OrderedDict[tuple, tuple[np.ndarray, Any]] = OrderedDict()
+        self.nbytes = 0  # of the items' images
         self.lock = threading.Lock()
 
-    def get(self, ws: Workspace, name: str, camera: Camera) -> np.ndarray:
+    def _key(self, ws: Workspace, name: str, camera: Camera) -> tuple | None:
         path = ws.image_path(name)
         try:
             st = path.stat()
-            key: tuple | None = (str(path), camera.width, camera.height, st.st_mtime_ns, st.st_size)
         except OSError:
-            key = None  # workspace_rgb names the unreadable file
+            return None  # workspace_rgb names the unreadable file
+        return (str(path), camera.width, camera.height, st.st_mtime_ns, st.st_size)
+
+    def _lookup(
+        self, key: tuple | None, make: Callable[[], tuple[np.ndarray, Any]]
+    ) -> tuple[np.ndarray, Any]:
         with self.lock:
             if key is not None and key in self.items:
                 self.items.move_to_end(key)
                 return self.items[key]
-        img = workspace_rgb(ws, name, camera)
-        img.flags.writeable = False  # shared between sweeps: no one may paint on it
-        if key is not None and img.nbytes <= self.budget:
+        item = make()
+        item[0].flags.writeable = False  # shared between sweeps: no one may paint on it
+        if key is not None and item[0].nbytes <= self.budget:
             with self.lock:
-                if key not in self.items:  # (another thread may have read it meanwhile)
-                    self.items[key] = img
-                    self.nbytes += img.nbytes
+                if key not in self.items:  # (another thread may have made it meanwhile)
+                    self.items[key] = item
+                    self.nbytes += item[0].nbytes
                 while self.nbytes > self.budget:
-                    self.nbytes -= self.items.popitem(last=False)[1].nbytes
-        return img
+                    self.nbytes -= self.items.popitem(last=False)[1][0].nbytes
+        return item
+
+    def get(self, ws: Workspace, name: str, camera: Camera) -> np.ndarray:
+        """The image at its camera's size."""
+        return self._lookup(self._key(ws, name, camera), lambda: (workspace_rgb(ws, name, camera), None))[0]
+
+    def fitted(
+        self, ws: Workspace, name: str, camera: Camera, image_height: int | None, max_pixels: float | None
+    ) -> tuple[np.ndarray, Camera]:
+        """The image shrunk to its map size and its camera scaled with it (:func:`sweep.fit_image`)."""
+        key = self._key(ws, name, camera)
+        fit_key = None if key is None else (*key, "fit", image_height, max_pixels)
+
+        def make() -> tuple[np.ndarray, Camera]:
+            with self.lock:  # the full-size image if the pose check read it already; not kept otherwise
+                item = self.items.get(key) if key is not None else None
+            full = item[0] if item is not None else workspace_rgb(ws, name, camera)
+            return fit_image(full, camera, image_height, max_pixels)
+
+        return self._lookup(fit_key, make)
 
 
 _IMAGES = _ImageCache()
@@ -115,31 +140,42 @@ def prepare_sweep(
         )
     ref = model.view(entry.id)
     nviews = [model.view(n.id) for n in nbrs]
-    ref_rgb = _image_for(ws, ref.name, ref.camera)
-    nbr_rgbs = [_image_for(ws, v.name, v.camera) for v in nviews]
+    height, pixels = options.image_height or None, map_pixels(options)
     cams = [v.camera for v in nviews]
-    if options.pose_check and not poses_from_mapping(ws):
+    checked = options.pose_check and not poses_from_mapping(ws)
+    if checked:  # the feature check works on the images at their cameras' size
         fixed = {} if pose_check is None else pose_check
+        ref_rgb = _image_for(ws, ref.name, ref.camera)
+        nbr_rgbs = [_image_for(ws, v.name, v.camera) for v in nviews]
         cams = checked_cameras(ref, ref_rgb, nviews, nbr_rgbs, fixed, ws.pose_check_features_dir)
 
     def matched() -> np.ndarray:
         from .posecheck import matched_depths
 
         cache = ws.pose_check_features_dir
-        pairs = zip(nbr_rgbs, cams, strict=True)
-        z = [matched_depths(ref_rgb, ref.camera, rgb, cam, cache) for rgb, cam in pairs]
+        full = _image_for(ws, ref.name, ref.camera)
+        pairs = zip((_image_for(ws, v.name, v.camera) for v in nviews), cams, strict=True)
+        z = [matched_depths(full, ref.camera, rgb, cam, cache) for rgb, cam in pairs]
         return np.concatenate(z) if z else np.zeros(0)
 
+    max_disparity = view_max_disparity(entry, options, ref.camera, cams, matched)
+    # the images at their map size, each shrunk once for every sweep it is in (build_sweep's own
+    # fit_image then keeps them as they are); a neighbour's corrected camera is scaled the same way
+    ref_fit, ref_cam = _IMAGES.fitted(ws, ref.name, ref.camera, height, pixels)
+    nbr_fit = []
+    for v, cam in zip(nviews, cams, strict=True):
+        img, fit_cam = _IMAGES.fitted(ws, v.name, v.camera, height, pixels)
+        nbr_fit.append((img, fit_cam if cam is v.camera else cam.resized(fit_cam.width, fit_cam.height)))
     return build_sweep(
-        ref_rgb,
-        ref.camera,
-        nbr_rgbs,
-        cams,
-        view_max_disparity(entry, options, ref.camera, cams, matched),
+        ref_fit,
+        ref_cam,
+        [im for im, _ in nbr_fit],
+        [cam for _, cam in nbr_fit],
+        max_disparity,
         options.planes,
-        options.image_height or None,
+        height,
         resolve_device(options.device),
-        map_pixels(options),
+        pixels,
     )
 
 

@@ -59,12 +59,13 @@ KNOWN_POSES_MIN_ANGLE = 0.25
 RAW_MODEL_DIRNAME = "raw_sparse"  # under ws.scratch_dir: the distorted model before undistortion
 
 
-#: Global bundle adjustment each time the model grows by this factor (COLMAP: 1.1; 50 images: 8 global
-#: adjustments instead of 34). On the same matches of 50 frames of a real sequence (both cores, idle)
-#: 1.5 mapped in 14.3 / 16.7 s against 18.6 / 22.4 s with the same registration and reprojection error
-#: (0.621 / 0.620 px against 0.621), and every photo set here maps the same (docs/benchmarks.md
-#: "Mapping options").
-BA_GLOBAL_RATIO = 1.5
+#: Global bundle adjustment each time the model grows by this factor (COLMAP: 1.1; 50 images: 6 global
+#: adjustments instead of 34). 1.5 first: on the same matches of 50 frames of a real sequence (both
+#: cores, idle) 14.3 / 16.7 s against COLMAP's 18.6 / 22.4 s, the same registration and reprojection
+#: error. 2.0 since issue 25's last stop: the 50-photo stand-in 11.4 s against 14.1 / 15.3 s at 1.5
+#: (reprojection 1.169 against 1.168 / 1.171 px), and every photo set here registers the same with the
+#: same or a lower error (sceaux 0.697 against 0.704 px): docs/benchmarks.md "Mapping options".
+BA_GLOBAL_RATIO = 2.0
 
 
 def mapping_options(num_threads: int = -1) -> Any:
@@ -76,6 +77,9 @@ def mapping_options(num_threads: int = -1) -> Any:
     mapping.num_threads = int(num_threads)
     mapping.ba_global_frames_ratio = BA_GLOBAL_RATIO
     mapping.ba_global_points_ratio = BA_GLOBAL_RATIO
+    # the points' colours come from the undistortion, which decodes every photo anyway
+    # (sfm.undistort.undistort_model; COLMAP's own undistorter path extracts them first)
+    mapping.extract_colors = False
     return mapping
 
 
@@ -593,6 +597,8 @@ def _run_colmap(
                 progress=lambda k: bar.update(task, completed=k),
             )
             if not fast:  # a camera model OpenCV does not express (fisheye, FOV, thin prism): COLMAP's own
+                rec.extract_colors_for_all_images(str(images_dir))  # (the mapper extracted none)
+                rec.write_binary(str(raw))
                 undistort = pycolmap.UndistortCameraOptions()
                 undistort.max_image_size = int(options.max_image_size)
                 pycolmap.undistort_images(

@@ -70,6 +70,39 @@ def undistort_maps(camera: Any, undistorted: Any) -> tuple[np.ndarray, np.ndarra
     )
 
 
+def observed_colors(image: Any, bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(point3D ids, (n, 3) float RGB) of the image's observations of 3D points, sampled bilinearly in
+    its (distorted) photo at the keypoints, COLMAP's ``ExtractColorsForAllImages`` rule: pixel centres
+    at +0.5, so OpenCV's coordinate is xy - 0.5."""
+    obs = [(p.point3D_id, p.xy) for p in image.points2D if p.has_point3D()]
+    if not obs:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    ids = np.array([o[0] for o in obs], dtype=np.int64)
+    xy = np.array([o[1] for o in obs], dtype=np.float64) - 0.5
+    h, w = bgr.shape[:2]  # COLMAP samples only where all four bilinear neighbours are in the photo
+    inside = (xy >= 0).all(1) & (np.floor(xy[:, 0]) + 1 < w) & (np.floor(xy[:, 1]) + 1 < h)
+    ids, xy = ids[inside], xy[inside].astype(np.float32)
+    if ids.size == 0:
+        return ids, np.zeros((0, 3))
+    got = cv2.remap(
+        bgr, xy[:, None, 0].copy(), xy[:, None, 1].copy(), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
+    return ids, got[:, 0, ::-1].astype(np.float64)
+
+
+def set_mean_colors(rec: Any, ids: np.ndarray, rgb: np.ndarray) -> None:
+    """Each 3D point's colour := the mean of its observations' (``observed_colors``), as uint8."""
+    if ids.size == 0:
+        return
+    uniq, inv = np.unique(ids, return_inverse=True)
+    sums = np.zeros((uniq.size, 3))
+    np.add.at(sums, inv, rgb)
+    mean = np.clip(np.rint(sums / np.bincount(inv)[:, None]), 0, 255).astype(np.uint8)
+    for pid, c in zip(uniq.tolist(), mean, strict=True):
+        if pid in rec.points3D:
+            rec.points3D[pid].color = c
+
+
 def _write(path: Path, img: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY] if path.suffix.lower() in (".jpg", ".jpeg") else []
@@ -90,6 +123,10 @@ def undistort_model(
 
     Returns False, writing nothing, when a camera's model is not in :data:`OPENCV_DISTORTION` (the
     caller then runs COLMAP's undistorter). ``progress`` is called with the number of images done.
+
+    The 3D points get their colours here, from the photos this step decodes anyway (COLMAP's mean
+    over the observations, as the mapper's ``extract_colors`` computes it; ``sfm`` turns that off,
+    which read every photo a second time: 2-3 s of mapping for 50 photos of 1920 x 1440).
     """
     import pycolmap
 
@@ -114,7 +151,7 @@ def undistort_model(
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
     maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
-    def warp(image: Any) -> None:
+    def warp(image: Any) -> tuple[np.ndarray, np.ndarray]:
         cid = image.camera_id
         cam = distorted[cid]
         src = read_bgr(
@@ -128,6 +165,7 @@ def undistort_model(
         # a camera of its own (the usual case): its map is built here and dropped (17 MB at 2.8 MP)
         m1, m2 = maps[cid] if cid in maps else undistort_maps(cam, undistorted[cid])
         _write(out_dir / "images" / image.name, cv2.remap(src, m1, m2, cv2.INTER_LINEAR))
+        return observed_colors(image, src)
 
     threads = max(1, (cv2.getNumberOfCPUs() if num_threads <= 0 else num_threads))
     # one camera per photo is the usual case (CameraMode.AUTO); a shared camera's map is built once
@@ -137,10 +175,14 @@ def undistort_model(
     for cid, n in users.items():
         if n > 1:
             maps[cid] = undistort_maps(distorted[cid], undistorted[cid])
+    colors = []
     with ThreadPoolExecutor(threads) as pool:
-        for done, _ in enumerate(pool.map(warp, images), 1):
+        for done, got in enumerate(pool.map(warp, images), 1):
+            colors.append(got)
             if progress is not None:
                 progress(done)
+    if colors:
+        set_mean_colors(rec, np.concatenate([c[0] for c in colors]), np.concatenate([c[1] for c in colors]))
 
     # the model: PINHOLE cameras, keypoints moved through both cameras (COLMAP's UndistortReconstruction)
     for cid, und in undistorted.items():

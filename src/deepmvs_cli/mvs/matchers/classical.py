@@ -131,7 +131,6 @@ class _PairKernel:
         self.h, self.w = h, w = ref.shape
         self.k = window
         self.r = ref  # uint16 fixed-point luma
-        self.rr = cv2.multiply(ref, ref, dtype=cv2.CV_32S)
         self.min_count = min_valid * window * window
         self.floor = float(var_floor) * (255.0 * _luma_scale(window)) ** 2  # var_floor: [-0.5, 0.5] units
         self.wp = np.zeros((h, w), np.uint16)
@@ -139,11 +138,28 @@ class _PairKernel:
         self.u16 = np.empty((h, w), np.uint16)
         self.s32 = np.empty((h, w), np.int32)
         self.f = [np.empty((h, w), np.float32) for _ in range(9)]
+        self.box: tuple[tuple[int, int], tuple[int, int]] | None = None  # of the last score_window
 
     def _sum(self, x: np.ndarray, dst: np.ndarray) -> np.ndarray:
         return cv2.boxFilter(
             x, cv2.CV_32F, (self.k, self.k), dst=dst, normalize=False, borderType=cv2.BORDER_CONSTANT
         )
+
+    def _sum_sq(self, x: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        # the window sums of x^2 straight from the uint16 luma: the same exact sums as a 32-bit product
+        # then :meth:`_sum` (both rounded to float32 once), without the product's pass and its slower
+        # 32-bit box filter (about 95 against 125 us on the 243 x 432 grid of a 0.42 MP map)
+        return cv2.sqrBoxFilter(
+            x, cv2.CV_32F, (self.k, self.k), dst=dst, normalize=False, borderType=cv2.BORDER_CONSTANT
+        )
+
+    def valid(self) -> np.ndarray:
+        """(h, w) bool: the validity mask of the last :meth:`score_window` call on the whole grid."""
+        full = np.zeros((self.h, self.w), bool)
+        if self.box is not None:
+            (v0, v1), (u0, u1) = self.box
+            full[v0:v1, u0:u1] = self.mask.reshape(-1)[: (v1 - v0) * (u1 - u0)].reshape(v1 - v0, u1 - u0) > 0
+        return full
 
     def score(
         self,
@@ -156,24 +172,67 @@ class _PairKernel:
         warped by ``hom`` (reference grid pixel -> neighbour grid pixel); -inf where fewer than
         ``min_valid`` of the window's samples fall inside the neighbour (in front of it). ``bounds``:
         the plane's (lo, width) rows of :func:`valid_bounds`, if computed already."""
+        roi = self.score_window(nbr, hom, out, bounds)
+        if roi is None:
+            out.fill(-np.inf)
+            return out
+        (v0, v1), (u0, u1) = roi
+        out[:v0], out[v1:], out[v0:v1, :u0], out[v0:v1, u1:] = -np.inf, -np.inf, -np.inf, -np.inf
+        return out
+
+    def score_window(
+        self,
+        nbr: np.ndarray,
+        hom: np.ndarray,
+        out: np.ndarray,
+        bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> tuple[tuple[int, int], tuple[int, int]] | None:
+        """:meth:`score` computed and written only inside the window ``((v0, v1), (u0, u1))`` it returns:
+        the box around the valid samples, widened by the window's half-size. Every score outside it is
+        -inf (no valid sample within reach), so the box is all there is to compute, with the same sums
+        (the masked values are 0 outside the box, as the zero border of the box filters assumes);
+        ``out`` outside the box is left as it was. None: no valid sample at all.
+
+        Hand-written because no library computes a masked ZNCC; the box follows the neighbour's
+        footprint, so a neighbour that sees 80 % of the reference costs about 80 %."""
         h, w = self.h, self.w
-        wp, mask, u16, s32 = self.wp, self.mask, self.u16, self.s32
-        sm, sr, srr, sw, sww, srw, t1, t2, t3 = self.f
-        cv2.warpPerspective(nbr, hom, (w, h), dst=u16, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
         if bounds is None:
-            valid_mask(hom, (h, w), nbr.shape, out=mask)
-        else:  # this plane's row intervals (valid_bounds of the neighbour's stack)
-            fill_mask(*bounds, out=mask)
+            lo_all, width_all = valid_bounds(np.asarray(hom)[None], (h, w), nbr.shape)
+            bounds = (lo_all[0], width_all[0])
+        lo, width = bounds
+        rows = np.flatnonzero(width > 0)
+        self.box = None
+        if rows.size == 0:
+            return None
+        r = self.k // 2
+        v0, v1 = max(0, int(rows[0]) - r), min(h, int(rows[-1]) + 1 + r)
+        u0 = max(0, int(lo[rows].min()) - r)
+        u1 = min(w, int((lo[rows] + width[rows]).max()) + r)
+        bh, bw = v1 - v0, u1 - u0
+
+        def buf(a: np.ndarray) -> np.ndarray:  # a contiguous (bh, bw) view of a preallocated buffer
+            return a.reshape(-1)[: bh * bw].reshape(bh, bw)
+
+        wp, mask, u16, s32 = buf(self.wp), buf(self.mask), buf(self.u16), buf(self.s32)
+        sm, sr, srr, sw, sww, srw, t1, t2, t3 = (buf(f) for f in self.f)
+        ref = self.r[v0:v1, u0:u1]
+        # the box's pixel (u, v) is the grid's (u + u0, v + v0): the same warp, offset
+        shift = np.array([[1.0, 0.0, u0], [0.0, 1.0, v0], [0.0, 0.0, 1.0]])
+        cv2.warpPerspective(
+            nbr, hom @ shift, (bw, bh), dst=u16, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        )
+        fill_mask(lo[v0:v1] - u0, width[v0:v1], out=mask)
+        self.box = (v0, v1), (u0, u1)
         wp.fill(0)
         cv2.copyTo(u16, mask, dst=wp)
         self._sum(mask, sm)
         u16.fill(0)
-        self._sum(cv2.copyTo(self.r, mask, dst=u16), sr)
-        s32.fill(0)
-        self._sum(cv2.copyTo(self.rr, mask, dst=s32), srr)
+        rm = cv2.copyTo(ref, mask, dst=u16)  # the reference where the neighbour is valid
+        self._sum(rm, sr)
+        self._sum_sq(rm, srr)
         self._sum(wp, sw)
-        self._sum(cv2.multiply(wp, wp, dst=s32, dtype=cv2.CV_32S), sww)
-        self._sum(cv2.multiply(self.r, wp, dst=s32, dtype=cv2.CV_32S), srw)
+        self._sum_sq(wp, sww)
+        self._sum(cv2.multiply(ref, wp, dst=s32, dtype=cv2.CV_32S), srw)
         # z = (srw sm - sr sw) / sqrt((var_r + f)(var_w + f)), the variances times sm^2
         cv2.multiply(sm, sm, dst=t3, scale=self.floor)
         cv2.subtract(cv2.multiply(srr, sm, dst=t1), cv2.multiply(sr, sr, dst=t2), dst=t1)
@@ -182,9 +241,9 @@ class _PairKernel:
         cv2.add(cv2.max(t2, 0.0, dst=t2), t3, dst=t2)  # (var_w + f) sm^2
         cv2.sqrt(cv2.multiply(t1, t2, dst=t1), dst=t1)
         cv2.subtract(cv2.multiply(srw, sm, dst=t2), cv2.multiply(sr, sw, dst=t3), dst=t2)
-        cv2.divide(t2, t1, dst=out)
-        out[sm < self.min_count] = -np.inf
-        return out
+        z = cv2.divide(t2, t1, dst=out[v0:v1, u0:u1])  # (OpenCV writes into the strided view)
+        z[sm < self.min_count] = -np.inf
+        return (v0, v1), (u0, u1)
 
 
 def valid_bounds(
@@ -336,30 +395,35 @@ class ClassicalMatcher:
         ``mean``, the mean score over *every* neighbour that sees the pixel at that plane (0 where none
         does; else None). Next to the top-k mean it tells whether the neighbours agree: at N = 2 the
         top-k is the better one alone, and a spurious match in either neighbour looks like a true one."""
-        scores, visible, avg = self._grid(sweep, True, mean)
-        assert visible is not None
-        return scores, visible, avg
+        scores, extra = self.grid_stats_stacked(sweep, mean)
+        return scores, extra[0], extra[1] if mean else None
+
+    @torch.no_grad()
+    def grid_stats_stacked(self, sweep: PlaneSweep, mean: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`grid_stats` as (scores, extra): extra (E, D, h, w) holds the visible share and, with
+        ``mean``, the mean score (E = 2), in one buffer (the residual network's input as it takes it;
+        no copy to stack them)."""
+        scores, extra = self._grid(sweep, True, mean)
+        assert extra is not None
+        return scores, extra
 
     def _grid(
         self, sweep: PlaneSweep, visibility: bool, mean: bool = False
-    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """(scores, visible share or None, mean over the seeing neighbours or None); ``mean`` needs
-        ``visibility`` (the mean divides by the share's count)."""
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(scores, None or the (E, D, h, w) stack of the visible share and, with ``mean``, the mean over
+        the seeing neighbours); ``mean`` needs ``visibility`` (the mean divides by the share's count)."""
         assert visibility or not mean
         if sweep.num_neighbors == 0:
             raise InputError("the classical matcher needs at least one neighbour view")
         if self._use_opencv(sweep):
-            s, v, m = self._scores_opencv(sweep, visibility, mean)
-            return (
-                torch.from_numpy(s),
-                None if v is None else torch.from_numpy(v),
-                None if m is None else torch.from_numpy(m),
-            )
-        return self._scores_torch(sweep, visibility, mean)
+            s, extra = self._scores_opencv(sweep, visibility, mean)
+            return torch.from_numpy(s), None if extra is None else torch.from_numpy(extra)
+        s, v, m = self._scores_torch(sweep, visibility, mean)
+        return s, None if v is None else torch.stack([v] if m is None else [v, m])
 
     def _scores_opencv(
         self, sweep: PlaneSweep, visibility: bool = False, mean: bool = False
-    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         D, N = sweep.num_planes, sweep.num_neighbors
         hw = grid_size(sweep.hw, self.stride)
         win = _grid_window(self.window, self.stride) if self.stride > 1 else self.window
@@ -377,8 +441,9 @@ class ClassicalMatcher:
         bounds = [valid_bounds(homs[n], hw, nbrs[n].shape) for n in range(N)]
         k = self._k(N)
         out = np.empty((D, *hw), np.float32)
-        vis = np.zeros((D, *hw), np.float32) if visibility else None
-        avg = np.zeros((D, *hw), np.float32) if mean else None
+        extra = np.zeros((1 + mean, D, *hw), np.float32) if visibility else None
+        vis = None if extra is None else extra[0]
+        avg = None if extra is None or not mean else extra[1]
 
         def planes(d: int) -> None:
             if not hasattr(local, "kern"):
@@ -390,12 +455,18 @@ class ClassicalMatcher:
             for t in local.top:
                 t.fill(-np.inf)
             for n in range(N):
-                z = local.kern.score(nbrs[n], homs[n][d], local.z, (bounds[n][0][d], bounds[n][1][d]))
+                plane = (bounds[n][0][d], bounds[n][1][d])
+                box = local.kern.score_window(nbrs[n], homs[n][d], local.z, plane)
+                if box is None:  # no neighbour sample: -inf everywhere, which changes nothing below
+                    continue
+                b = np.s_[box[0][0] : box[0][1], box[1][0] : box[1][1]]  # outside it, z is -inf: no change
+                z = local.z[b]
                 if vis is not None:  # before _insert_top overwrites z
-                    np.add(vis[d], 1.0 / N, out=vis[d], where=np.isfinite(z, out=local.finite))
+                    seen = np.isfinite(z, out=local.finite[b])
+                    np.add(vis[d][b], 1.0 / N, out=vis[d][b], where=seen)
                     if avg is not None:  # OpenCV's masked add: half the time of numpy's ``where``
-                        cv2.add(avg[d], z, dst=avg[d], mask=local.finite.view(np.uint8))
-                _insert_top(local.top, z, local.scratch)
+                        cv2.add(avg[d][b], z, dst=avg[d][b], mask=seen.view(np.uint8))
+                _insert_top([t[b] for t in local.top], z, local.scratch[b])
             out[d] = _top_mean(local.top)
             if avg is not None and vis is not None:  # the sum over the seeing neighbours / their count
                 np.divide(avg[d], np.maximum(np.rint(vis[d] * N), 1.0), out=avg[d])
@@ -409,7 +480,7 @@ class ClassicalMatcher:
         else:
             with ThreadPoolExecutor(threads) as pool:  # OpenCV and numpy release the GIL
                 list(pool.map(planes, range(D)))
-        return out, vis, avg
+        return out, extra
 
     def _scores_torch(
         self, sweep: PlaneSweep, visibility: bool = False, mean: bool = False
