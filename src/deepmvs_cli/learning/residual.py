@@ -167,6 +167,17 @@ class ResidualNet(nn.Module):
     def correction(self, ref: Tensor, scores: Tensor, extra: Tensor | None = None) -> Tensor:
         """(B, 3, H, W) reference, (B, D, h, w) classical grid scores [and the (B, E, D, h, w) extra
         evidence of :meth:`evidence`] -> (B, D, h, w) correction."""
+        return self._upsampled(self.pooled_correction(ref, scores, extra), scores.shape[-2:])
+
+    @staticmethod
+    def _upsampled(corr: Tensor, hw: tuple[int, int] | torch.Size) -> Tensor:
+        if tuple(corr.shape[-2:]) == tuple(hw):
+            return corr
+        return F.interpolate(corr, size=tuple(hw), mode="bilinear", align_corners=False)
+
+    def pooled_correction(self, ref: Tensor, scores: Tensor, extra: Tensor | None = None) -> Tensor:
+        """:meth:`correction` on its own pooled grid (``res_pool`` x coarser), before the bilinear
+        upsampling to the scores' grid."""
         B, D, h, w = scores.shape
         got = 0 if extra is None else int(extra.shape[1])
         if got < self.num_extra:
@@ -176,10 +187,11 @@ class ResidualNet(nn.Module):
                 f"got {got}"
             )
         p = int(self.config.res_pool)
-        lp = torch.log_softmax(scores / CLASSICAL.temperature, dim=1)
+        lp = torch.log_softmax(scores / CLASSICAL.temperature, dim=1).clamp_min_(-30.0)
         hc, wc = max(1, -(-h // p)), max(1, -(-w // p))
         s = F.adaptive_avg_pool2d(scores, (hc, wc))
-        q = F.adaptive_avg_pool2d(lp.clamp_min(-30.0), (hc, wc)) / 10.0
+        q = F.adaptive_avg_pool2d(lp, (hc, wc)) / 10.0
+        del lp
         inf = torch.zeros_like(s)
         inf[:, 0] = 1.0  # plane 0 is disparity 0 (infinity) for any range
         f4, f8 = self.mobilenet(ref)
@@ -210,18 +222,19 @@ class ResidualNet(nn.Module):
             corr = self.seen_gate(corr, mass)
         if self.training:  # the pooled correction, for the training loss's ``correction_l2`` penalty
             self.last_correction = corr
-        if (hc, wc) != (h, w):
-            corr = F.interpolate(corr, size=(h, w), mode="bilinear", align_corners=False)
         return corr
 
     def grid_logits(self, ref: Tensor, scores: Tensor, extra: Tensor | None = None) -> Tensor:
         """Classical logits (scores / temperature) + the correction, (B, D, h, w); in eval mode the
         correction times ``res_correction_scale`` (the calibration; training always runs at 1)."""
-        corr = self.correction(ref, scores, extra)
+        corr = self.pooled_correction(ref, scores, extra)
         scale = 1.0 if self.training else float(self.config.res_correction_scale)
-        if scale != 1.0:
+        if scale != 1.0:  # on the pooled grid: upsampling is linear, so this is the same product
             corr = corr * scale
-        return scores / CLASSICAL.temperature + corr
+        corr = self._upsampled(corr, scores.shape[-2:])
+        if self.training:
+            return scores / CLASSICAL.temperature + corr
+        return corr.add_(scores, alpha=1.0 / CLASSICAL.temperature)  # (no third full-grid volume)
 
     def forward(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
         scores, extra = self.evidence(ref, nbrs, homographies)

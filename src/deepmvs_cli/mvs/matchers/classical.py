@@ -315,10 +315,10 @@ def _top_mean(top: list[np.ndarray] | torch.Tensor) -> np.ndarray | torch.Tensor
     total = np.zeros_like(top[0])
     count = np.zeros_like(top[0])
     f = np.empty(top[0].shape, bool)
-    for t in top:
-        np.isfinite(t, out=f)
-        np.add(total, t, out=total, where=f)
-        np.add(count, 1.0, out=count, where=f)
+    for t in top:  # OpenCV's masked adds (numpy's ``where`` is about 10x slower)
+        m = np.isfinite(t, out=f).view(np.uint8)
+        cv2.add(total, t, dst=total, mask=m)
+        cv2.add(count, 1.0, dst=count, mask=m)
     return np.divide(total, np.maximum(count, 1.0), out=total)
 
 
@@ -462,10 +462,11 @@ class ClassicalMatcher:
                 b = np.s_[box[0][0] : box[0][1], box[1][0] : box[1][1]]  # outside it, z is -inf: no change
                 z = local.z[b]
                 if vis is not None:  # before _insert_top overwrites z
-                    seen = np.isfinite(z, out=local.finite[b])
-                    np.add(vis[d][b], 1.0 / N, out=vis[d][b], where=seen)
-                    if avg is not None:  # OpenCV's masked add: half the time of numpy's ``where``
-                        cv2.add(avg[d][b], z, dst=avg[d][b], mask=seen.view(np.uint8))
+                    seen = np.isfinite(z, out=local.finite[b]).view(np.uint8)
+                    # OpenCV's masked adds: a tenth of the time of numpy's ``where`` (14 against 260 us)
+                    cv2.add(vis[d][b], 1.0 / N, dst=vis[d][b], mask=seen)
+                    if avg is not None:
+                        cv2.add(avg[d][b], z, dst=avg[d][b], mask=seen)
                 _insert_top([t[b] for t in local.top], z, local.scratch[b])
             out[d] = _top_mean(local.top)
             if avg is not None and vis is not None:  # the sum over the seeing neighbours / their count
