@@ -177,9 +177,11 @@ class ResidualNet(nn.Module):
             return corr
         return F.interpolate(corr, size=tuple(hw), mode="bilinear", align_corners=False)
 
-    def pooled_correction(self, ref: Tensor, scores: Tensor, extra: Tensor | None = None) -> Tensor:
+    def pooled_correction(
+        self, ref: Tensor, scores: Tensor, extra: Tensor | None = None, logits: Tensor | None = None
+    ) -> Tensor:
         """:meth:`correction` on its own pooled grid (``res_pool`` x coarser), before the bilinear
-        upsampling to the scores' grid."""
+        upsampling to the scores' grid. ``logits``: ``scores / temperature`` if computed already."""
         B, D, h, w = scores.shape
         got = 0 if extra is None else int(extra.shape[1])
         if got < self.num_extra:
@@ -189,11 +191,16 @@ class ResidualNet(nn.Module):
                 f"got {got}"
             )
         p = int(self.config.res_pool)
-        lp = torch.log_softmax(scores / CLASSICAL.temperature, dim=1).clamp_min_(-30.0)
         hc, wc = max(1, -(-h // p)), max(1, -(-w // p))
         s = F.adaptive_avg_pool2d(scores, (hc, wc))
-        q = F.adaptive_avg_pool2d(lp, (hc, wc)) / 10.0
-        del lp
+        # the pooled classical log-posterior, pool(max(log_softmax(scores / T), -30)) / 10, as
+        # (pool(scores) / T - pool(logsumexp)) / 10: the pooling is linear and the floor never binds
+        # (ZNCC scores lie in [-1, 1], so log_softmax >= -2 / T - log D = -24.9 at D = 128), and no
+        # full-grid log-posterior volume is written
+        if logits is None:
+            logits = scores / CLASSICAL.temperature
+        lse = torch.logsumexp(logits, dim=1, keepdim=True)
+        q = (s / CLASSICAL.temperature - F.adaptive_avg_pool2d(lse, (hc, wc))) / 10.0
         inf = torch.zeros_like(s)
         inf[:, 0] = 1.0  # plane 0 is disparity 0 (infinity) for any range
         f4, f8 = self.mobilenet(ref)
@@ -229,14 +236,15 @@ class ResidualNet(nn.Module):
     def grid_logits(self, ref: Tensor, scores: Tensor, extra: Tensor | None = None) -> Tensor:
         """Classical logits (scores / temperature) + the correction, (B, D, h, w); in eval mode the
         correction times ``res_correction_scale`` (the calibration; training always runs at 1)."""
-        corr = self.pooled_correction(ref, scores, extra)
+        # the classical logits exactly as the classical matcher's (an untrained correction gives its
+        # maps bit for bit), the correction added in place (no third full-grid volume)
+        logits = scores / CLASSICAL.temperature
+        corr = self.pooled_correction(ref, scores, extra, logits)
         scale = 1.0 if self.training else float(self.config.res_correction_scale)
         if scale != 1.0:  # on the pooled grid: upsampling is linear, so this is the same product
             corr = corr * scale
-        corr = self._upsampled(corr, scores.shape[-2:])
-        # the classical logits exactly as the classical matcher's (an untrained correction gives its
-        # maps bit for bit), the correction added in place (no third full-grid volume)
-        return (scores / CLASSICAL.temperature).add_(corr)
+        up = self._upsampled(corr, scores.shape[-2:])
+        return logits + up if torch.is_grad_enabled() and up.requires_grad else logits.add_(up)
 
     def forward(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
         scores, extra = self.evidence(ref, nbrs, homographies)
