@@ -10,7 +10,9 @@ grows by 10 %), ``ratio1.3`` / ``ratio1.5`` = every 30 / 50 % (``ba_global_frame
 ``ba_global_points_ratio``),
 ``redundant`` = global BA ignoring redundant points (``mapper.ba_global_ignore_redundant_points3D``),
 ``deepmvs`` = what ``deepmvs sfm`` uses (``sfm.reconstruction.mapping_options``), ``deepmvs+...`` =
-that with one change to the local bundle adjustments (fewer images, one refinement, 10 iterations).
+that with one change (``VARIANTS``: the local bundle adjustments, the global ones' spacing and
+refinements, the colour read-back; ``deepmvs+stop36`` = the options before issue 25's last stop).
+Set ``EXTRA_SET=NAME=FOLDER`` to add a photo folder of your own as set NAME.
 ``tabletop50`` is a 50-frame training sequence, used here only as SfM input. The load average is
 printed per row.
 """
@@ -48,6 +50,8 @@ VARIANTS: dict[str, dict[str, object]] = {
     "deepmvs+ratio2": {"ba_global_frames_ratio": 2.0, "ba_global_points_ratio": 2.0},
     "deepmvs+grefine2": {"ba_global_max_refinements": 2},
     "deepmvs+nocolor": {"extract_colors": False},
+    # what `sfm` used before issue 25's last stop: every 50 % growth, colours read back by the mapper
+    "deepmvs+stop36": {"ba_global_frames_ratio": 1.5, "ba_global_points_ratio": 1.5, "extract_colors": True},
 }
 
 
