@@ -213,3 +213,36 @@ def test_the_unrefined_map_is_the_evidences_own_answer():
     generic = crf.refine(agg, image, 2.0, True, True, stride=2)
     plain = crf.refine(agg, image, 2.0, False, True)
     np.testing.assert_array_equal(generic.unrefined, plain.disparity)
+
+
+def test_large_blocks_are_reused_from_the_heap():
+    """Inside ``reused_large_allocations`` a freed 64 MB block's pages are reused by the next one
+    (glibc): allocating and touching it again costs no fresh page faults, where glibc's default maps
+    it afresh (16,384 faults of 4 KB pages, or about 550 where numpy asks for transparent huge
+    pages). In a fresh process: the thresholds persist."""
+    import subprocess
+    import sys
+
+    from deepmvs_cli.core.devices import _glibc
+
+    if _glibc() is None:
+        pytest.skip("not glibc: the allocator's thresholds are left alone")
+    code = """
+import resource
+import numpy as np
+from deepmvs_cli.core.devices import reused_large_allocations
+def faults():
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    a = np.ones(16 << 20, np.float32)  # 64 MB, above glibc's largest default mmap threshold (32 MB)
+    del a
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+faults()
+without = faults()
+with reused_large_allocations():
+    faults(), faults()  # the first two grow the heap
+    inside = faults()
+print(without, inside)
+"""
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
+    without, inside = map(int, out.split())
+    assert without > 200 and inside < 50

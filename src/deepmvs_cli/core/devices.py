@@ -72,3 +72,38 @@ def single_threaded_blas() -> Iterator[None]:
         yield
     finally:
         put(old)
+
+
+#: glibc's ``mallopt`` parameters (``<malloc.h>``)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+
+
+@functools.cache
+def _glibc() -> ctypes.CDLL | None:
+    try:
+        lib = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+    return lib if hasattr(lib, "mallopt") and hasattr(lib, "malloc_trim") else None
+
+
+@contextlib.contextmanager
+def reused_large_allocations(threshold: int = 1 << 30) -> Iterator[None]:
+    """From here on, blocks up to ``threshold`` bytes come from glibc's heap and go back to it when
+    freed, so the next view reuses their pages: by default glibc maps each block above 32 MB afresh
+    and unmaps it on free, and a view's plane volumes (27-110 MB each at 0.42 MP and 64 planes) cost
+    about 52,000 page faults a view (11 views: 684,908 faults; ``depth --jobs 1`` 8.1-8.3 s against
+    7.3-7.4 s with this). The thresholds stay for the rest of the process (glibc cannot go back to
+    its adaptive default); on leaving, the heap's free memory is given back to the system
+    (``malloc_trim``). Hand-written because neither numpy nor torch exposes the allocator's
+    thresholds; where the C library is not glibc, nothing changes."""
+    lib = _glibc()
+    if lib is None:
+        yield
+        return
+    lib.mallopt(_M_MMAP_THRESHOLD, min(int(threshold), 2**31 - 1))  # (a C int)
+    lib.mallopt(_M_TRIM_THRESHOLD, 2**31 - 1)  # no trimming on free: malloc_trim on leaving
+    try:
+        yield
+    finally:
+        lib.malloc_trim(0)

@@ -26,7 +26,7 @@ import torch
 
 from ..core import console
 from ..core.camera import Camera
-from ..core.devices import resolve_device
+from ..core.devices import resolve_device, reused_large_allocations
 from ..core.errors import DeepMVSError, InputError, PipelineError, WorkspaceError
 from ..core.images import workspace_rgb
 from ..core.settings import AGGREGATIONS, DepthOptions
@@ -297,7 +297,7 @@ def _run_per_ref(
     rep = StageReport()
     errors: list[tuple[str, bool]] = []  # (message, is an input error) of each failed view
     todo = []
-    with console.progress() as prog:
+    with console.progress() as prog, reused_large_allocations():
         task = prog.add_task(step, total=len(entries))
         for entry in entries:
             done = out_path(entry.name).exists() and not options.overwrite
