@@ -243,8 +243,7 @@ class ResidualNet(nn.Module):
         scale = 1.0 if self.training else float(self.config.res_correction_scale)
         if scale != 1.0:  # on the pooled grid: upsampling is linear, so this is the same product
             corr = corr * scale
-        up = self._upsampled(corr, scores.shape[-2:])
-        return logits + up if torch.is_grad_enabled() and up.requires_grad else logits.add_(up)
+        return logits.add_(self._upsampled(corr, scores.shape[-2:]))  # logits: fresh, gradient-free
 
     def forward(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
         scores, extra = self.evidence(ref, nbrs, homographies)

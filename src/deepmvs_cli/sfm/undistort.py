@@ -74,7 +74,7 @@ def observed_colors(image: Any, bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray
     """(point3D ids, (n, 3) float RGB) of the image's observations of 3D points, sampled bilinearly in
     its (distorted) photo at the keypoints, COLMAP's ``ExtractColorsForAllImages`` rule: pixel centres
     at +0.5, so OpenCV's coordinate is xy - 0.5."""
-    obs = [(p.point3D_id, p.xy) for p in image.points2D if p.has_point3D()]
+    obs = [(p.point3D_id, p.xy) for p in image.get_observation_points2D()]
     if not obs:
         return np.zeros(0, np.int64), np.zeros((0, 3))
     ids = np.array([o[0] for o in obs], dtype=np.int64)
@@ -98,9 +98,8 @@ def set_mean_colors(rec: Any, ids: np.ndarray, rgb: np.ndarray) -> None:
     sums = np.zeros((uniq.size, 3))
     np.add.at(sums, inv, rgb)
     mean = np.clip(np.rint(sums / np.bincount(inv)[:, None]), 0, 255).astype(np.uint8)
-    for pid, c in zip(uniq.tolist(), mean, strict=True):
-        if pid in rec.points3D:
-            rec.points3D[pid].color = c
+    for pid, c in zip(uniq.tolist(), mean, strict=True):  # every id is one of the model's points
+        rec.points3D[pid].color = c
 
 
 def _write(path: Path, img: np.ndarray) -> None:

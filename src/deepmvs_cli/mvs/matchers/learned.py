@@ -130,7 +130,7 @@ class DeepMVSMatcher:
             self.vgg_file = load_vgg19(self.net, vgg_weights)
         self.net.eval().requires_grad_(False)
         for stem in [m for m in self.net.modules() if isinstance(m, MobileNetV2Stem)]:
-            stem.fold_batch_norm()  # inference only: 0.30 -> 0.17 s for a 486 x 864 reference, one core
+            stem.fold_batch_norm()  # inference only: 0.14 -> 0.067 s for a 486 x 864 reference, one core
         if self.net.config.arch == "residual" and mode != "full":
             raise InputError("the residual model runs on the whole image (no --mode tiled)")
         if self.device is not None:
