@@ -71,6 +71,10 @@ class SampleOptions:
     select_wide_prob: float = 0.0
     fixed_range_prob: float = 0.3
     fixed_range: tuple[float, float] = (0.5, 4.0)
+    # with this probability the whole sample is mirrored left-right (every view, the labels and the
+    # homographies): the geometry of a mirrored world, as consistent as the original; more variety
+    # from few real scenes. Drawn last, so a mirrored sample is exactly the flip of the plain one.
+    mirror_prob: float = 0.0
 
 
 # --------------------------------------------------------------------------------------------------
@@ -370,7 +374,7 @@ def draw_sample(
             [crop_homographies(fr.camera, f.camera, max_disp, opt.num_planes, x0, y0) for f in nbr_frames]
         )
         ref_full = _to_tensor(photometric(fr.image, rng, opt))
-        return {
+        sample = {
             "ref": ref_full[:, y0 : y0 + h, x0 : x0 + w].clone(),
             "ref_full": ref_full,
             "crop_offset": torch.tensor([y0, x0], dtype=torch.int64),
@@ -383,7 +387,32 @@ def draw_sample(
             "ref_index": torch.tensor(r, dtype=torch.int64),
             "nbr_index": torch.tensor(nbr_idx, dtype=torch.int64),
         }
+        if opt.mirror_prob > 0 and rng.random() < opt.mirror_prob:
+            sample = mirror_sample(sample)
+        return sample
     return None
+
+
+def _mirror_matrix(width: int) -> np.ndarray:
+    """u -> width - 1 - u in the array-index convention (pixel centres at integers); its own inverse."""
+    return np.array([[-1.0, 0.0, width - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def mirror_sample(sample: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The sample of the left-right mirrored world: every image flipped, the crop's origin mirrored and
+    each homography ``M_nbr @ H @ M_crop`` (crop pixel -> neighbour pixel in the flipped images)."""
+    h, w = sample["label"].shape
+    W = sample["ref_full"].shape[-1]
+    Wn = sample["nbrs"].shape[-1]
+    y0, x0 = (int(v) for v in sample["crop_offset"])
+    hom = sample["homographies"].double().numpy()
+    hom = _mirror_matrix(Wn) @ hom @ _mirror_matrix(w)
+    out = dict(sample)
+    for k in ("ref", "ref_full", "nbrs", "label", "disparity", "valid"):
+        out[k] = sample[k].flip(-1).contiguous()
+    out["crop_offset"] = torch.tensor([y0, W - x0 - w], dtype=torch.int64)
+    out["homographies"] = torch.from_numpy(hom.astype(np.float32))
+    return out
 
 
 def collate(samples: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:

@@ -129,6 +129,7 @@ def holdout_batches(
         options,
         patch=tuple(patch) if patch else options.patch,
         photometric=False,
+        mirror_prob=0.0,
         fixed_range_prob=0.0,
         select_wide_prob=1.0 if wide else 0.0,  # fixed whatever the training draws
         crop_position="uniform",  # (the rule's random draws differ even where the crop is the frame)
@@ -159,6 +160,7 @@ def validation_batches(
         options,
         patch=tuple(patch) if patch else options.patch,
         photometric=False,
+        mirror_prob=0.0,
         max_disp_std=0.0,
     )
     out = []

@@ -91,6 +91,7 @@ class TrainConfig:
     select_pool: int = 2
     select_wide_prob: float = 0.0
     fixed_range_prob: float = 0.3
+    mirror_prob: float = 0.0  # left-right mirrored samples (sampling.SampleOptions.mirror_prob)
     fixed_range: tuple[float, float] = (0.5, 4.0)
     crop_neighbors: bool = False  # lite: crop each neighbour to the region the patch can warp from
     # synthetic generator
