@@ -47,3 +47,48 @@ def test_the_mirrored_homographies_give_the_mirrored_plane_sweep_evidence():
     with torch.no_grad():
         c = net(mirrored["ref"][None], mirrored["nbrs"][None], plain["homographies"][None])
     assert float((c - a.flip(-1)).abs().mean()) > 0.1
+
+
+def test_the_shading_darkens_the_same_surfaces_in_every_view():
+    """``aug_shade_prob``: one smooth field on the reference, in [m, 1] with m from ``aug_shade_min``,
+    carried into each neighbour so that a reference pixel on the median label plane and its image in
+    the neighbour are shaded alike."""
+    from deepmvs_cli.learning.sampling import _shades, crop_homographies, disparity_to_label, shade_field
+
+    opt = SampleOptions(num_planes=32, aug_shade_min=(0.2, 0.2))
+    rng = np.random.default_rng(5)
+    f = shade_field((60, 80), rng, opt)
+    assert f.shape == (60, 80) and f.dtype == np.float32
+    assert abs(float(f.min()) - 0.2) < 1e-5 and abs(float(f.max()) - 1.0) < 1e-5
+    assert float(np.abs(np.diff(f, axis=1)).max()) < 0.1  # smooth: no step between pixels
+
+    seq = synth_sequence(11, SynthOptions(size=(72, 96)))
+    ref, nbr = seq.frame(0), seq.frame(1)
+    max_disp = float(ref.disparity[ref.valid].max()) * 1.2
+    label = np.where(ref.valid, disparity_to_label(ref.disparity, max_disp, 32), -1)
+    hom = crop_homographies(ref.camera, nbr.camera, max_disp, 32, 0, 0)[None]
+    shades = _shades(ref, [nbr], hom, label, 0, 0, np.random.default_rng(1), opt)
+    assert len(shades) == 2 and shades[1].shape == nbr.valid.shape
+    k = int(np.median(label[label >= 0]))
+    ys, xs = np.nonzero(label == k)
+    p = hom[0, k] @ np.stack([xs, ys, np.ones_like(xs)]).astype(np.float64)
+    u, v = p[0] / p[2], p[1] / p[2]
+    inside = (u >= 0) & (u <= 95) & (v >= 0) & (v <= 71)
+    assert inside.sum() > 20
+    got = shades[1][np.round(v[inside]).astype(int), np.round(u[inside]).astype(int)]
+    want = shades[0][ys[inside], xs[inside]]
+    assert float(np.median(np.abs(got - want))) < 0.03
+    # an unrelated field would not agree so well
+    other = shade_field((72, 96), np.random.default_rng(9), opt)[
+        np.round(v[inside]).astype(int), np.round(u[inside]).astype(int)
+    ]
+    assert float(np.median(np.abs(other - want))) > 0.05
+
+
+def test_a_shaded_sample_is_darker_and_draws_the_same_crop():
+    plain_opt = dict(patch=(48, 64), num_planes=16, min_neighbors=2, max_neighbors=2)
+    seq = synth_sequence(11, SynthOptions(size=(72, 96)))
+    a = draw_sample(seq, 2, np.random.default_rng(3), SampleOptions(**plain_opt))
+    b = draw_sample(seq, 2, np.random.default_rng(3), SampleOptions(**plain_opt, aug_shade_prob=1.0))
+    assert torch.equal(a["label"], b["label"]) and torch.equal(a["crop_offset"], b["crop_offset"])
+    assert float(b["ref_full"].mean()) < float(a["ref_full"].mean()) - 0.05

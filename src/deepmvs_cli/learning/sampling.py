@@ -75,6 +75,12 @@ class SampleOptions:
     # homographies): the geometry of a mirrored world, as consistent as the original; more variety
     # from few real scenes. Drawn last, so a mirrored sample is exactly the flip of the plain one.
     mirror_prob: float = 0.0
+    # with this probability a smooth shading field darkens parts of the scene (down to a factor drawn
+    # in ``aug_shade_min``) before the other augmentations, so the noise then lies on dark regions as a
+    # camera's does in shadow; drawn on the reference and carried into each neighbour through the
+    # homography of the crop's median label plane (the same surfaces shaded in every view, as a shadow)
+    aug_shade_prob: float = 0.0
+    aug_shade_min: tuple[float, float] = (0.12, 0.5)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -268,12 +274,29 @@ def crop_homographies(
     return sweep_homographies(ref, nbr, plane_disparities(max_disparity, num_planes)) @ T
 
 
-def photometric(image: np.ndarray, rng: np.random.Generator, opt: SampleOptions) -> np.ndarray:
-    """Per-view exposure / white balance / gamma / offset / blur / noise. uint8 -> float32 in [0, 1]."""
+def shade_field(shape: tuple[int, int], rng: np.random.Generator, opt: SampleOptions) -> np.ndarray:
+    """(H, W) float32 in [m, 1]: a smooth random shading (a 3 x 4 grid of Gaussian draws, upsampled
+    bicubically), scaled so that its darkest point is the factor m drawn in ``aug_shade_min``."""
+    H, W = shape
+    g = rng.standard_normal((3, 4)).astype(np.float32)
+    f = cv2.resize(g, (W, H), interpolation=cv2.INTER_CUBIC)
+    lo, hi = float(f.min()), float(f.max())
+    m = float(rng.uniform(*opt.aug_shade_min))
+    t = (f - lo) / max(hi - lo, 1e-6)  # 0 at the darkest point, 1 at the brightest
+    return np.exp(np.float32(np.log(m)) * (1.0 - t)).astype(np.float32)
+
+
+def photometric(
+    image: np.ndarray, rng: np.random.Generator, opt: SampleOptions, shade: np.ndarray | None = None
+) -> np.ndarray:
+    """Per-view shading (``shade``, (H, W) factors) / exposure / white balance / gamma / offset / blur /
+    noise. uint8 -> float32 in [0, 1]."""
     x = image.astype(np.float32)
     x *= np.float32(1.0 / 255.0)
     if not opt.photometric:
         return x
+    if shade is not None:
+        x *= shade[..., None]
     gamma = np.exp(rng.uniform(np.log(opt.aug_gamma[0]), np.log(opt.aug_gamma[1])))
     np.power(x, np.float32(gamma), out=x)
     gain = rng.uniform(*opt.aug_gain) * np.clip(rng.normal(1.0, opt.aug_channel, 3), 0.7, 1.3)
@@ -373,12 +396,20 @@ def draw_sample(
         hom = np.stack(
             [crop_homographies(fr.camera, f.camera, max_disp, opt.num_planes, x0, y0) for f in nbr_frames]
         )
-        ref_full = _to_tensor(photometric(fr.image, rng, opt))
+        shades: list[np.ndarray | None] = [None] * (1 + len(nbr_frames))
+        if opt.photometric and opt.aug_shade_prob > 0 and rng.random() < opt.aug_shade_prob:
+            shades = _shades(fr, nbr_frames, hom, label, x0, y0, rng, opt)
+        ref_full = _to_tensor(photometric(fr.image, rng, opt, shades[0]))
         sample = {
             "ref": ref_full[:, y0 : y0 + h, x0 : x0 + w].clone(),
             "ref_full": ref_full,
             "crop_offset": torch.tensor([y0, x0], dtype=torch.int64),
-            "nbrs": torch.stack([_to_tensor(photometric(f.image, rng, opt)) for f in nbr_frames]),
+            "nbrs": torch.stack(
+                [
+                    _to_tensor(photometric(f.image, rng, opt, sh))
+                    for f, sh in zip(nbr_frames, shades[1:], strict=True)
+                ]
+            ),
             "homographies": torch.from_numpy(hom.astype(np.float32)),
             "label": torch.from_numpy(label.astype(np.int64)),
             "disparity": torch.from_numpy(np.where(vc, dc, 0.0).astype(np.float32)),
@@ -391,6 +422,32 @@ def draw_sample(
             sample = mirror_sample(sample)
         return sample
     return None
+
+
+def _shades(
+    fr: Frame,
+    nbr_frames: Sequence[Frame],
+    hom: np.ndarray,
+    label: np.ndarray,
+    x0: int,
+    y0: int,
+    rng: np.random.Generator,
+    opt: SampleOptions,
+) -> list[np.ndarray | None]:
+    """The reference's :func:`shade_field` and its warps into each neighbour through the homography
+    of the crop's median label plane (neighbour pixels outside the reference take its border)."""
+    ref = shade_field(fr.valid.shape, rng, opt)
+    labels = label[label >= 0]
+    k = int(np.median(labels)) if labels.size else opt.num_planes // 2
+    T_inv = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])  # full ref -> crop pixels
+    out: list[np.ndarray | None] = [ref]
+    for n, f in enumerate(nbr_frames):
+        Hn, Wn = f.valid.shape
+        M = hom[n, min(k, hom.shape[1] - 1)] @ T_inv  # full ref pixel -> neighbour pixel
+        out.append(
+            cv2.warpPerspective(ref, M, (Wn, Hn), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        )
+    return out
 
 
 def _mirror_matrix(width: int) -> np.ndarray:

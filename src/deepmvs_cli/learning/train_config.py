@@ -92,6 +92,8 @@ class TrainConfig:
     select_wide_prob: float = 0.0
     fixed_range_prob: float = 0.3
     mirror_prob: float = 0.0  # left-right mirrored samples (sampling.SampleOptions.mirror_prob)
+    aug_shade_prob: float = 0.0  # smooth shadows shared by the views (sampling.SampleOptions)
+    aug_shade_min: tuple[float, float] = (0.12, 0.5)
     fixed_range: tuple[float, float] = (0.5, 4.0)
     crop_neighbors: bool = False  # lite: crop each neighbour to the region the patch can warp from
     # synthetic generator
