@@ -230,6 +230,28 @@ def test_validation_scores_after_the_crf_and_probes_logit_scales():
     assert cls["abs_rel"] == validate_refined(build_model("residual"), batches, dev)["abs_rel"]
 
 
+def test_validation_scores_the_dark_pixels_apart():
+    """``dark_abs_rel`` / ``dark_gross``: the pooled errors of the pixels whose 7 x 7 mean grey is below
+    0.1 (``dark_mask``), reported only where a sample has such pixels."""
+    from deepmvs_cli.learning.validation import dark_mask, depth_errors, validate_refined
+
+    rgb = np.full((20, 30, 3), 200, np.uint8)
+    rgb[:, :12] = 10  # a dark left part: its 7 x 7 mean stays dark until the window meets bright pixels
+    m = dark_mask(rgb)
+    assert m[:, :9].all() and not m[:, 9:].any()
+    e = depth_errors(np.array([0.5, 0.0, 0.25]), np.array([0.5, 0.5, 0.5]))
+    assert e[0] == 0.0 and np.isinf(e[1]) and e[2] == pytest.approx(1.0)  # z 4 against 2: 100 % off
+
+    torch.manual_seed(0)
+    net = build_model("residual")
+    batches = [_scored_batch(0)]
+    assert "dark_abs_rel" not in validate_refined(net, batches, torch.device("cpu"), classical=True)
+    batches[0]["ref"][:, :, :, :20] = -0.47  # (grey 8 of 255) the left 20 columns of both samples dark
+    out = validate_refined(net, batches, torch.device("cpu"), classical=True)
+    assert 14 / 64 <= out["dark"] <= 20 / 64  # about 17 of the 64 columns after the 7 x 7 mean
+    assert 0.0 <= out["dark_gross"] <= 1.0 and 0.0 < out["dark_abs_rel"] <= 10.0
+
+
 def _two_neighbours_one_leaving():
     """Two neighbours: 0 sees every plane, 1 is shifted so far at the last planes that the window falls
     outside it. (ref, nbrs, hom, the sweep of batch item 0)."""

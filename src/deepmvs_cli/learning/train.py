@@ -507,7 +507,10 @@ class _Run:
                 f"(classical {last_val.get('hold_classical_gross', float('nan')):.3f}), among the "
                 f"{last_val.get('hold_crf_unseen', float('nan')):.3f} no neighbour sees "
                 f"{last_val.get('hold_crf_gross_unseen', float('nan')):.3f} "
-                f"(classical {last_val.get('hold_classical_gross_unseen', float('nan')):.3f})"
+                f"(classical {last_val.get('hold_classical_gross_unseen', float('nan')):.3f}); on the "
+                f"{last_val.get('hold_crf_dark', float('nan')):.3f} dark pixels abs_rel "
+                f"{last_val.get('hold_crf_dark_abs_rel', float('nan')):.4f} "
+                f"(classical {last_val.get('hold_classical_dark_abs_rel', float('nan')):.4f})"
                 if "hold_crf_abs_rel" in last_val
                 else ""
             )

@@ -41,6 +41,11 @@ LOG_COLUMNS = (
     "hold_crf_unseen",
     "hold_crf_gross_unseen",
     "hold_classical_gross_unseen",
+    "hold_crf_dark",
+    "hold_crf_dark_abs_rel",
+    "hold_classical_dark_abs_rel",
+    "hold_crf_dark_gross",
+    "hold_classical_dark_gross",
 )
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -137,6 +138,24 @@ def _disparity_metrics(disp: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> d
     return m if m.get("n", 0) else None
 
 
+DARK_GREY = 0.1  # mean grey (in [0, 1], 7 x 7 pixels) below which a pixel counts as dark
+
+
+def dark_mask(rgb: np.ndarray) -> np.ndarray:
+    """(H, W) pixels whose 7 x 7 mean grey (``rgb`` uint8) is below :data:`DARK_GREY`: shadows and
+    unlit corners, where the shipped correction did worse than the classical evidence while it did
+    better at every other brightness (docs/experiments.md "Dark pixels")."""
+    grey = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+    return cv2.blur(grey, (7, 7)) < DARK_GREY
+
+
+def depth_errors(disp: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Per-pixel |z - z_gt| / z_gt of predicted and GT disparities (GT > 0); inf where disp is 0."""
+    d, g = disp.astype(np.float64), gt.astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(d > 0, np.abs(g - d) / np.maximum(d, 1e-300), np.inf)
+
+
 def gross_share(disp: np.ndarray, gt: np.ndarray, valid: np.ndarray, limit: float = 0.5) -> float | None:
     """Share of the pixels with a finite GT depth (``valid``, GT disparity > 0) whose predicted depth is
     off by more than ``limit`` of the GT depth (a prediction at infinity counts as off): the gross
@@ -257,6 +276,7 @@ def validate_refined(
     gross: list[float] = []
     unseen: list[float] = []
     gross_unseen: list[tuple[float, int]] = []  # (gross share, pixels) per sample: pooled over pixels
+    dark_rel: list[np.ndarray] = []  # per-pixel relative depth errors on dark pixels (dark_mask), pooled
     for b in batches:
         b = to_device(b, device)
         scores, visible = model.evidence(b["ref"], b["nbrs"], b["homographies"])
@@ -282,6 +302,9 @@ def validate_refined(
                     g = gross_share(res.disparity, gt, valid)
                     if g is not None:
                         gross.append(g)
+                    dark = dark_mask(rgb) & valid & (gt > 0)
+                    if dark.any():
+                        dark_rel.append(depth_errors(res.disparity[dark], gt[dark]))
                     if visible is not None:
                         # the label rule on the GT (the batch's "label" is -1 outside the crop's valid GT)
                         lab = disparity_to_label(gt, float(b["max_disparity"][i]), logits.shape[1])
@@ -302,6 +325,11 @@ def validate_refined(
         "far": float(np.mean(far)) if far else float("nan"),
         "gross": float(np.mean(gross)) if gross else float("nan"),
     }
+    if dark_rel:
+        e = np.concatenate(dark_rel)
+        out["dark"] = e.size / max(1, sum(int((b["valid"] & (b["disparity"] > 0)).sum()) for b in batches))
+        out["dark_abs_rel"] = float(np.minimum(e, 10.0).mean())  # (an answer at infinity counts 10)
+        out["dark_gross"] = float((e > 0.5).mean())
     if unseen:
         n = sum(k for _, k in gross_unseen)
         out["unseen"] = float(np.mean(unseen))
