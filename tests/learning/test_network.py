@@ -334,6 +334,18 @@ def test_lite_matcher_without_weights_says_how_to_pass_them(monkeypatch):
         DeepMVSMatcher("no/such/file.pt")
 
 
+def test_the_python_default_matcher_is_the_command_lines():
+    """``get_matcher("deepmvs")`` without a model is the shipped residual network, as ``deepmvs depth``
+    (it was the old ``lite`` for Python callers)."""
+    from deepmvs_cli.core.settings import DEFAULT_MODEL
+    from deepmvs_cli.mvs.matchers.learned import ResidualMatcher, shipped_weights
+
+    assert DEFAULT_MODEL == "residual"
+    m = get_matcher("deepmvs")
+    assert isinstance(m, ResidualMatcher) and m.config.arch == "residual"
+    assert shipped_weights() is not None and shipped_weights().stem == "residual"
+
+
 def test_lite_matcher_log_probs_and_stored_sweep(tmp_path):
     torch.manual_seed(0)
     path = W.save_weights(build_model("lite", num_planes=4), tmp_path / "lite.pt", {})

@@ -37,6 +37,7 @@ import torch
 
 from ...core.devices import resolve_device
 from ...core.errors import InputError
+from ...core.settings import DEFAULT_MODEL
 from ...learning.backbones import MobileNetV2Stem
 from ...learning.grids import translation_matrix
 from ...learning.model_config import MODEL_PRESETS, VGG_INPUTS
@@ -49,7 +50,7 @@ MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 MODES = ("tiled", "full")
 
 
-def shipped_weights(preset: str = "lite") -> Path | None:
+def shipped_weights(preset: str = DEFAULT_MODEL) -> Path | None:
     """The weights shipped with the package for ``preset`` (``models/<preset>.safetensors`` or ``.pt``)."""
     for ext in (".pt", ".safetensors"):
         p = MODELS_DIR / f"{preset}{ext}"
@@ -89,10 +90,11 @@ class DeepMVSMatcher:
     """DeepMVS network inference for the matcher slot (see the module docstring).
 
     Args:
-        model: a preset name ("lite", "paper", "paper-stage1") or the PATH of a weights file (ours, which
-            carries its config, or the authors' ``DeepMVS_final.model``).
-        weights: weights for a preset name (default: the shipped ``models/lite.*`` for "lite"; no
-            weights are shipped for the paper presets).
+        model: a preset name ("residual", the default as on the command line; "lite", "lite2", "paper",
+            "paper-stage1") or the PATH of a weights file (ours, which carries its config, a checkpoint
+            of ``deepmvs train``, or the authors' ``DeepMVS_final.model``).
+        weights: weights for a preset name (default: the shipped ``models/<preset>.*``, shipped for
+            "residual" and "lite"; none are shipped for the paper presets).
         device: "cpu", "cuda", "auto" or None (= the sweep's device).
         mode: "full" (default) or "tiled" -- the paper presets' inference; the lite always runs whole-image.
         vgg_weights: torchvision VGG-19 file (paper stage 2; default: the torch hub cache).
@@ -105,7 +107,7 @@ class DeepMVSMatcher:
 
     def __init__(
         self,
-        model: str | Path = "lite",
+        model: str | Path = DEFAULT_MODEL,
         weights: Path | str | None = None,
         device: str | torch.device | None = None,
         mode: str = "full",
