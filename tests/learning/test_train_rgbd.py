@@ -176,10 +176,15 @@ def test_a_residual_run_scores_the_held_out_sequence_after_the_crf(tmp_path, roo
     torch.manual_seed(0)
     net = build_model("residual")
     torch.nn.init.normal_(net.out.weight, std=0.2)
-    cfg = _holdout_cfg(root, model="residual", lr=1e-6)
+    cfg = _holdout_cfg(root, model="residual", lr=1e-6, holdout_wide=True)
     v = train(cfg, tmp_path / "run", model=net, validation=[]).validation
     for k in ("hold_crf_abs_rel", "hold_classical_abs_rel", "hold_crf_best_abs_rel"):
         assert np.isfinite(v[k]), k
+    # the same frames with wide neighbours: other samples, so other scores (classical too)
+    for k in ("hold_wide_crf_abs_rel", "hold_wide_classical_abs_rel"):
+        assert np.isfinite(v[k]), k
+    assert v["hold_wide_classical_abs_rel"] != v["hold_classical_abs_rel"]
+    assert 0.0 <= v["hold_wide_crf_unseen"] <= 1.0
     for k in (
         "hold_crf_far",
         "hold_classical_far",
@@ -200,6 +205,8 @@ def test_a_residual_run_scores_the_held_out_sequence_after_the_crf(tmp_path, roo
         "hold_crf_gross",
         "hold_crf_unseen",
         "hold_crf_gross_unseen",
+        "hold_wide_crf_abs_rel",
+        "hold_wide_classical_abs_rel",
     } <= set(header)
 
 

@@ -184,6 +184,8 @@ class _Run:
         self.final_loss: float | None = None
         self.best_path = out / "best.pt"
         self.classical_score: dict[str, float] | None = None
+        self.classical_wide: dict[str, float] | None = None
+        self.holdout_wide: list[dict[str, Any]] = []
         self.window: dict[str, list[float]] = {
             k: [] for k in ("loss", "acc", "within2", "grad_norm", "data_s", "step_s", "unseen", "corr_ms")
         }
@@ -226,6 +228,8 @@ class _Run:
             )
         run.validation = validation or []
         run.holdout = config_holdout_batches(config, run.sample_opt) if config.holdout else []
+        if config.holdout and config.holdout_wide and config.model == "residual":
+            run.holdout_wide = config_holdout_batches(config, run.sample_opt, wide=True)
         run.log = TrainLog(out, run.step if run.ck is not None else None)
         run.best = run.extra.get("best_validation")
         if run.ck is not None and run.best is not None and _validation_changed(run.ck["config"], config):
@@ -476,6 +480,14 @@ class _Run:
                 rv = validate_refined(self.scored, self.holdout, self.device, scales=SCALE_PROBES)
                 last_val.update({f"hold_crf_{k}": v for k, v in rv.items()})
                 last_val.update({f"hold_classical_{k}": v for k, v in self.classical_score.items()})
+                if self.holdout_wide:
+                    if self.classical_wide is None:
+                        self.classical_wide = validate_refined(
+                            self.scored, self.holdout_wide, self.device, True
+                        )
+                    ww = validate_refined(self.scored, self.holdout_wide, self.device)
+                    last_val.update({f"hold_wide_crf_{k}": v for k, v in ww.items()})
+                    last_val.update({f"hold_wide_classical_{k}": v for k, v in self.classical_wide.items()})
         self.last_val = last_val
         self.log.write(
             {"step": self.step, "time_s": round(time.perf_counter() - self.t_start, 2), **last_val}
@@ -511,6 +523,12 @@ class _Run:
                 f"{last_val.get('hold_crf_dark', float('nan')):.3f} dark pixels abs_rel "
                 f"{last_val.get('hold_crf_dark_abs_rel', float('nan')):.4f} "
                 f"(classical {last_val.get('hold_classical_dark_abs_rel', float('nan')):.4f})"
+                + (
+                    f"; wide neighbours {last_val['hold_wide_crf_abs_rel']:.4f} "
+                    f"(classical {last_val['hold_wide_classical_abs_rel']:.4f})"
+                    if "hold_wide_crf_abs_rel" in last_val
+                    else ""
+                )
                 if "hold_crf_abs_rel" in last_val
                 else ""
             )

@@ -41,6 +41,9 @@ class TrainConfig:
     data_weights: tuple[float, ...] | None = None
     holdout: str | None = None  # a posed-rgbd sequence (folder name) kept out of training, validated on
     holdout_samples: int = 12
+    # residual runs: also score the held-out frames with neighbours drawn from every overlapping frame
+    # (benchmarks/holdout_wide.py's "wide"), where the multi-view sets' gross errors lie
+    holdout_wide: bool = False
     # optimisation
     steps: int = cli_field(320_000, "--steps", min=0, help="Optimisation steps.")
     batch_size: int = cli_field(1, "--batch-size", min=1, help="Samples per step.")
@@ -325,6 +328,9 @@ TRAIN_PRESETS["residual"] = replace(
     holdout_samples=20,
     val_patch=(192, 256),
     holdout_patch=(480, 640),  # whole frames (docs/experiments.md "Logit scale")
+    # from stop 38 (step 28000 legs): the wide held-out score at every validation; every leg from
+    # 28000 drifted there long before the best-neighbour score moved (docs/experiments.md)
+    holdout_wide=True,
     plane_range=(48, 128),
     sequence_weighting="sqrt",  # 7-Scenes is 63 % of the real frames
     image_size=(480, 640),  # the product's scale (maps up to 0.52 MP), not lite2's 240 x 320

@@ -46,6 +46,13 @@ LOG_COLUMNS = (
     "hold_classical_dark_abs_rel",
     "hold_crf_dark_gross",
     "hold_classical_dark_gross",
+    "hold_wide_crf_abs_rel",
+    "hold_wide_classical_abs_rel",
+    "hold_wide_crf_gross",
+    "hold_wide_classical_gross",
+    "hold_wide_crf_unseen",
+    "hold_wide_crf_gross_unseen",
+    "hold_wide_classical_gross_unseen",
 )
 
 
