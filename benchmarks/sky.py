@@ -28,7 +28,7 @@ from deepmvs_cli.sfm.select import run_select
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--model", default=None, help="deepmvs weights (default: the shipped residual weights, as depth)")
+    ap.add_argument("--model", default=None, help="deepmvs weights (default: the shipped residual)")
     ap.add_argument("--seeds", default="11,12,13")
     args = ap.parse_args()
     print(f"{'seed':>4s} {'method':9s} {'sky->0':>7s} {'scene->0':>8s} {'abs_rel':>8s} {'a1':>6s}")
