@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -165,6 +166,26 @@ def test_empty_folder_and_no_images(tmp_path):
     with pytest.raises(InputError, match="no images in"):
         run_sfm(tmp_path / "img", ws, SfmOptions(overwrite=True))
     assert _snapshot(ws.root) == before
+
+
+def test_phone_formats_colmap_cannot_read_are_named_with_the_fix(tmp_path, capsys):
+    """An iPhone's HEIC photos (or camera raw) are neither silently skipped nor a bare 'no images'."""
+    from deepmvs_cli.sfm.reconstruction import list_images
+
+    img = tmp_path / "img"
+    img.mkdir()
+    for i in range(3):
+        (img / f"IMG_{i:04d}.HEIC").write_bytes(b"not decoded")
+    ws, before = _sentinel_workspace(tmp_path / "ws")
+    with pytest.raises(InputError, match=r"3 HEIC photos .*convert them to JPEG") as e:
+        run_sfm(img, ws, SfmOptions(overwrite=True))
+    assert "\n" not in str(e.value) and "IMG_0000.HEIC" in str(e.value)
+    assert _snapshot(ws.root) == before
+    cv2.imwrite(str(img / "a.jpg"), np.zeros((8, 8, 3), np.uint8))
+    (img / "b.dng").write_bytes(b"raw")
+    assert list_images(img) == ["a.jpg"]
+    err = capsys.readouterr().err
+    assert "skipping 4 DNG/HEIC photos" in err and "convert them to JPEG" in err
 
 
 def test_listing_is_recursive_and_case_insensitive(tmp_path):

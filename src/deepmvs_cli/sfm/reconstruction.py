@@ -53,6 +53,14 @@ from .known_poses import database_image_names, load_known_poses, write_database_
 from .undistort import undistort_model
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
+#: photo formats COLMAP's image reader does not take: an iPhone's default HEIC, AVIF, camera raw
+UNREADABLE_PHOTO_EXTENSIONS = (
+    ".heic", ".heif", ".avif", ".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2",
+)  # fmt: skip
+CONVERT_HINT = (
+    "convert them to JPEG first (e.g. `heif-convert IMG.HEIC IMG.jpg` from libheif, `sips -s format "
+    "jpeg` on macOS, or a raw developer), or set the phone's camera format to Most Compatible"
+)
 #: Minimum triangulation angle (degrees) with known poses: small-baseline pairs (video frames, DeMoN-style
 #: pairs at 0.5-1 degree) still get points; the range rule's 99th percentile tolerates the noisier ones.
 KNOWN_POSES_MIN_ANGLE = 0.25
@@ -164,15 +172,28 @@ def list_images(images_dir: Path) -> list[str]:
         raise InputError(f"image folder {images_dir} does not exist: pass the folder that holds your photos")
     if not images_dir.is_dir():
         raise InputError(f"{images_dir} is not a folder: pass the folder that holds your photos")
+    files = [p for p in images_dir.rglob("*") if p.is_file()]
     names = sorted(
-        p.relative_to(images_dir).as_posix()
-        for p in images_dir.rglob("*")
-        if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file()
+        p.relative_to(images_dir).as_posix() for p in files if p.suffix.lower() in IMAGE_EXTENSIONS
     )
+    other = sorted(
+        p.relative_to(images_dir).as_posix() for p in files if p.suffix.lower() in UNREADABLE_PHOTO_EXTENSIONS
+    )
+    kinds = "/".join(sorted({Path(n).suffix.lower()[1:].upper() for n in other}))
     if not names:
+        if other:
+            raise InputError(
+                f"no readable images in {images_dir}: {plural(len(other), kinds + ' photo')} "
+                f"({name_list(other, 3)}), which COLMAP cannot read; {CONVERT_HINT}"
+            )
         raise InputError(
             f"no images in {images_dir}: expected {'/'.join(e[1:] for e in IMAGE_EXTENSIONS)} files "
             "(subfolders are searched too)"
+        )
+    if other:
+        con.warn(
+            f"sfm: skipping {plural(len(other), kinds + ' photo')} in {images_dir} that COLMAP cannot read "
+            f"({name_list(other, 3)}); {CONVERT_HINT}"
         )
     return names
 
