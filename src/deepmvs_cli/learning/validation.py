@@ -144,7 +144,7 @@ DARK_GREY = 0.1  # mean grey (in [0, 1], 7 x 7 pixels) below which a pixel count
 def dark_mask(rgb: np.ndarray) -> np.ndarray:
     """(H, W) pixels whose 7 x 7 mean grey (``rgb`` uint8) is below :data:`DARK_GREY`: shadows and
     unlit corners, where the shipped correction did worse than the classical evidence while it did
-    better at every other brightness (docs/experiments.md "Dark pixels")."""
+    better at every other brightness (docs/experiments.md "Dark pixels, mirrored samples and shadows")."""
     grey = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
     return cv2.blur(grey, (7, 7)) < DARK_GREY
 
