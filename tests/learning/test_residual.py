@@ -169,6 +169,51 @@ def test_the_correction_scale_applies_at_inference_only_and_travels_with_the_wei
         dataclasses.replace(net.config, res_correction_scale=1.5)
 
 
+def test_the_dark_gate_fades_the_correction_in_dark_cells_at_inference_only(tmp_path):
+    import dataclasses
+
+    from deepmvs_cli.learning.residual import dark_gate
+    from deepmvs_cli.learning.weights import load_weights
+
+    # the gate itself: the mean grey of each cell, ramped between lo and hi
+    ref = torch.full((1, 3, 8, 8), -0.5)  # black
+    ref[..., 4:] = 0.5  # the right half white
+    ref[..., :4, :4] = 0.15 - 0.5  # the top-left quarter at grey 0.15
+    g = dark_gate(ref, (2, 2), 0.1, 0.2)
+    assert g.shape == (1, 1, 2, 2)
+    assert torch.allclose(g[0, 0], torch.tensor([[0.5, 1.0], [0.0, 1.0]]), atol=1e-5)
+
+    torch.manual_seed(0)
+    net = build_model("residual")
+    torch.nn.init.normal_(net.out.weight, std=0.1)
+    ref, nbrs, hom = _batch()
+    ref = ref.clone()
+    ref[..., :, : ref.shape[-1] // 2] = ref[..., :, : ref.shape[-1] // 2] * 0.05 - 0.47  # a dark left half
+    with torch.no_grad():
+        scores, visible = net.evidence(ref, nbrs, hom)
+        net.eval()
+        full = net.grid_logits(ref, scores, visible)
+        net.config = dataclasses.replace(net.config, res_dark_lo=0.1, res_dark_hi=0.2)
+        gated = net.grid_logits(ref, scores, visible)
+        classical = scores / net.classical_temperature
+        w = classical.shape[-1]  # the matching grid's width
+        # the dark half gets the classical logits, the bright half the corrected ones
+        assert torch.allclose(gated[..., : w // 4], classical[..., : w // 4], atol=1e-5)
+        assert not torch.allclose(full[..., : w // 4], classical[..., : w // 4], atol=1e-3)
+        assert torch.allclose(gated[..., -w // 4 :], full[..., -w // 4 :], atol=1e-5)
+        net.train()  # training runs without the calibrations
+        assert torch.equal(net.grid_logits(ref, scores, visible), full)
+    net.eval()
+    save_weights(net, tmp_path / "w.pt", {})
+    loaded, _ = load_weights(tmp_path / "w.pt")
+    assert (loaded.config.res_dark_lo, loaded.config.res_dark_hi) == (0.1, 0.2)
+    m = get_matcher("deepmvs", model=str(tmp_path / "w.pt"))
+    sweep = sweep_from_batch(ref[0], nbrs[0], hom[0])
+    assert torch.allclose(m.grid_logits(sweep), gated[0], atol=1e-4)
+    with pytest.raises(ValueError, match="dark gate"):
+        dataclasses.replace(net.config, res_dark_lo=0.3, res_dark_hi=0.2)
+
+
 def test_a_train_checkpoint_loads_as_weights(tmp_path):
     from deepmvs_cli.learning.checkpoints import save_checkpoint
     from deepmvs_cli.learning.train_config import TRAIN_PRESETS

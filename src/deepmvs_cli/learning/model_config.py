@@ -146,6 +146,14 @@ class ModelConfig:
     # calibration chosen after training on held-out data after the CRF (the label loss rewards a
     # peaked correction the CRF cannot smooth; benchmarks/correction_scale.py). Training runs at 1
     res_correction_scale: float = 1.0
+    # residual: at inference (eval mode) the correction fades out where the reference is dark: times
+    # clamp((m - lo) / (hi - lo), 0, 1), m the mean grey in [0, 1] over each cell of the correction's
+    # pooled grid; off while res_dark_hi is 0. In shadows and unlit corners the MobileNetV2 features
+    # see little and the trained correction did worse than the classical evidence, while it did
+    # better at every other brightness (docs/experiments.md "Dark pixels, mirrored samples and
+    # shadows"): a calibration chosen on held-out training data (benchmarks/dark_gate.py)
+    res_dark_lo: float = 0.0
+    res_dark_hi: float = 0.0
 
     def __post_init__(self) -> None:
         for f in fields(self):  # lists from JSON / weight files -> tuples (hashable, frozen)
@@ -185,6 +193,11 @@ class ModelConfig:
                 raise ValueError("residual: res_seen_mass needs res_visibility (a mass over seen planes)")
             if not 0.0 <= self.res_correction_scale <= 1.0:
                 raise ValueError(f"residual: res_correction_scale in [0, 1], got {self.res_correction_scale}")
+            if self.res_dark_hi != 0.0 and not 0.0 <= self.res_dark_lo < self.res_dark_hi <= 1.0:
+                raise ValueError(
+                    "residual: the dark gate needs 0 <= res_dark_lo < res_dark_hi <= 1 (res_dark_hi = 0: off), "
+                    f"got {self.res_dark_lo} and {self.res_dark_hi}"
+                )
         elif self.arch == "paper":
             if self.use_vgg and self.aggregation == "unet" and len(self.vgg_buffer) != self.unet_levels + 1:
                 raise ValueError("ModelConfig.vgg_buffer needs one width per U-Net level (unet_levels + 1)")

@@ -235,14 +235,18 @@ class ResidualNet(nn.Module):
 
     def grid_logits(self, ref: Tensor, scores: Tensor, extra: Tensor | None = None) -> Tensor:
         """Classical logits (scores / temperature) + the correction, (B, D, h, w); in eval mode the
-        correction times ``res_correction_scale`` (the calibration; training always runs at 1)."""
+        correction times ``res_correction_scale`` and, with ``res_dark_hi`` > 0, times
+        :func:`dark_gate` (the calibrations; training always runs without them)."""
         # the classical logits exactly as the classical matcher's (an untrained correction gives its
         # maps bit for bit), the correction added in place (no third full-grid volume)
         logits = scores / CLASSICAL.temperature
         corr = self.pooled_correction(ref, scores, extra, logits)
-        scale = 1.0 if self.training else float(self.config.res_correction_scale)
-        if scale != 1.0:  # on the pooled grid: upsampling is linear, so this is the same product
-            corr = corr * scale
+        if not self.training:  # the calibrations, on the pooled grid (the upsampling is linear)
+            scale = float(self.config.res_correction_scale)
+            if scale != 1.0:
+                corr = corr * scale
+            if self.config.res_dark_hi > 0.0:
+                corr = corr * dark_gate(ref, corr.shape[-2:], self.config.res_dark_lo, self.config.res_dark_hi)
         return logits.add_(self._upsampled(corr, scores.shape[-2:]))  # logits: fresh, gradient-free
 
     def forward(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
@@ -275,6 +279,17 @@ class SeenGate(nn.Module):
 
     def forward(self, corr: Tensor, mass: Tensor) -> Tensor:
         return corr * (1.0 - self.slope * (1.0 - mass[:, None]))
+
+
+def dark_gate(ref: Tensor, hw: tuple[int, int] | torch.Size, lo: float, hi: float) -> Tensor:
+    """(B, 3, H, W) reference in [-0.5, 0.5] -> (B, 1, h, w) weights clamp((m - lo) / (hi - lo), 0, 1),
+    m the mean grey (ITU-R 601 luma, as OpenCV's RGB2GRAY) in [0, 1] over each cell of an h x w grid
+    (adaptive average pooling, the cells of the correction's pooled grid): 0 in the dark, 1 from
+    ``hi`` up."""
+    luma = ref.new_tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)
+    grey = (ref * luma).sum(dim=1, keepdim=True) + 0.5
+    m = F.adaptive_avg_pool2d(grey, tuple(hw))
+    return ((m - lo) / (hi - lo)).clamp(0.0, 1.0)
 
 
 def seen_mass(log_probs: Tensor, visible: Tensor) -> Tensor:
