@@ -195,7 +195,8 @@ class ModelConfig:
                 raise ValueError(f"residual: res_correction_scale in [0, 1], got {self.res_correction_scale}")
             if self.res_dark_hi != 0.0 and not 0.0 <= self.res_dark_lo < self.res_dark_hi <= 1.0:
                 raise ValueError(
-                    "residual: the dark gate needs 0 <= res_dark_lo < res_dark_hi <= 1 (res_dark_hi = 0: off), "
+                    "residual: the dark gate needs 0 <= res_dark_lo < res_dark_hi <= 1 "
+                    "(res_dark_hi = 0: off), "
                     f"got {self.res_dark_lo} and {self.res_dark_hi}"
                 )
         elif self.arch == "paper":

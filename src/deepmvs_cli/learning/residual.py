@@ -245,8 +245,9 @@ class ResidualNet(nn.Module):
             scale = float(self.config.res_correction_scale)
             if scale != 1.0:
                 corr = corr * scale
-            if self.config.res_dark_hi > 0.0:
-                corr = corr * dark_gate(ref, corr.shape[-2:], self.config.res_dark_lo, self.config.res_dark_hi)
+            lo, hi = self.config.res_dark_lo, self.config.res_dark_hi
+            if hi > 0.0:
+                corr = corr * dark_gate(ref, corr.shape[-2:], lo, hi)
         return logits.add_(self._upsampled(corr, scores.shape[-2:]))  # logits: fresh, gradient-free
 
     def forward(self, ref: Tensor, nbrs: Tensor, homographies: Tensor) -> Tensor:
