@@ -34,6 +34,8 @@ if TYPE_CHECKING:
     from .camera import Camera
     from .workspace import Workspace
 
+#: the photo files COLMAP's image reader and OpenCV both decode (matched case-insensitively)
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 DEFAULT_FIX = "check that it exists and is an image OpenCV can decode (jpg, png, tif, bmp)"
 #: the stored pixels, as COLMAP decodes them (OpenCV would otherwise apply the EXIF Orientation tag)
 COLOR_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION

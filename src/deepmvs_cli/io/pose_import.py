@@ -35,10 +35,10 @@ import numpy as np
 
 from ..core.camera import Camera, K_from_colmap, K_to_colmap
 from ..core.errors import InputError
+from ..core.images import IMAGE_EXTENSIONS
 from ..core.workspace import is_colmap_model
 
 POSE_FORMATS = ("colmap", "mvsnet", "transforms")
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0])  # OpenGL camera axes (x right, y up, z back) -> OpenCV
 
 

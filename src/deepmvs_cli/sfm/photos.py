@@ -11,9 +11,9 @@ from pathlib import Path
 from ..core import console as con
 from ..core.console import name_list, plural
 from ..core.errors import InputError
+from ..core.images import IMAGE_EXTENSIONS
 from .colmap_log import muted_fds
 
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 #: photo formats COLMAP's image reader does not take: an iPhone's default HEIC, AVIF, camera raw
 UNREADABLE_PHOTO_EXTENSIONS = (
     ".heic", ".heif", ".avif", ".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2",
