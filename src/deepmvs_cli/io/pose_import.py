@@ -35,7 +35,7 @@ import numpy as np
 
 from ..core.camera import Camera, K_from_colmap, K_to_colmap
 from ..core.errors import InputError
-from ..core.images import IMAGE_EXTENSIONS
+from ..core.images import IMAGE_EXTENSIONS, image_size
 from ..core.workspace import is_colmap_model
 
 POSE_FORMATS = ("colmap", "mvsnet", "transforms")
@@ -46,8 +46,6 @@ _GL_TO_CV = np.diag([1.0, -1.0, -1.0])  # OpenGL camera axes (x right, y up, z b
 # Small helpers
 # ------------------------------------------------------------------------------------------------
 def _image_size(path: Path) -> tuple[int, int]:
-    from ..core.images import image_size
-
     size = image_size(path)
     if size is None:
         raise InputError(f"cannot read image {path}")

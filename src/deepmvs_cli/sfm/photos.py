@@ -11,7 +11,7 @@ from pathlib import Path
 from ..core import console as con
 from ..core.console import name_list, plural
 from ..core.errors import InputError
-from ..core.images import IMAGE_EXTENSIONS
+from ..core.images import IMAGE_EXTENSIONS, image_size
 from .colmap_log import muted_fds
 
 #: photo formats COLMAP's image reader does not take: an iPhone's default HEIC, AVIF, camera raw
@@ -61,16 +61,9 @@ def list_images(images_dir: Path) -> list[str]:
     return names
 
 
-def _image_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) of a decodable image (pixels as stored, EXIF orientation ignored), else None."""
-    from ..core.images import image_size
-
-    return image_size(path)
-
-
 def check_images(images_dir: Path, names: Sequence[str], num_threads: int = -1) -> dict[str, tuple[int, int]]:
     """Decode every image; returns ``{name: (width, height)}`` of the readable ones (decoder noise muted)."""
     workers = (os.cpu_count() or 1) if num_threads < 1 else num_threads
     with muted_fds(), ThreadPoolExecutor(max_workers=max(1, min(workers, 16))) as pool:
-        sizes = list(pool.map(lambda n: _image_size(Path(images_dir) / n), names))
+        sizes = list(pool.map(lambda n: image_size(Path(images_dir) / n), names))
     return {n: s for n, s in zip(names, sizes, strict=True) if s is not None}
